@@ -1,0 +1,34 @@
+# Two entry points, as the README's quickstart: `make demo` and `make test`.
+# Each one sets up everything it needs first (system packages, a virtualenv).
+
+VENV := .venv
+PY := $(VENV)/bin/python
+SYSTEM_PACKAGES := freedoom ffmpeg tshark libportaudio2 xvfb chocolate-doom nginx-light \
+	opencv-doc espeak-ng sox alsa-utils nftables iproute2 nodejs npm
+
+.PHONY: demo test lint system-packages
+
+$(VENV)/.installed: pyproject.toml
+	python3.11 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+system-packages:
+	@missing=$$(for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing system packages: $$missing"; \
+		apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
+	fi
+
+demo: system-packages $(VENV)/.installed
+	$(PY) -m tools.demo
+
+test: system-packages $(VENV)/.installed
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m pytest -n 2 -q
+
+lint: $(VENV)/.installed
+	$(PY) -m ruff check --fix .
+	$(PY) -m ruff format .

@@ -1,0 +1,13 @@
+"""The one exception every decoder in `protocol` raises for bytes it cannot accept."""
+
+
+class ProtocolError(ValueError):
+    """Malformed, truncated, oversized or otherwise unacceptable bytes.
+
+    `where` names the format and field, so a dropped-packet counter can say what was wrong.
+    """
+
+    def __init__(self, where: str, problem: str) -> None:
+        super().__init__(f"{where}: {problem}")
+        self.where = where
+        self.problem = problem
