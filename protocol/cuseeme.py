@@ -8,6 +8,7 @@ format, `CuSeeMeEncoder` does conditional replenishment with a tolerance and a s
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -376,7 +377,7 @@ class CuSeeMeEncoder:
         cuts = _payload_cuts(ends, self.max_payload - 2)
         offsets = np.concatenate(([0], ends))[cuts]
         return tuple(
-            header + body[start:end].tobytes() for start, end in zip(offsets[:-1], offsets[1:])
+            header + body[start:end].tobytes() for start, end in itertools.pairwise(offsets)
         )
 
 
