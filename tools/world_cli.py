@@ -1,0 +1,49 @@
+"""`cuvr-world`: create, import, validate, inspect, render, convert and export worlds.
+
+Each subcommand lives in its own module under `tools.world_commands` and exposes
+`register(subparsers)`, which adds its parser and sets `run(args) -> int` as the default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from worlds.errors import WorldError
+
+# Exit codes, shared by every subcommand.
+EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
+
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cuvr-world", description="Author and inspect cuvr worlds (2.5D rooms and walls)."
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"tools.world_commands.{name}").register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args))
+    except WorldError as error:
+        print(f"cuvr-world {args.command}: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as error:
+        print(
+            f"cuvr-world {args.command}: {error.filename or ''}: {error.strerror}", file=sys.stderr
+        )
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"cuvr-world {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
