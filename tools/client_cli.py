@@ -2,7 +2,10 @@
 
 import sys
 
-PLAN = "cuvr-client will download a world, render it, send and receive live video, audio, position and chat, and hop rooms."
+PLAN = (
+    "cuvr-client will download a world, "
+    "render it, send and receive live video, audio, position and chat, and hop rooms."
+)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,10 @@
 
 import sys
 
-PLAN = "cuvr-scene-server will store worlds, map rooms to multicast groups, stream scenes progressively and order edits."
+PLAN = (
+    "cuvr-scene-server will store worlds, "
+    "map rooms to multicast groups, stream scenes progressively and order edits."
+)
 
 
 def main(argv: list[str] | None = None) -> int:
