@@ -5,13 +5,16 @@ from __future__ import annotations
 import heapq
 import math
 import random
+import select
+import socket
+import time
 from dataclasses import dataclass, field
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol import chat
+from protocol import chat, multicast
 from protocol.chat import ChatLost, ChatMessage, ChatSession, Data, Request, Session, SrmConfig
 from protocol.errors import ProtocolError
 
@@ -208,3 +211,50 @@ def test_every_member_gets_every_message_in_order_over_a_lossy_group(
     assert requests <= bound, (requests, bound)
     # without suppression every holder would answer every request
     assert repairs < requests * (members - 1) / 2
+
+
+def test_chat_over_loopback_multicast_with_a_drop_filter() -> None:
+    """Three members on real sockets; each drops 20% of what arrives, seeded."""
+    config = SrmConfig(distance=0.005, session_interval=0.1)
+    group = f"239.255.{random.randrange(100, 250)}.{random.randrange(1, 250)}"
+    drop = random.Random(3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("0.0.0.0", 0))
+        port = probe.getsockname()[1]
+    with multicast.open_sender() as sender:
+        receivers = [multicast.open_receiver(port) for _ in range(3)]
+        try:
+            for sock in receivers:
+                multicast.join(sock, group)
+            members = [
+                ChatSession(7000 + i, random.Random(i), config, time.monotonic()) for i in range(3)
+            ]
+            delivered: list[list[ChatMessage]] = [[] for _ in members]
+            for k in range(10):
+                for member in members:
+                    for datagram in member.send_text(f"{member.ssrc}:{k}", time.monotonic()):
+                        sender.sendto(datagram, (group, port))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and any(len(d) < 20 for d in delivered):
+                now = time.monotonic()
+                wait = max(0.0, min(m.next_deadline() for m in members) - now)
+                ready, _, _ = select.select(receivers, [], [], min(wait, 0.05))
+                for sock in ready:
+                    index = receivers.index(sock)
+                    datagram = sock.recv(65536)
+                    if drop.random() >= 0.2:
+                        events = members[index].receive(datagram, time.monotonic())
+                        delivered[index] += [e for e in events if isinstance(e, ChatMessage)]
+                for member in members:
+                    if member.next_deadline() <= time.monotonic():
+                        for datagram in member.poll(time.monotonic()):
+                            sender.sendto(datagram, (group, port))
+        finally:
+            for sock in receivers:
+                sock.close()
+    assert sum(member.sent_repairs for member in members) > 0  # the filter did bite
+    for index, got in enumerate(delivered):
+        for source in members:
+            if source is not members[index]:
+                texts = [e.text for e in got if e.source == source.ssrc]
+                assert texts == [f"{source.ssrc}:{k}" for k in range(10)]
