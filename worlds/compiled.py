@@ -80,7 +80,7 @@ class CompiledWorld:
         if norm == 0.0:
             return np.empty(0, np.int32), np.empty(0)
         b = self.blockmap
-        ids, dist = _walls_along_ray(
+        ids, dist = ray_hits(
             x, y, dx / norm, dy / norm, max_distance, self.x0, self.y0, self.x1, self.y1,
             b.origin_x, b.origin_y, b.cell, b.nx, b.ny, b.cell_start, b.cell_walls,
         )  # fmt: skip
@@ -232,7 +232,7 @@ def _room_at(x, y, x0, y0, x1, y1, front, back, ox, oy, cell, nx, ny, start, cel
 
 
 @njit(cache=True, nogil=True)
-def _walls_along_ray(x, y, dx, dy, max_t, x0, y0, x1, y1, ox, oy, cell, nx, ny, start, cell_walls):
+def ray_hits(x, y, dx, dy, max_t, x0, y0, x1, y1, ox, oy, cell, nx, ny, start, cell_walls):
     """Grid DDA (Amanatides & Woo) over the blockmap, collecting segment hits."""
     ids = np.empty(64, np.int32)
     dist = np.empty(64)
