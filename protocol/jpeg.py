@@ -130,7 +130,7 @@ class JpegFragment:
     restart_interval: int = 0
     restart_count: int = _WHOLE_FRAME_RESTARTS
     tables: tuple[bytes, ...] | None = None
-    """In-band quantisation tables (Q >= 128, first fragment); () if the header said length 0."""
+    """In-band quantisation tables (Q >= 128, first fragment): one or two, or () for "reuse"."""
 
     def encode(self) -> bytes:
         parts = [
@@ -196,17 +196,23 @@ def _decode_tables(payload: bytes, pos: int) -> tuple[tuple[bytes, ...], int]:
     pos += 4
     if pos + length > len(payload):
         raise ProtocolError("jpeg.qtable", f"{length} table bytes run past the payload")
-    sizes = (128 if precision & 1 else 64, 128 if precision & 2 else 64)
-    if length not in (0, sum(sizes)):
-        raise ProtocolError("jpeg.qtable", f"length {length} does not hold two tables {sizes}")
-    if length == 0:
-        return (), pos
-    luma = bytes(payload[pos : pos + sizes[0]])
-    return (luma, bytes(payload[pos + sizes[0] : pos + length])), pos + length
+    tables: list[bytes] = []
+    end = pos + length
+    while pos < end:
+        size = 128 if precision >> len(tables) & 1 else 64
+        if pos + size > end or len(tables) == 2:
+            raise ProtocolError("jpeg.qtable", f"length {length} is not one or two whole tables")
+        tables.append(bytes(payload[pos : pos + size]))
+        pos += size
+    return tuple(tables), pos
 
 
 def jfif_headers(fragment: JpegFragment, tables: tuple[bytes, ...]) -> bytes:
-    """SOI to SOS for a frame described by its first fragment (RFC 2435 appendix B)."""
+    """SOI to SOS for a frame described by its first fragment (RFC 2435 appendix B).
+
+    With a single table (as ffmpeg sends when luma and chroma share one), chroma uses it too.
+    """
+    chroma_table = 1 if len(tables) > 1 else 0
     out = bytearray(b"\xff\xd8")
     dqt = b"".join(bytes([(len(table) == 128) << 4 | i]) + table for i, table in enumerate(tables))
     out += _segment(0xDB, dqt)
@@ -214,7 +220,7 @@ def jfif_headers(fragment: JpegFragment, tables: tuple[bytes, ...]) -> bytes:
     out += _segment(
         0xC0,
         struct.pack(">BHHB", 8, fragment.height, fragment.width, 3)
-        + bytes((1, luma_sampling, 0, 2, 0x11, 1, 3, 0x11, 1)),
+        + bytes((1, luma_sampling, 0, 2, 0x11, chroma_table, 3, 0x11, chroma_table)),
     )
     for table_class_id, counts, values in HUFFMAN_TABLES:
         out += _segment(0xC4, bytes([table_class_id]) + counts + values)
