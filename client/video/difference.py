@@ -113,7 +113,9 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
     """Coarse-to-fine thresholding: decide whole 8x8 blocks first, refine only boundaries.
 
     A block is all foreground when it and its 8 neighbours are coarse foreground, all
-    background when none of them is, and thresholded pixel by pixel otherwise. This drops
+    background when none of them is, and thresholded pixel by pixel otherwise. Neighbours
+    outside the frame count as background, so blocks on the frame's edge are never filled
+    blindly. This drops
     speckle far from the figure and fills pinholes deep inside it.
     Height and width must be multiples of 8.
     """
@@ -122,14 +124,12 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
     out = np.zeros((distance.shape[0], cols), np.uint8)
     for by in range(rows):
         for bx in range(cols):
-            seen = 0
             hits = 0
             for ny in range(max(by - 1, 0), min(by + 2, rows)):
                 for nx in range(max(bx - 1, 0), min(bx + 2, cols)):
-                    seen += 1
                     hits += coarse[ny, nx]
             for y in range(by * BLOCK, by * BLOCK + BLOCK):
-                if hits == seen:
+                if hits == 9:
                     out[y, bx] = 0xFF
                 elif hits > 0:
                     byte = 0

@@ -130,11 +130,11 @@ def encode_mask(grey4: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def threshold_from_noise(background: np.ndarray, sample: np.ndarray, k: float = 3.0) -> int:
-    """A visibility threshold from two grey views of the scene (either may hold a figure).
+    """A visibility threshold from two grey views of the scene.
 
     The noise of their difference is estimated robustly (1.4826 x median absolute deviation,
-    so a minority of foreground pixels does not move it) and the threshold set at k sigma,
-    at least 8 levels to stay above quantisation and compression error.
+    so a few foreground pixels barely move it; a large figure inflates it) and the threshold
+    set at k sigma, at least 8 levels to stay above quantisation and compression error.
     """
     diff = sample.astype(np.float32) - background.astype(np.float32)
     sigma = 1.4826 * float(np.median(np.abs(diff - np.median(diff))))

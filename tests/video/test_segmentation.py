@@ -1,0 +1,257 @@
+"""The segmenter on scenes whose truth is known by construction."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from client.video.capture import SyntheticScene
+from client.video.segmentation import (
+    ColourMetric,
+    MedianFilter,
+    SegmentationError,
+    Segmenter,
+    SegmenterConfig,
+    encode_mask,
+    threshold_from_noise,
+)
+
+# BT.601 luma weights (B, G, R), as cv2.COLOR_BGR2GRAY uses.
+LUMA_WEIGHTS = np.array([0.114, 0.587, 0.299])
+
+
+def upper_tail(z: float) -> float:
+    return 0.5 * math.erfc(z / math.sqrt(2))
+
+
+def difference_sigma(noise_sigma: float) -> float:
+    """Std of Y(frame) - Y(background): both carry channel noise, channel rounding and
+    luma rounding, independently."""
+    weights_sq = float(np.sum(LUMA_WEIGHTS**2))
+    per_image = noise_sigma**2 * weights_sq + weights_sq / 12 + 1 / 12
+    return math.sqrt(2 * per_image)
+
+
+def expected_median_errors(truth: np.ndarray, wrong_vote: np.ndarray) -> np.ndarray:
+    """P(3x3 median output != truth) per pixel, given independent per-pixel threshold errors.
+
+    A pixel's output is wrong when at least 5 of its 9 window votes go to the other label.
+    A window pixel votes for the other label if its label differs and its threshold was
+    right, or its label agrees and its threshold was wrong. Edge replication makes one
+    source pixel cast several votes, so the vote count is built source by source.
+    """
+    height, width = truth.shape
+    ys, xs = np.mgrid[0:height, 0:width]
+    distribution = np.zeros((height, width, 10))
+    distribution[..., 0] = 1.0
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            sy, sx = np.clip(ys + dy, 0, height - 1), np.clip(xs + dx, 0, width - 1)
+            repeats = np.zeros((height, width), np.int64)
+            first = np.ones((height, width), bool)
+            for oy, ox in seen:
+                first &= ~((oy == sy) & (ox == sx))
+            seen.append((sy, sx))
+            for ey in (-1, 0, 1):
+                for ex in (-1, 0, 1):
+                    ry = np.clip(ys + ey, 0, height - 1)
+                    rx = np.clip(xs + ex, 0, width - 1)
+                    repeats += (ry == sy) & (rx == sx)
+            same = truth[sy, sx] == truth
+            p = np.where(same, wrong_vote[sy, sx], 1.0 - wrong_vote[sy, sx])
+            for votes in np.unique(repeats[first]):
+                where = first & (repeats == votes)
+                shifted = np.zeros_like(distribution)
+                shifted[..., votes:] = distribution[..., :-votes]
+                mixed = distribution * (1 - p)[..., None] + shifted * p[..., None]
+                distribution[where] = mixed[where]
+    return distribution[..., 5:].sum(axis=-1)
+
+
+def f_measure(tp: float, fp: float, fn: float) -> float:
+    return 2 * tp / (2 * tp + fp + fn)
+
+
+def test_synthetic_scene_recovers_its_mask_as_well_as_the_noise_allows() -> None:
+    noise, threshold, frames = 12.0, 25, 12
+    scene = SyntheticScene(seed=7, noise_sigma=noise)
+    sigma_d = difference_sigma(noise)
+    # d > t means |dY| >= t + 1 on integers; the continuous cut sits halfway.
+    false_alarm = 2 * upper_tail((threshold + 0.5) / sigma_d)
+    # Figure and background luma differ by at least MIN_LUMA_CONTRAST: a bound on misses.
+    miss = upper_tail((SyntheticScene.MIN_LUMA_CONTRAST - threshold - 0.5) / sigma_d)
+    segmenter = Segmenter(SegmenterConfig(threshold=threshold))
+    segmenter.capture_background(scene.frame(-1).bgr)
+    tp = fp = fn = 0
+    expected_tp = expected_fp = expected_fn = 0.0
+    for index in range(0, 6 * frames, 6):
+        truth = scene.truth(index)
+        mask = segmenter.segment(scene.frame(index).bgr)
+        tp += int(np.sum(mask & truth))
+        fp += int(np.sum(mask & (1 - truth)))
+        fn += int(np.sum((1 - mask) & truth))
+        wrong = expected_median_errors(truth, np.where(truth == 1, miss, false_alarm))
+        expected_fn += float(np.sum(wrong * truth))
+        expected_fp += float(np.sum(wrong * (1 - truth)))
+        expected_tp += float(np.sum(truth)) - float(np.sum(wrong * truth))
+    # Errors are sums of many nearly independent rare events: allow 4 sigma of Poisson spread.
+    slack = 4 * math.sqrt(expected_fp + expected_fn)
+    floor = f_measure(expected_tp - slack, expected_fp + slack, expected_fn + slack)
+    assert false_alarm > 0.01  # the noise is real: thresholding alone makes visible speckle
+    assert f_measure(tp, fp, fn) >= floor
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    arrays(np.uint8, (6, 8), elements=st.integers(0, 15)),
+    arrays(np.uint8, (6, 8), elements=st.integers(0, 1)),
+)
+def test_encoded_mask_is_zero_exactly_on_background(grey4: np.ndarray, mask: np.ndarray) -> None:
+    encoded = encode_mask(grey4, mask)
+    assert np.array_equal(encoded == 0, mask == 0)
+    foreground = mask == 1
+    kept = foreground & (grey4 > 0)
+    assert np.array_equal(encoded[kept], grey4[kept])
+    assert np.all(encoded[foreground & (grey4 == 0)] == 1)
+
+
+def isoluminant_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Grey (128) background and a magenta square of the same luma: BGR (200, 77, 200) has
+    Y = 0.114*200 + 0.587*77 + 0.299*200 = 127.8, but U = 0.492 (B - Y) = 35 and
+    V = 0.877 (R - Y) = 63."""
+    background = np.full((32, 32, 3), 128, np.uint8)
+    frame = background.copy()
+    truth = np.zeros((32, 32), np.uint8)
+    frame[8:24, 8:24] = (200, 77, 200)
+    truth[8:24, 8:24] = 1
+    return background, frame, truth
+
+
+@pytest.mark.parametrize(
+    ("metric", "detects"),
+    [(ColourMetric.LUMA, False), (ColourMetric.UV, True), (ColourMetric.NORMALISED_CHROMA, True)],
+)
+def test_colour_metrics_see_an_isoluminant_figure(metric: ColourMetric, detects: bool) -> None:
+    background, frame, truth = isoluminant_scene()
+    segmenter = Segmenter(SegmenterConfig(metric=metric, median=MedianFilter.NONE))
+    segmenter.capture_background(background)
+    mask = segmenter.segment(frame)
+    assert np.array_equal(mask, truth) if detects else not mask.any()
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 40), st.integers(0, 40), st.integers(24, 40), st.integers(24, 40))
+def test_multiresolution_matches_pixel_thresholding_on_clean_large_figures(
+    x0: int, y0: int, width: int, height: int
+) -> None:
+    # A figure at least 24 px across fills a block next to every block it touches, and a
+    # partly covered block always has a neighbour outside the figure (or outside the frame),
+    # so coarse-to-fine refines exactly the blocks the figure partly covers.
+    background = np.full((80, 80), 100, np.uint8)
+    frame = background.copy()
+    frame[y0 : y0 + height, x0 : x0 + width] = 180
+    masks = []
+    for multiresolution in (False, True):
+        config = SegmenterConfig(median=MedianFilter.NONE, multiresolution=multiresolution)
+        segmenter = Segmenter(config)
+        segmenter.capture_background(background)
+        masks.append(segmenter.segment(frame))
+    assert np.array_equal(masks[0], masks[1])
+    assert np.array_equal(masks[1], (frame != background).astype(np.uint8))
+
+
+def test_multiresolution_drops_far_speckle_and_fills_deep_pinholes() -> None:
+    background = np.full((64, 64), 100, np.uint8)
+    frame = background.copy()
+    frame[16:48, 16:48] = 200  # a figure of 4x4 blocks
+    frame[31, 31] = 100  # a pinhole in a block whose neighbours are all figure
+    frame[2, 60] = 200  # a lone speck, far from the figure
+    config = SegmenterConfig(median=MedianFilter.NONE, multiresolution=True)
+    segmenter = Segmenter(config)
+    segmenter.capture_background(background)
+    mask = segmenter.segment(frame)
+    assert mask[31, 31] == 1
+    assert mask[2, 60] == 0
+    assert mask[16:48, 16:48].all()
+
+
+def ramp_frames(scene: SyntheticScene, steps: int, per_step: float) -> list[np.ndarray]:
+    base = scene.background().astype(np.float32)
+    return [np.clip(np.rint(base + k * per_step), 0, 255).astype(np.uint8) for k in range(steps)]
+
+
+def test_drift_follows_a_slowly_brightening_background_and_capture_clears_it() -> None:
+    # A ramp of r levels per frame leaves a running average of rate a lagging by r (1-a)/a
+    # in steady state: 0.2 * 0.95 / 0.05 = 3.8 levels, well under the threshold of 24,
+    # while the scene itself moves 0.2 * 299 = 60 levels.
+    scene = SyntheticScene(seed=2)
+    frames = ramp_frames(scene, steps=300, per_step=0.2)
+    drifting = Segmenter(SegmenterConfig(threshold=24, drift_rate=0.05))
+    frozen = Segmenter(SegmenterConfig(threshold=24))
+    for segmenter in (drifting, frozen):
+        segmenter.capture_background(frames[0])
+        for frame in frames[:-1]:
+            segmenter.segment(frame)
+    assert drifting.segment(frames[-1]).mean() < 0.01
+    assert frozen.segment(frames[-1]).mean() > 0.99
+    lag = np.abs(drifting.background[..., 0] - scene_luma(frames[-1]))
+    assert lag.max() <= 0.2 * 0.95 / 0.05 + 1.5
+    drifting.capture_background(frames[0])
+    assert np.array_equal(drifting.background[..., 0], scene_luma(frames[0]))
+
+
+def scene_luma(bgr: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+
+def test_drift_leaves_background_under_the_figure_alone() -> None:
+    background = np.full((16, 16), 100, np.uint8)
+    frame = background.copy()
+    frame[4:12, 4:12] = 200
+    # No median: it would round the square's corners off and let them drift.
+    segmenter = Segmenter(SegmenterConfig(median=MedianFilter.NONE, drift_rate=0.5))
+    segmenter.capture_background(background)
+    for _ in range(10):
+        segmenter.segment(frame)
+    assert np.all(segmenter.background[4:12, 4:12, 0] == 100)
+
+
+def test_threshold_from_noise_tracks_the_noise() -> None:
+    # Two noisy views of the empty scene differ by noise of difference_sigma: k = 3 puts
+    # the threshold at about 3 times that.
+    scene = SyntheticScene(seed=4, noise_sigma=10.0)
+    first, second = (scene_luma(scene.frame(i).bgr) for i in (-1, -2))
+    expected = 3 * difference_sigma(10.0)
+    assert abs(threshold_from_noise(first, second) - expected) <= 0.1 * expected + 1
+
+
+def test_set_threshold_changes_what_counts_as_foreground() -> None:
+    background = np.full((8, 8), 100, np.uint8)
+    frame = np.full((8, 8), 130, np.uint8)
+    segmenter = Segmenter(SegmenterConfig(threshold=40))
+    segmenter.capture_background(background)
+    assert not segmenter.segment(frame).any()
+    segmenter.set_threshold(20)
+    assert segmenter.segment(frame).all()
+    with pytest.raises(ValueError, match=r"outside 0\.\.255"):
+        segmenter.set_threshold(300)
+
+
+def test_misuse_gets_clear_errors() -> None:
+    segmenter = Segmenter(SegmenterConfig(metric=ColourMetric.UV))
+    with pytest.raises(SegmentationError, match="capture the empty scene first"):
+        segmenter.segment(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(SegmentationError, match="needs colour frames"):
+        segmenter.capture_background(np.zeros((8, 8), np.uint8))
+    segmenter.capture_background(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(SegmentationError, match="recapture the background"):
+        segmenter.segment(np.zeros((16, 8, 3), np.uint8))
+    with pytest.raises(SegmentationError, match="uint8"):
+        segmenter.segment(np.zeros((8, 8, 3), np.float32))
