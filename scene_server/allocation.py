@@ -1,0 +1,110 @@
+"""Rooms to multicast groups: one allocation per distinct channel of each world, plus each
+world's update group, unique across the server and stable across restarts.
+
+A world's channels are requests. A request inside the configured range that nobody else holds
+is honoured as written; any other gets the next free group in the range. Rooms that share a
+channel in the world share its allocation, because allocations are keyed by the channel, not
+the room.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from scene_server.store import Allocation
+from worlds.model import NO_INDEX, Channel, World
+
+UPDATES_KEY = "updates"
+DEFAULT_NETWORK = ipaddress.IPv4Network("239.255.0.0/16")  # RFC 2365 local scope
+
+
+@dataclass(frozen=True)
+class AllocationPolicy:
+    network: ipaddress.IPv4Network = DEFAULT_NETWORK
+    room_port: int = 50000
+    update_port: int = 49990
+
+
+class AllocationError(Exception):
+    """The configured range has no free group left."""
+
+
+def channel_key(world: World, room: int) -> str:
+    """What a room's allocation is keyed by: its requested channel, or the room itself."""
+    index = int(world.rooms["channel"][room])
+    if index == NO_INDEX or index >= len(world.channels):
+        return f"room:{world.room_names[room]}"
+    channel = world.channels[index]
+    return f"channel:{channel.group}:{channel.port}"
+
+
+def requested(world: World, key: str) -> Channel | None:
+    if not key.startswith("channel:"):
+        return None
+    group, port = key.removeprefix("channel:").rsplit(":", 1)
+    return Channel(group, int(port))
+
+
+class Allocator:
+    """The server's allocation table, in memory, extended as worlds are hosted or edited."""
+
+    def __init__(self, policy: AllocationPolicy, existing: Iterable[Allocation] = ()) -> None:
+        self.policy = policy
+        self._by_key: dict[tuple[str, str], Allocation] = {}
+        self._taken: set[str] = set()  # a group carries one channel's port run, whatever its base
+        self._next = int(policy.network.network_address) + 1
+        for allocation in existing:
+            self._remember(allocation)
+
+    def _remember(self, allocation: Allocation) -> None:
+        self._by_key[allocation.world, allocation.key] = allocation
+        self._taken.add(allocation.group)
+
+    def lookup(self, world_id: str, key: str) -> Allocation | None:
+        return self._by_key.get((world_id, key))
+
+    def allocate_world(self, world_id: str, world: World) -> list[Allocation]:
+        """Allocate whatever `world` needs that it does not have yet; returns the new ones."""
+        rooms = dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms)))
+        keys = [UPDATES_KEY, *rooms]
+        fresh = []
+        for key in keys:
+            if (world_id, key) in self._by_key:
+                continue
+            port = self.policy.update_port if key == UPDATES_KEY else self.policy.room_port
+            allocation = self._choose(world_id, key, requested(world, key), port)
+            self._remember(allocation)
+            fresh.append(allocation)
+        return fresh
+
+    def _choose(self, world_id: str, key: str, request: Channel | None, port: int) -> Allocation:
+        if request is not None and self._grantable(request):
+            return Allocation(world_id, key, request.group, request.port)
+        return Allocation(world_id, key, self._free_group(), port)
+
+    def _grantable(self, request: Channel) -> bool:
+        if not request.is_valid():
+            return False
+        inside = ipaddress.IPv4Address(request.group) in self.policy.network
+        return inside and request.group not in self._taken
+
+    def _free_group(self) -> str:
+        last = int(self.policy.network.broadcast_address)
+        for _ in range(self.policy.network.num_addresses):
+            if self._next >= last:
+                self._next = int(self.policy.network.network_address) + 1
+            group = str(ipaddress.IPv4Address(self._next))
+            self._next += 1
+            if group not in self._taken:
+                return group
+        raise AllocationError(f"no free multicast group left in {self.policy.network}")
+
+    def room_channel(self, world_id: str, world: World, room: int) -> Channel:
+        allocation = self._by_key[world_id, channel_key(world, room)]
+        return Channel(allocation.group, allocation.port)
+
+    def update_channel(self, world_id: str) -> Channel:
+        allocation = self._by_key[world_id, UPDATES_KEY]
+        return Channel(allocation.group, allocation.port)

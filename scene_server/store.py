@@ -1,0 +1,133 @@
+"""The server's durable state in one SQLite file: the edit journal, channel allocations,
+compacted snapshots and the signing key.
+
+Durability comes from SQLite itself: WAL mode with synchronous=FULL, so a journaled batch is on
+disk before the client hears it was accepted.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS edits (
+    world TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    batch BLOB NOT NULL,
+    update_bytes BLOB NOT NULL,
+    received REAL NOT NULL,
+    PRIMARY KEY (world, seq)
+);
+CREATE TABLE IF NOT EXISTS allocations (
+    world TEXT NOT NULL,
+    key TEXT NOT NULL,
+    grp TEXT NOT NULL,
+    port INTEGER NOT NULL,
+    PRIMARY KEY (world, key),
+    UNIQUE (grp, port)
+);
+CREATE TABLE IF NOT EXISTS snapshots (
+    world TEXT PRIMARY KEY,
+    seq INTEGER NOT NULL,
+    path TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS settings (
+    name TEXT PRIMARY KEY,
+    value BLOB NOT NULL
+);
+"""
+
+
+@dataclass(frozen=True)
+class JournalEntry:
+    world: str
+    seq: int
+    batch: bytes  # the accepted batch as the client sent it (JSON)
+    update: bytes  # the signed scene update broadcast for it
+
+
+@dataclass(frozen=True)
+class Allocation:
+    world: str
+    key: str
+    group: str
+    port: int
+
+
+class StateStore:
+    """A thin typed layer over the state database; every write commits before returning."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self._db.close()
+
+    # -- journal --
+
+    def append_edit(self, entry: JournalEntry, received: float) -> None:
+        """Journal an accepted batch; raises sqlite3.IntegrityError if `seq` is taken."""
+        with self._db:
+            self._db.execute(
+                "INSERT INTO edits (world, seq, batch, update_bytes, received) VALUES (?,?,?,?,?)",
+                (entry.world, entry.seq, entry.batch, entry.update, received),
+            )
+
+    def edits_since(self, world: str, since: int, limit: int = 10_000) -> list[JournalEntry]:
+        rows = self._db.execute(
+            "SELECT world, seq, batch, update_bytes FROM edits WHERE world=? AND seq>? "
+            "ORDER BY seq LIMIT ?",
+            (world, since, limit),
+        )
+        return [JournalEntry(*row) for row in rows]
+
+    def last_seq(self, world: str) -> int:
+        (seq,) = self._db.execute(
+            "SELECT COALESCE(MAX(seq), 0) FROM edits WHERE world=?", (world,)
+        ).fetchone()
+        return int(seq)
+
+    # -- allocations --
+
+    def allocations(self) -> list[Allocation]:
+        rows = self._db.execute("SELECT world, key, grp, port FROM allocations ORDER BY rowid")
+        return [Allocation(*row) for row in rows]
+
+    def save_allocations(self, allocations: list[Allocation]) -> None:
+        """Add new allocations atomically (existing ones are never rewritten)."""
+        with self._db:
+            self._db.executemany(
+                "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?)",
+                [(a.world, a.key, a.group, a.port) for a in allocations],
+            )
+
+    # -- snapshots --
+
+    def snapshot(self, world: str) -> tuple[int, Path] | None:
+        row = self._db.execute("SELECT seq, path FROM snapshots WHERE world=?", (world,)).fetchone()
+        return None if row is None else (int(row[0]), Path(row[1]))
+
+    def save_snapshot(self, world: str, seq: int, path: Path) -> None:
+        with self._db:
+            self._db.execute(
+                "INSERT OR REPLACE INTO snapshots (world, seq, path) VALUES (?,?,?)",
+                (world, seq, str(path)),
+            )
+
+    # -- settings --
+
+    def setting(self, name: str) -> bytes | None:
+        row = self._db.execute("SELECT value FROM settings WHERE name=?", (name,)).fetchone()
+        return None if row is None else bytes(row[0])
+
+    def save_setting(self, name: str, value: bytes) -> None:
+        with self._db:
+            self._db.execute(
+                "INSERT OR REPLACE INTO settings (name, value) VALUES (?,?)", (name, value)
+            )
