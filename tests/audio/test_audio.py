@@ -1,0 +1,212 @@
+"""Spatial audio: pan law, cardioid, wall occlusion and the jitter buffer, measured on output."""
+
+import itertools
+import shutil
+import subprocess
+import wave
+
+import numpy as np
+import pytest
+
+from client.audio.devices import WavWriter, read_wav
+from client.audio.jitter import JitterBuffer
+from client.audio.mixer import Sources, SpatialMixer
+from client.audio.spatial import Directivity, Listener, Pan, SpatialModel
+from worlds.builder import RoomSpec, WallOverride, build_world
+from worlds.compiled import compile_world
+from worlds.model import WallFlag
+
+RATE = 8000
+FRAME = 160
+
+
+def noise(seconds: float, seed: int = 0) -> np.ndarray:
+    return (np.random.default_rng(seed).uniform(-0.5, 0.5, int(seconds * RATE))).astype(np.float32)
+
+
+def render_wav(path, mixer: SpatialMixer, listener: Listener, x, y, fx, fy, signal) -> None:
+    sources = Sources(np.array([0]), np.array([x]), np.array([y]), np.array([fx]), np.array([fy]))
+    with WavWriter(path) as out:
+        for start in range(0, len(signal) - FRAME + 1, FRAME):
+            out.write(mixer.mix(listener, sources, signal[None, start : start + FRAME]))
+
+
+def channel_rms(path) -> tuple[float, float]:
+    """Read the WAV back with the standard library, independently of our writer."""
+    with wave.open(str(path), "rb") as file:
+        assert (file.getnchannels(), file.getframerate()) == (2, RATE)
+        pcm = np.frombuffer(file.readframes(file.getnframes()), "<i2").reshape(-1, 2) / 32768
+    return tuple(float(np.sqrt(np.mean(pcm[:, c] ** 2))) for c in (0, 1))
+
+
+# Source 2 m away at azimuth q (positive = to the listener's left), facing the listener.
+AZIMUTHS = {"left": 90.0, "front-left": 30.0, "centre": 0.0, "front-right": -40.0,
+            "right": -90.0, "behind": 180.0, "behind-left": 150.0}  # fmt: skip
+
+
+def place(q_deg: float, distance: float = 2.0) -> tuple[float, float, float, float]:
+    q = np.radians(q_deg)
+    x, y = distance * np.cos(q), distance * np.sin(q)
+    return x, y, -x, -y
+
+
+@pytest.mark.parametrize("name", AZIMUTHS)
+def test_paper_pan_law_interaural_level_difference(tmp_path, name):
+    q = np.radians(AZIMUTHS[name])
+    path = tmp_path / f"{name}.wav"
+    model = SpatialModel(pan=Pan.PAPER, directivity=Directivity.NONE)
+    render_wav(path, SpatialMixer(model), Listener(0, 0, 0), *place(AZIMUTHS[name]), noise(1))
+    left, right = channel_rms(path)
+    expected_left, expected_right = (1 + np.sin(q)) / 2, (1 - np.sin(q)) / 2
+    if min(expected_left, expected_right) < 1e-6:
+        silent = right if expected_right < 1e-6 else left
+        assert silent < 1e-4  # fully panned: the far speaker is silent
+        return
+    ild = 20 * np.log10(left / right)
+    assert ild == pytest.approx(20 * np.log10(expected_left / expected_right), abs=0.2)
+
+
+@pytest.mark.parametrize("q_deg", [60.0, 0.0, -30.0, -90.0])
+def test_equal_power_pan_follows_web_audio(tmp_path, q_deg):
+    path = tmp_path / "ep.wav"
+    model = SpatialModel(pan=Pan.EQUAL_POWER, directivity=Directivity.NONE)
+    render_wav(path, SpatialMixer(model), Listener(0, 0, 0), *place(q_deg), noise(1))
+    left, right = channel_rms(path)
+    x = (90 - q_deg) / 180  # Web Audio's pan position for azimuth -q (it counts right positive)
+    expected = np.array([np.cos(x * np.pi / 2), np.sin(x * np.pi / 2)])
+    measured = np.array([left, right])
+    # Equal power: the two channels' energies sum to the same total wherever the source is.
+    np.testing.assert_allclose(measured / np.hypot(*measured), expected, atol=3e-3)
+
+
+@pytest.mark.skipif(shutil.which("sox") is None, reason="sox is not installed")
+def test_sox_measures_the_same_pan_as_we_expect(tmp_path):
+    path = tmp_path / "left30.wav"
+    model = SpatialModel(pan=Pan.PAPER, directivity=Directivity.NONE)
+    render_wav(path, SpatialMixer(model), Listener(0, 0, 0), *place(30.0), noise(1))
+    levels = []
+    for channel in (1, 2):
+        stats = subprocess.run(["sox", str(path), "-n", "remix", str(channel), "stats"],
+                               capture_output=True, text=True, check=True).stderr  # fmt: skip
+        line = next(x for x in stats.splitlines() if x.startswith("RMS lev dB"))
+        levels.append(float(line.split()[-1]))
+    q = np.radians(30)
+    assert levels[0] - levels[1] == pytest.approx(
+        20 * np.log10((1 + np.sin(q)) / (1 - np.sin(q))), abs=0.2
+    )
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 90.0, 180.0])
+def test_cardioid_attenuation_matches_the_formula(tmp_path, theta_deg):
+    a = 0.3
+    model = SpatialModel(directivity=Directivity.CARDIOID, cardioid_minimum=a)
+    listener = Listener(0, 0, 0)
+    x, y = 3.0, 0.0  # straight ahead: both channels equal
+    levels = []
+    for facing in (np.pi, np.pi + np.radians(theta_deg)):  # facing the listener, then turned
+        path = tmp_path / f"face{facing:.2f}.wav"
+        render_wav(path, SpatialMixer(model), listener, x, y, np.cos(facing), np.sin(facing),
+                   noise(0.5))  # fmt: skip
+        levels.append(sum(channel_rms(path)))
+    theta = np.radians(theta_deg)
+    assert levels[1] / levels[0] == pytest.approx(a + (np.cos(theta) + 1) * (1 - a) / 2, rel=1e-3)
+
+
+def door_world(door_open: bool, absorption: float):
+    """Two rooms 0.2 m apart, joined by a one-metre door room in the middle of the gap."""
+    door_ceiling = 2.2 if door_open else 0.0
+    rooms = [
+        RoomSpec("west", [(0, 0), (4, 0), (4, 4), (0, 4)], absorption=absorption),
+        RoomSpec("door", [(4, 1.5), (4.2, 1.5), (4.2, 2.5), (4, 2.5)], ceiling=door_ceiling,
+                 absorption=absorption),
+        RoomSpec("east", [(4.2, 0), (8, 0), (8, 4), (4.2, 4)], absorption=absorption),
+    ]  # fmt: skip
+    overrides = [WallOverride((4, 2), WallFlag.DOOR), WallOverride((4.2, 2), WallFlag.DOOR)]
+    return compile_world(build_world(rooms, overrides=overrides))
+
+
+def level_through(tmp_path, compiled, listener_y: float, source_y: float) -> float:
+    path = tmp_path / "wall.wav"
+    mixer = SpatialMixer(SpatialModel(directivity=Directivity.NONE), compiled)
+    render_wav(path, mixer, Listener(2, listener_y, 0), 6, source_y, -1, 0, noise(0.5))
+    return sum(channel_rms(path))
+
+
+def test_a_wall_lowers_the_level_by_its_absorption_and_an_open_door_restores_it(tmp_path):
+    absorption = 0.7
+    free = level_through(tmp_path, None, 2, 2)
+    through_walls = level_through(tmp_path, door_world(True, absorption), 0.5, 0.5)
+    closed = level_through(tmp_path, door_world(False, absorption), 2, 2)
+    opened = level_through(tmp_path, door_world(True, absorption), 2, 2)
+    # Two solid walls (the west room's and the east room's) lie on each blocked path.
+    assert through_walls / free == pytest.approx((1 - absorption) ** 2, rel=1e-3)
+    assert closed / free == pytest.approx((1 - absorption) ** 2, rel=1e-3)
+    assert opened / free == pytest.approx(1.0, rel=1e-3)
+
+
+def test_gains_ramp_without_a_step_when_a_wall_comes_between(tmp_path):
+    compiled = door_world(True, 0.9)
+    mixer = SpatialMixer(SpatialModel(directivity=Directivity.NONE), compiled)
+    tone = np.full((1, FRAME), 0.5, np.float32)  # DC makes any gain step visible
+    listener = Listener(2, 2, 0)
+    blocks = []
+    for y in (3.5, 3.5, 2.0, 2.0):  # behind two solid walls, then through the open door
+        sources = Sources(np.array([0]), np.array([6.0]), np.array([y]), np.ones(1), np.zeros(1))
+        blocks.append(mixer.mix(listener, sources, tone)[:, 0])
+    signal = np.concatenate(blocks)
+    assert signal[-1] > 50 * signal[0]  # the wall really was between them
+    assert np.max(np.abs(np.diff(signal))) < 0.5 * 1.0 / FRAME + 1e-6
+
+
+def sine_packets(count: int, frequency: float = 440.0):
+    t = np.arange(count * FRAME) / RATE
+    wave_ = (0.5 * np.sin(2 * np.pi * frequency * t)).astype(np.float32)
+    return [wave_[i * FRAME : (i + 1) * FRAME] for i in range(count)]
+
+
+def test_jitter_buffer_survives_loss_and_reordering_without_clicks():
+    rng = np.random.default_rng(7)
+    packets = sine_packets(500)
+    buffer = JitterBuffer()
+    arrivals = []
+    for seq, samples in enumerate(packets):
+        if rng.random() < 0.30:
+            continue  # lost
+        arrivals.append((seq * 0.02 + rng.uniform(0, 0.06), seq, samples))  # jitter reorders
+    arrivals.sort(key=lambda item: item[0])
+    assert any(a[1] > b[1] for a, b in itertools.pairwise(arrivals))  # reordered
+    output, clock, pending = [], 0.0, list(arrivals)
+    while clock < 500 * 0.02 + 0.5:
+        while pending and pending[0][0] <= clock:
+            when, seq, samples = pending.pop(0)
+            buffer.push(seq & 0xFFFF, seq * FRAME, samples, when)
+        output.append(buffer.pop(clock))
+        clock += 0.02
+    signal = np.concatenate(output)
+    natural = 0.5 * 2 * np.pi * 440 / RATE  # the sine's steepest sample-to-sample step
+    # Concealment joins frames continuously; a hard cut to silence would step by up to 0.5.
+    assert np.max(np.abs(np.diff(signal))) < 2 * natural
+    stats = buffer.stats()
+    lost = 500 - len(arrivals)
+    assert stats.concealed >= lost - stats.late
+    assert stats.received + stats.late == len(arrivals)
+
+
+def test_jitter_buffer_reports_depth_and_adapts_its_delay():
+    packets = sine_packets(100)
+    calm, jumpy = JitterBuffer(), JitterBuffer()
+    rng = np.random.default_rng(3)
+    for seq, samples in enumerate(packets):
+        calm.push(seq, seq * FRAME, samples, seq * 0.02)
+        jumpy.push(seq, seq * FRAME, samples, seq * 0.02 + rng.uniform(0, 0.08))
+    assert jumpy.stats().target_delay > calm.stats().target_delay
+    assert calm.stats().depth_frames == 100
+
+
+def test_wav_round_trip_through_reader(tmp_path):
+    path = tmp_path / "tone.wav"
+    tone = sine_packets(10)
+    with WavWriter(path, channels=1) as out:
+        for frame in tone:
+            out.write(frame)
+    np.testing.assert_allclose(read_wav(path), np.concatenate(tone), atol=1 / 32767)
