@@ -19,7 +19,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from protocol.errors import ProtocolError
+from protocol.errors import ProtocolError, check_size
 
 MAGIC = b"CH"
 VERSION = 1
@@ -102,10 +102,7 @@ def encode_datagram(datagram: Datagram) -> bytes:
 
 def decode_datagram(data: bytes) -> Datagram:
     """Parse one chat datagram; anything malformed raises ProtocolError."""
-    if len(data) < _HEADER.size:
-        raise ProtocolError("chat.header", f"{len(data)} bytes, need {_HEADER.size}")
-    if len(data) > MAX_DATAGRAM_BYTES:
-        raise ProtocolError("chat.header", f"{len(data)} bytes, at most {MAX_DATAGRAM_BYTES}")
+    check_size("chat.header", data, _HEADER.size, MAX_DATAGRAM_BYTES)
     magic, version, kind, sender = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ProtocolError("chat.header", f"magic {magic!r}, expected {MAGIC!r}")

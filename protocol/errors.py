@@ -11,3 +11,11 @@ class ProtocolError(ValueError):
         super().__init__(f"{where}: {problem}")
         self.where = where
         self.problem = problem
+
+
+def check_size(where: str, data: bytes, minimum: int, maximum: int) -> None:
+    """Refuse `data` shorter than `minimum` or longer than `maximum` bytes, before parsing it."""
+    if len(data) < minimum:
+        raise ProtocolError(where, f"{len(data)} bytes, need at least {minimum}")
+    if len(data) > maximum:
+        raise ProtocolError(where, f"{len(data)} bytes, at most {maximum}")

@@ -13,7 +13,7 @@ import ipaddress
 import struct
 from dataclasses import dataclass
 
-from protocol.errors import ProtocolError
+from protocol.errors import ProtocolError, check_size
 
 SAP_PORT = 9875
 SAP_VERSION = 1
@@ -79,10 +79,7 @@ def encode(packet: SapPacket) -> bytes:
 
 def decode(data: bytes) -> SapPacket:
     """Parse a SAP packet carrying SDP; raises ProtocolError for anything else."""
-    if len(data) < _HEADER.size:
-        raise ProtocolError("sap.header", f"{len(data)} bytes, need {_HEADER.size}")
-    if len(data) > MAX_PACKET_BYTES:
-        raise ProtocolError("sap.header", f"{len(data)} bytes, at most {MAX_PACKET_BYTES}")
+    check_size("sap.header", data, _HEADER.size, MAX_PACKET_BYTES)
     flags, auth_length, message_id, origin = _HEADER.unpack_from(data)
     _check_flags(flags)
     if auth_length:
