@@ -1,0 +1,490 @@
+"""Import a Doom-format map (Doom, Doom II, Freedoom, PWADs) as a cuvr `World`.
+
+Mapping:
+
+- **Scale.** `UNITS_PER_METRE = 32`: Doom's player is 56 units tall, so 32 units/m makes it
+  1.75 m, an adult's height; its 64-unit-wide doors become 2 m and its 128-unit rooms 4 m,
+  both plausible. (The community's "1 unit = 3.2 cm" is the same choice, rounded.) `scale`
+  overrides it.
+- **Sectors -> rooms.** Floor and ceiling heights, floor and ceiling flats as textures, light
+  level / 255, `DEFAULT_ABSORPTION`, and one channel per room: sequential administratively
+  scoped groups from `BASE_GROUP` + 1 (239.255.1.1, 239.255.1.2, ...) on port `BASE_PORT`.
+  Room names are `sector<N>` with the Doom sector number.
+- **Linedefs -> walls.** v0/v1 are the linedef's vertices; front is the right sidedef's
+  sector, back the left sidedef's (two-sided lines become portals). Upper/middle/lower textures
+  and x/y offsets come from the sidedefs (offsets in metres, Doom's sign conventions); "-"
+  means none. One-sided lines keep only their middle texture, the only one Doom draws there.
+  Flags: a two-sided line with ML_BLOCKING gets `IMPASSABLE` (one-sided walls are solid
+  anyway). `DOOR` marks the manually used door specials in `DOOR_SPECIALS`: 1 (DR open-wait-
+  close), 26/27/28 (DR blue/yellow/red key), 31 (D1 open-stay), 32/33/34 (D1 blue/red/yellow
+  key), 46 (GR open-stay, shot), 117 (DR blazing), 118 (D1 blazing). Remote (switch and walk-
+  over) door triggers move a tagged sector, not the line, so they are not door walls.
+  Unpegging flags, other specials and tags are not modelled.
+- **Things.** Player starts (types 1-4) and deathmatch starts (11) become spawn points with
+  their facing; z is the floor of the room they stand in. Monsters and items are not imported.
+- **Textures.** Wall textures are composited from PNAMES/TEXTURE1/TEXTURE2 patches and flats
+  read from F_START..F_END, both through PLAYPAL palette 0, as RGB arrays; texels no patch
+  covers are black. Only textures the map uses are produced. The sky flat keeps its name,
+  `F_SKY1` (with the flat's own pixels): renderers that draw skies recognise it by `SKY_FLAT`.
+  A flat whose name is also a wall texture's (Freedoom's STEP1, STEP2) is named `NAME_FLAT`;
+  Doom keeps the two in separate namespaces, ours is one. Images are written as
+  `textures/NAME.png` beside the world.
+
+Repairs, as node builders (glBSP, ZDBSP) make them, each reported as a `Repair` record:
+
+- vertices at the same point are merged: VERTEXES holds integers, so `VERTEX_MERGE_DISTANCE`
+  (half a unit) merges exactly the coincident ones and never two distinct points;
+- zero-length linedefs (after merging) and exact duplicates of another linedef are dropped;
+- a linedef with only a left sidedef is flipped, one with no sidedef at all is dropped;
+- a two-sided linedef with the same sector on both sides (a self-referencing line: walk-over
+  triggers, or a grate's mid-texture inside one sector) is dropped. Our model allows no portal
+  from a room to itself, and as a one-sided wall it would leave its room unclosed; its
+  mid-texture and trigger are lost, and the record says which it carried;
+- sectors no remaining linedef touches are dropped.
+
+Defects that cannot be repaired are reported but left as they are: an unclosed sector (a
+vertex where the sector's boundary does not continue), a texture the WAD lacks, and a player
+start outside every sector. See `worlds/DOOM_NOTES.md` for what Freedoom's maps contain.
+"""
+
+from __future__ import annotations
+
+import enum
+import ipaddress
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from worlds.compiled import compile_world
+from worlds.errors import WorldError
+from worlds.model import (
+    NO_INDEX,
+    ROOM_DTYPE,
+    THING_DTYPE,
+    VERTEX_DTYPE,
+    WALL_DTYPE,
+    Channel,
+    Texture,
+    ThingKind,
+    WallFlag,
+    World,
+    empty,
+)
+from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
+
+UNITS_PER_METRE = 32.0
+VERTEX_MERGE_DISTANCE = 0.5  # map units
+DOOR_SPECIALS = frozenset({1, 26, 27, 28, 31, 32, 33, 34, 46, 117, 118})
+PLAYER_STARTS = frozenset({1, 2, 3, 4, 11})
+ML_BLOCKING = 0x0001
+SKY_FLAT = "F_SKY1"
+NO_TEXTURE = "-"
+FLAT_SUFFIX = "_FLAT"
+DEFAULT_ABSORPTION = 0.6  # as the builder's rooms
+BASE_GROUP = "239.255.1.0"
+BASE_PORT = 50000
+
+
+class RepairKind(enum.StrEnum):
+    MERGED_VERTICES = "merged vertices"  # elements: the Doom vertices merged
+    ZERO_LENGTH_LINE = "zero-length linedef dropped"  # elements: the linedef
+    DUPLICATE_LINE = "duplicate linedef dropped"  # elements: dropped, kept linedef
+    SELF_REFERENCING_LINE = "self-referencing linedef dropped"  # elements: the linedef
+    FLIPPED_LINE = "linedef with only a left side flipped"  # elements: the linedef
+    NO_SIDEDEF_LINE = "linedef without sidedefs dropped"  # elements: the linedef
+    EMPTY_SECTOR = "sector without linedefs dropped"  # elements: the sector
+    UNCLOSED_SECTOR = "unclosed sector (not repaired)"  # elements: sector, open vertices
+    MISSING_TEXTURE = "texture missing from the WAD (not repaired)"  # elements: none
+    START_OUTSIDE = "player start outside every sector (not repaired)"  # elements: thing
+
+    @property
+    def drops_line(self) -> bool:
+        return self in _LINE_DROPS
+
+
+_LINE_DROPS = frozenset(
+    {
+        RepairKind.ZERO_LENGTH_LINE,
+        RepairKind.DUPLICATE_LINE,
+        RepairKind.SELF_REFERENCING_LINE,
+        RepairKind.NO_SIDEDEF_LINE,
+    }
+)
+
+
+@dataclass(frozen=True)
+class Repair:
+    kind: RepairKind
+    elements: tuple[int, ...]  # Doom ids (vertices, linedefs, sectors or things, per kind)
+    location: tuple[float, float]  # metres, world coordinates
+    note: str = ""
+
+    def __str__(self) -> str:
+        ids = ", ".join(map(str, self.elements))
+        x, y = self.location
+        text = f"{self.kind} [{ids}] at ({x:.2f}, {y:.2f}) m"
+        return f"{text}: {self.note}" if self.note else text
+
+
+@dataclass(frozen=True, eq=False)
+class DoomMap:
+    world: World
+    repairs: tuple[Repair, ...]
+    linedef_of_wall: np.ndarray  # Doom linedef id of each wall
+    sector_of_room: np.ndarray  # Doom sector id of each room
+    wall_textures: tuple[str, ...]  # Doom names of world.textures[:len(wall_textures)]
+    flats: tuple[str, ...]  # Doom names of the rest of world.textures
+
+
+@dataclass(frozen=True, eq=False)
+class _Lines:
+    """The linedefs that survive repair, oriented so that `right` is a real sidedef."""
+
+    ids: np.ndarray
+    v0: np.ndarray  # merged vertex ids (Doom numbering of each merge group's first vertex)
+    v1: np.ndarray
+    right: np.ndarray
+    left: np.ndarray  # NO_SIDEDEF for one-sided lines
+
+
+class _Report:
+    def __init__(self, lumps: MapLumps, scale: float) -> None:
+        self.lumps, self.scale = lumps, scale
+        self.repairs: list[Repair] = []
+
+    def at_vertex(self, vertex: int) -> tuple[float, float]:
+        v = self.lumps.vertexes[vertex]
+        return (float(v["x"]) / self.scale, float(v["y"]) / self.scale)
+
+    def at_line(self, line: int) -> tuple[float, float]:
+        linedef = self.lumps.linedefs[line]
+        (ax, ay), (bx, by) = self.at_vertex(linedef["v1"]), self.at_vertex(linedef["v2"])
+        return ((ax + bx) / 2, (ay + by) / 2)
+
+    def lines(self, kind: RepairKind, ids: Iterable[int], note: str = "") -> None:
+        self.repairs += [Repair(kind, (int(i),), self.at_line(int(i)), note) for i in ids]
+
+    def add(self, repair: Repair) -> None:
+        self.repairs.append(repair)
+
+
+def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomMap:
+    """The map as a World (textures referenced, not yet decoded) plus its repairs.
+    `scale` is map units per metre."""
+    if not scale > 0:
+        raise WorldError(f"{wad.where} {map_name}", f"scale {scale} is not positive")
+    lumps = wad.map_lumps(map_name)
+    where = f"{wad.where} {lumps.name}"
+    _check_references(lumps, where)
+    report = _Report(lumps, scale)
+    lines = _repaired_lines(lumps, report)
+    front = lumps.sidedefs["sector"][lines.right].astype(np.int64)
+    two_sided = lines.left != NO_SIDEDEF
+    left_sector = lumps.sidedefs["sector"][_present(lines.left)].astype(np.int64)
+    back = np.where(two_sided, left_sector, -1)
+    sector_of_room, room_of_sector = _kept_sectors(lumps, front, back, report)
+    vertex_ids, inverse = np.unique(np.concatenate([lines.v0, lines.v1]), return_inverse=True)
+    v0, v1 = np.split(inverse, 2)
+    vertices = np.zeros(len(vertex_ids), VERTEX_DTYPE)
+    vertices["x"] = lumps.vertexes["x"][vertex_ids] / scale
+    vertices["y"] = lumps.vertexes["y"][vertex_ids] / scale
+    names = _TextureNames.of(wad, lumps, lines, sector_of_room, report)
+
+    walls = empty(WALL_DTYPE, len(lines.ids))
+    walls["v0"], walls["v1"] = v0, v1
+    walls["front"] = room_of_sector[front]
+    walls["back"] = np.where(two_sided, room_of_sector[np.maximum(back, 0)], NO_INDEX)
+    walls["flags"] = _wall_flags(lumps.linedefs[lines.ids], two_sided)
+    _side_columns(walls, "front", lumps.sidedefs[lines.right], names, scale, two_sided)
+    left = lumps.sidedefs[_present(lines.left)]
+    _side_columns(walls, "back", left, names, scale, two_sided, only=two_sided)
+    rooms, channels = _rooms(lumps.sectors[sector_of_room], names, scale, where)
+    _report_unclosed(walls, vertex_ids, sector_of_room, report)
+    world = World(
+        vertices=vertices,
+        walls=walls,
+        rooms=rooms,
+        things=empty(THING_DTYPE),
+        room_names=tuple(f"sector{s}" for s in sector_of_room.tolist()),
+        textures=names.textures(),
+        channels=channels,
+        name=f"{Path(wad.where).stem}-{lumps.name}",
+    )
+    world = world.with_changes(things=_spawns(lumps, world, scale, report))
+    return DoomMap(
+        world, tuple(report.repairs), lines.ids, sector_of_room, names.walls, names.flats
+    )
+
+
+def _check_references(lumps: MapLumps, where: str) -> None:
+    """Indices between lumps must be in range: the WAD is corrupt otherwise."""
+    linedefs, sidedefs = lumps.linedefs, lumps.sidedefs
+    checks = (
+        ("LINEDEFS", "vertex", linedefs["v1"], len(lumps.vertexes)),
+        ("LINEDEFS", "vertex", linedefs["v2"], len(lumps.vertexes)),
+        ("LINEDEFS", "sidedef", _present(linedefs["right"]), len(sidedefs)),
+        ("LINEDEFS", "sidedef", _present(linedefs["left"]), len(sidedefs)),
+        ("SIDEDEFS", "sector", sidedefs["sector"], len(lumps.sectors)),
+    )
+    for lump, target, values, count in checks:
+        bad = np.flatnonzero(values >= count)
+        if len(bad):
+            record = "linedef" if lump == "LINEDEFS" else "sidedef"
+            raise WorldError(
+                f"{where} {lump}",
+                f"{record} {bad[0]} refers to {target} {values[bad[0]]} of {count}",
+                "the map is corrupt; rebuild it with a map editor",
+            )
+
+
+def _present(sidedefs: np.ndarray) -> np.ndarray:
+    return np.where(sidedefs == NO_SIDEDEF, 0, sidedefs)
+
+
+def _merged_vertices(lumps: MapLumps, report: _Report) -> np.ndarray:
+    """Each Doom vertex's merge group, named by its lowest vertex id. Coordinates are
+    integers, so within VERTEX_MERGE_DISTANCE means identical."""
+    xy = lumps.vertexes["x"].astype(np.int64) * 65536 + lumps.vertexes["y"]
+    _, first, group = np.unique(xy, return_index=True, return_inverse=True)
+    canonical = first[group]
+    used = np.zeros(len(xy), bool)
+    used[lumps.linedefs["v1"]] = used[lumps.linedefs["v2"]] = True
+    merged = used & (canonical != np.arange(len(xy)))
+    for keeper in np.unique(canonical[merged]).tolist():
+        members = np.flatnonzero(used & (canonical == keeper))
+        if len(members) > 1:
+            ids = tuple(members.tolist())
+            report.add(Repair(RepairKind.MERGED_VERTICES, ids, report.at_vertex(keeper)))
+    return canonical
+
+
+def _repaired_lines(lumps: MapLumps, report: _Report) -> _Lines:
+    canonical = _merged_vertices(lumps, report)
+    linedefs, sidedefs = lumps.linedefs, lumps.sidedefs
+    ids = np.arange(len(linedefs))
+    v0, v1 = canonical[linedefs["v1"]], canonical[linedefs["v2"]]
+    right, left = linedefs["right"].copy(), linedefs["left"].copy()
+
+    no_side = (right == NO_SIDEDEF) & (left == NO_SIDEDEF)
+    report.lines(RepairKind.NO_SIDEDEF_LINE, np.flatnonzero(no_side))
+    flip = (right == NO_SIDEDEF) & ~no_side
+    report.lines(RepairKind.FLIPPED_LINE, np.flatnonzero(flip))
+    v0, v1 = np.where(flip, v1, v0), np.where(flip, v0, v1)
+    right, left = np.where(flip, left, right), np.where(flip, NO_SIDEDEF, left)
+
+    zero = (v0 == v1) & ~no_side
+    report.lines(RepairKind.ZERO_LENGTH_LINE, np.flatnonzero(zero))
+    two_sided = left != NO_SIDEDEF
+    self_ref = two_sided & ~no_side & ~zero
+    self_ref &= sidedefs["sector"][_present(right)] == sidedefs["sector"][_present(left)]
+    _report_self_referencing(np.flatnonzero(self_ref), lumps, report)
+    keep = ~(no_side | zero | self_ref)
+    keep &= ~_duplicates(v0, v1, keep, report)
+    return _Lines(ids[keep], v0[keep], v1[keep], right[keep], left[keep])
+
+
+def _report_self_referencing(lines: np.ndarray, lumps: MapLumps, report: _Report) -> None:
+    for line in lines.tolist():
+        linedef = lumps.linedefs[line]
+        sector = int(lumps.sidedefs["sector"][linedef["right"]])
+        middle = lump_name(bytes(lumps.sidedefs["middle"][linedef["right"]]))
+        lost = [f"mid-texture {middle}"] if middle not in ("", NO_TEXTURE) else []
+        lost += [f"special {linedef['special']}"] if linedef["special"] else []
+        note = f"both sides in sector {sector}" + (f"; lost {', '.join(lost)}" if lost else "")
+        report.lines(RepairKind.SELF_REFERENCING_LINE, (line,), note)
+
+
+def _duplicates(v0: np.ndarray, v1: np.ndarray, keep: np.ndarray, report: _Report) -> np.ndarray:
+    """Kept lines joining the same two vertices as an earlier kept line."""
+    key = np.minimum(v0, v1) * (1 << 32) + np.maximum(v0, v1)
+    key = np.where(keep, key, -1 - np.arange(len(key)))  # dropped lines match nothing
+    _, first, group = np.unique(key, return_index=True, return_inverse=True)
+    duplicate = first[group] != np.arange(len(key))
+    for line in np.flatnonzero(duplicate).tolist():
+        kept = int(first[group[line]])
+        report.add(Repair(RepairKind.DUPLICATE_LINE, (line, kept), report.at_line(line)))
+    return duplicate
+
+
+def _kept_sectors(
+    lumps: MapLumps, front: np.ndarray, back: np.ndarray, report: _Report
+) -> tuple[np.ndarray, np.ndarray]:
+    """(Doom sector of each room, room of each Doom sector or NO_INDEX)."""
+    touched = np.zeros(len(lumps.sectors), bool)
+    touched[front] = True
+    touched[back[back >= 0]] = True
+    for sector in np.flatnonzero(~touched).tolist():
+        report.add(Repair(RepairKind.EMPTY_SECTOR, (sector,), (0.0, 0.0), "no location"))
+    sector_of_room = np.flatnonzero(touched)
+    room_of_sector = np.full(len(lumps.sectors), NO_INDEX, np.int32)
+    room_of_sector[sector_of_room] = np.arange(len(sector_of_room))
+    return sector_of_room, room_of_sector
+
+
+def _wall_flags(linedefs: np.ndarray, two_sided: np.ndarray) -> np.ndarray:
+    flags = np.where(np.isin(linedefs["special"], list(DOOR_SPECIALS)), int(WallFlag.DOOR), 0)
+    blocking = two_sided & (linedefs["flags"] & ML_BLOCKING != 0)
+    return flags | np.where(blocking, int(WallFlag.IMPASSABLE), 0)
+
+
+@dataclass(frozen=True, eq=False)
+class _TextureNames:
+    """World texture indices for the map's wall textures (first) and flats (after them)."""
+
+    walls: tuple[str, ...]
+    flats: tuple[str, ...]
+    flat_names: tuple[str, ...]  # the world's names for `flats`
+
+    @classmethod
+    def of(cls, wad: Wad, lumps: MapLumps, lines: _Lines, sector_of_room, report: _Report):
+        library = wad.library
+        sides = lumps.sidedefs[np.concatenate([lines.right, lines.left[lines.left != NO_SIDEDEF]])]
+        wall_names = _names(np.concatenate([sides["upper"], sides["middle"], sides["lower"]]))
+        sectors = lumps.sectors[sector_of_room]
+        flats = _names(np.concatenate([sectors["floor_flat"], sectors["ceiling_flat"]]))
+        walls = tuple(n for n in wall_names if n not in ("", NO_TEXTURE))
+        for name in [n for n in walls if n not in library.textures]:
+            report.add(Repair(RepairKind.MISSING_TEXTURE, (), (0.0, 0.0), f"wall texture {name}"))
+        for name in [n for n in flats if n not in wad.flats]:
+            report.add(Repair(RepairKind.MISSING_TEXTURE, (), (0.0, 0.0), f"flat {name}"))
+        renamed = tuple(n + FLAT_SUFFIX if n in library.textures else n for n in flats)
+        return cls(walls, flats, renamed)
+
+    def textures(self) -> tuple[Texture, ...]:
+        return tuple(
+            Texture(n, f"textures/{file_stem(n)}.png") for n in self.walls + self.flat_names
+        )
+
+    def wall_indices(self, raw_names: np.ndarray) -> np.ndarray:
+        return self._indices(raw_names, self.walls, 0)
+
+    def flat_indices(self, raw_names: np.ndarray) -> np.ndarray:
+        return self._indices(raw_names, self.flats, len(self.walls))
+
+    @staticmethod
+    def _indices(raw_names: np.ndarray, table: tuple[str, ...], first: int) -> np.ndarray:
+        unique, inverse = np.unique(raw_names, return_inverse=True)
+        position = {name: first + i for i, name in enumerate(table)}
+        lookup = np.array([position.get(lump_name(bytes(n)), NO_INDEX) for n in unique], np.int32)
+        return lookup[inverse]
+
+
+def _names(raw: np.ndarray) -> tuple[str, ...]:
+    return tuple(sorted({lump_name(bytes(n)) for n in np.unique(raw)}))
+
+
+def _side_columns(
+    walls: np.ndarray,
+    side: str,
+    sidedefs: np.ndarray,
+    names: _TextureNames,
+    scale: float,
+    two_sided: np.ndarray,
+    only: np.ndarray | None = None,
+) -> None:
+    """Fill one side's texture and offset columns; `only` limits the rows that have the side."""
+    rows = np.ones(len(walls), bool) if only is None else only
+    for part in ("upper", "middle", "lower"):
+        indices = names.wall_indices(sidedefs[part])
+        if part != "middle":
+            indices = np.where(two_sided, indices, NO_INDEX)  # Doom draws only mid on one side
+        walls[f"{side}_{part}"] = np.where(rows, indices, NO_INDEX)
+    walls[f"{side}_xoff"] = np.where(rows, sidedefs["xoff"] / scale, 0.0)
+    walls[f"{side}_yoff"] = np.where(rows, sidedefs["yoff"] / scale, 0.0)
+
+
+def _rooms(
+    sectors: np.ndarray, names: _TextureNames, scale: float, where: str
+) -> tuple[np.ndarray, tuple[Channel, ...]]:
+    first_group = int(ipaddress.IPv4Address(BASE_GROUP)) + 1
+    if first_group + len(sectors) > int(ipaddress.IPv4Address("239.255.255.255")):
+        raise WorldError(where, f"has {len(sectors)} sectors, more than 239.255/16 has groups")
+    rooms = empty(ROOM_DTYPE, len(sectors))
+    rooms["floor"] = sectors["floor"] / scale
+    rooms["ceiling"] = sectors["ceiling"] / scale
+    rooms["floor_tex"] = names.flat_indices(sectors["floor_flat"])
+    rooms["ceiling_tex"] = names.flat_indices(sectors["ceiling_flat"])
+    rooms["light"] = np.clip(sectors["light"] / 255.0, 0.0, 1.0)
+    rooms["absorption"] = DEFAULT_ABSORPTION
+    rooms["channel"] = np.arange(len(sectors))
+    channels = tuple(
+        Channel(str(ipaddress.IPv4Address(first_group + i)), BASE_PORT) for i in range(len(sectors))
+    )
+    return rooms, channels
+
+
+def _report_unclosed(
+    walls: np.ndarray, vertex_ids: np.ndarray, sector_of_room: np.ndarray, report: _Report
+) -> None:
+    """A closed room enters each of its vertices as often as it leaves it, counting front
+    sides v0 -> v1 and back sides v1 -> v0."""
+    portal = walls["back"] != NO_INDEX
+    rooms = np.concatenate([walls["front"], walls["back"][portal]]).astype(np.int64)
+    tails = np.concatenate([walls["v0"], walls["v1"][portal]]).astype(np.int64)
+    heads = np.concatenate([walls["v1"], walls["v0"][portal]]).astype(np.int64)
+    count = len(vertex_ids)
+    keys = np.concatenate([rooms * count + tails, rooms * count + heads])
+    weights = np.concatenate([np.ones(len(rooms)), -np.ones(len(rooms))])
+    unique, inverse = np.unique(keys, return_inverse=True)
+    open_keys = unique[np.bincount(inverse, weights) != 0]
+    for room in np.unique(open_keys // count).tolist():
+        open_vertices = vertex_ids[open_keys[open_keys // count == room] % count]
+        sector = int(sector_of_room[room])
+        report.add(
+            Repair(
+                RepairKind.UNCLOSED_SECTOR,
+                (sector, *open_vertices.tolist()),
+                report.at_vertex(int(open_vertices[0])),
+                f"sector {sector}'s boundary breaks off at Doom vertices "
+                + ", ".join(map(str, open_vertices.tolist())),
+            )
+        )
+
+
+def _spawns(lumps: MapLumps, world: World, scale: float, report: _Report) -> np.ndarray:
+    starts = np.flatnonzero(np.isin(lumps.things["type"], list(PLAYER_STARTS)))
+    things = empty(THING_DTYPE, len(starts))
+    chosen = lumps.things[starts]
+    things["kind"] = ThingKind.SPAWN
+    things["x"], things["y"] = chosen["x"] / scale, chosen["y"] / scale
+    things["angle"] = np.radians(chosen["angle"].astype(np.float64))
+    if len(starts) == 0:
+        return things
+    compiled = compile_world(world, {})
+    for row, thing in enumerate(starts.tolist()):
+        room = compiled.room_at(float(things["x"][row]), float(things["y"][row]))
+        if room == NO_INDEX:
+            location = (float(things["x"][row]), float(things["y"][row]))
+            report.add(Repair(RepairKind.START_OUTSIDE, (thing,), location))
+        else:
+            things["z"][row] = world.rooms["floor"][room]
+    return things
+
+
+def file_stem(name: str) -> str:
+    """A file name for a texture: Doom names may hold characters file systems dislike."""
+    return re.sub(r"[^A-Za-z0-9_-]", lambda m: f"^{ord(m.group()):02X}", name)
+
+
+def texture_images(wad: Wad, doom_map: DoomMap) -> Iterator[tuple[str, np.ndarray]]:
+    """(world texture name, RGB image) for every texture the map uses that the WAD has."""
+    library = wad.library
+    names = doom_map.world.texture_names
+    for name in doom_map.wall_textures:
+        if name in library.textures:
+            yield name, library.wall_texture(name)
+    for world_name, name in zip(names[len(doom_map.wall_textures) :], doom_map.flats, strict=True):
+        if name in wad.flats:
+            yield world_name, library.flat(name)
+
+
+def write_texture(directory: Path, name: str, image: np.ndarray) -> Path:
+    path = directory / "textures" / f"{file_stem(name)}.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1])):
+        raise WorldError(str(path), "could not be written", "check the directory is writable")
+    return path
