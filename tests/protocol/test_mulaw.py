@@ -1,0 +1,109 @@
+"""G.711 µ-law: hand-worked vectors, table properties, and ffmpeg as a PCMU peer."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from protocol import mulaw, rtp
+
+VECTORS = json.loads((Path(__file__).parents[2] / "protocol/vectors/mulaw.json").read_text())
+ALL_CODES = bytes(range(256))
+
+
+@pytest.mark.parametrize("vector", VECTORS["encode"], ids=lambda v: str(v["sample"]))
+def test_encode_vectors(vector: dict) -> None:
+    assert mulaw.encode(np.array([vector["sample"]])).hex() == vector["code"]
+
+
+@pytest.mark.parametrize("vector", VECTORS["decode"], ids=lambda v: v["code"])
+def test_decode_vectors(vector: dict) -> None:
+    assert mulaw.decode(bytes.fromhex(vector["code"])).tolist() == [vector["sample"]]
+
+
+def test_decoding_is_odd_and_encoding_monotonic() -> None:
+    levels = mulaw.decode(ALL_CODES).astype(np.int32)
+    np.testing.assert_array_equal(levels[:128], -levels[128:])  # code c and c|0x80 mirror
+    samples = np.arange(-32768, 32768)
+    decoded = mulaw.decode(mulaw.encode(samples)).astype(np.int32)
+    assert (np.diff(decoded) >= 0).all()
+    assert len(np.unique(decoded)) == 255  # 256 codes, two of them zero
+
+
+def test_every_code_survives_decode_then_encode() -> None:
+    codes = np.frombuffer(ALL_CODES, np.uint8)
+    again = np.frombuffer(mulaw.encode(mulaw.decode(ALL_CODES)), np.uint8)
+    np.testing.assert_array_equal(again[codes != 0x7F], codes[codes != 0x7F])
+    assert again[0x7F] == 0xFF  # negative zero re-encodes as zero
+
+
+@given(hnp.arrays(np.int16, st.integers(0, 400)))
+def test_round_trip_error_is_within_half_a_step(samples: np.ndarray) -> None:
+    x = samples.astype(np.int32)
+    error = np.abs(mulaw.decode(mulaw.encode(samples)).astype(np.int32) - x)
+    clipped = np.maximum(np.abs(x) - 32635, 0)
+    # A step at exponent e is 8 << e and |x| + 132 >= 128 << e, so half a step <= (|x|+132)/32.
+    assert (error <= (np.minimum(np.abs(x), 32635) + 132) / 32 + clipped).all()
+
+
+def test_packet_constants() -> None:
+    assert (mulaw.PAYLOAD_TYPE, mulaw.CLOCK_RATE, mulaw.SAMPLES_PER_PACKET) == (0, 8000, 160)
+
+
+def ffmpeg(*arguments: str, stdin: bytes = b"") -> bytes:
+    command = ["ffmpeg", "-loglevel", "error", *arguments]
+    return subprocess.run(command, input=stdin, capture_output=True, check=True, timeout=60).stdout
+
+
+SINE = ["-f", "lavfi", "-i", "sine=frequency=440:sample_rate=8000", "-t", "2"]
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_ffmpeg_pcmu_stream_decodes_as_ffmpeg_decodes_it() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(3)
+        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}"
+        sender = subprocess.Popen(
+            ["ffmpeg", "-loglevel", "error", "-re", *SINE, "-c:a", "pcm_mulaw", "-ar", "8000",
+             "-ac", "1", "-f", "rtp", url], stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        packets = []
+        try:
+            while len(packets) < 1000:
+                packets.append(rtp.decode_rtp(sock.recvfrom(65536)[0]))
+        except TimeoutError:
+            pass
+        assert sender.wait(timeout=30) == 0
+    assert {p.payload_type for p in packets} == {mulaw.PAYLOAD_TYPE}
+    packets.sort(key=lambda p: p.sequence)
+    assert [p.timestamp - packets[0].timestamp for p in packets[1:3]] == [
+        len(packets[0].payload),
+        len(packets[0].payload) + len(packets[1].payload),
+    ]  # the timestamp counts 8 kHz samples
+    ours = mulaw.decode(b"".join(p.payload for p in packets))
+    reference = ffmpeg(*SINE, "-c:a", "pcm_mulaw", "-f", "mulaw", "-")
+    theirs = np.frombuffer(
+        ffmpeg("-f", "mulaw", "-ar", "8000", "-ac", "1", "-i", "-", "-f", "s16le", "-",
+               stdin=reference), np.int16)  # fmt: skip
+    assert len(ours) == 16000
+    np.testing.assert_array_equal(ours, theirs)
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_our_encoding_of_a_sine_matches_ffmpeg_to_one_level() -> None:
+    linear = np.frombuffer(ffmpeg(*SINE, "-f", "s16le", "-"), np.int16)
+    theirs = np.frombuffer(ffmpeg(*SINE, "-c:a", "pcm_mulaw", "-f", "mulaw", "-"), np.uint8)
+    ours = np.frombuffer(mulaw.encode(linear), np.uint8)
+    rank = np.argsort(np.argsort(mulaw.DECODE_TABLE, kind="stable"), kind="stable")
+    assert np.abs(rank[ours].astype(int) - rank[theirs]).max() <= 1
+    assert (ours == theirs).mean() > 0.9  # ffmpeg rounds to the nearest level, G.711 by interval
