@@ -105,6 +105,11 @@ class RepairKind(enum.StrEnum):
     def drops_line(self) -> bool:
         return self in _LINE_DROPS
 
+    @property
+    def is_defect(self) -> bool:
+        """Reported but not repaired: the map itself is wrong here."""
+        return self in _DEFECTS
+
 
 _LINE_DROPS = frozenset(
     {
@@ -113,6 +118,10 @@ _LINE_DROPS = frozenset(
         RepairKind.SELF_REFERENCING_LINE,
         RepairKind.NO_SIDEDEF_LINE,
     }
+)
+
+_DEFECTS = frozenset(
+    {RepairKind.UNCLOSED_SECTOR, RepairKind.MISSING_TEXTURE, RepairKind.START_OUTSIDE}
 )
 
 

@@ -1,0 +1,92 @@
+"""`cuvr-world import-doom WAD MAP -o out.usda`: a Doom-format map as a cuvr world."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import importlib
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from worlds import doom
+from worlds.errors import WorldError
+from worlds.model import NO_INDEX
+from worlds.wad import read_wad
+
+WORLD_SUFFIXES = (".usda", ".usdc", ".usd")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "import-doom",
+        help="import a Doom/Freedoom map (MAP01, E1M1, ...) from a WAD",
+        description="Import a Doom-format map: sectors become rooms, linedefs walls, player "
+        "starts spawn points; textures are written as PNGs in textures/ beside the world.",
+    )
+    parser.add_argument("wad", type=Path, help="IWAD or PWAD file")
+    parser.add_argument("map", help="map marker, e.g. MAP01 or E1M1")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="world file (.usda)")
+    parser.add_argument(
+        "--scale",
+        type=float,
+        default=doom.UNITS_PER_METRE,
+        help=f"Doom map units per metre (default {doom.UNITS_PER_METRE:g})",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="list every repair")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.output.suffix not in WORLD_SUFFIXES:
+        raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=not console.is_terminal,  # off-terminal, rich would leave a stray blank line
+    ) as progress:
+        step = progress.add_task(f"reading {args.wad.name}", total=None)
+        wad = read_wad(args.wad)
+        progress.update(step, description=f"importing {args.map}")
+        doom_map = doom.import_map(wad, args.map, args.scale)
+        progress.update(step, total=1, completed=1)
+        save_world = _usd_saver()
+        images = progress.add_task("textures", total=len(doom_map.world.textures))
+        for name, image in doom.texture_images(wad, doom_map):
+            doom.write_texture(args.output.parent, name, image)
+            progress.advance(images)
+        progress.add_task(f"saving {args.output.name}", total=None)
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        save_world(doom_map.world, args.output)
+    _print_summary(doom_map, args.output, args.verbose)
+    return 0
+
+
+def _usd_saver():
+    try:
+        return importlib.import_module("worlds.usd_store").save_world
+    except ModuleNotFoundError as error:
+        raise WorldError(
+            "worlds.usd_store", "is not available", "this build cannot save worlds yet"
+        ) from error
+
+
+def _print_summary(doom_map: doom.DoomMap, output: Path, verbose: bool) -> None:
+    world = doom_map.world
+    portals = int((world.walls["back"] != NO_INDEX).sum())
+    print(
+        f"{output}: {len(world.rooms)} rooms, {len(world.walls)} walls ({portals} portals), "
+        f"{len(world.things)} spawn points, {len(world.textures)} textures, "
+        f"{len(doom_map.repairs)} repairs"
+    )
+    for kind, count in sorted(collections.Counter(r.kind for r in doom_map.repairs).items()):
+        print(f"  {count:5d} {kind}")
+    for repair in doom_map.repairs:
+        if verbose or repair.kind.is_defect:
+            print(f"  {repair}")
