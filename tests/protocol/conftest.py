@@ -5,6 +5,9 @@ A decoder may reject bytes only with ProtocolError."""
 from __future__ import annotations
 
 import contextlib
+import shutil
+import socket
+import subprocess
 from collections.abc import Callable
 
 import pytest
@@ -36,3 +39,42 @@ def only_protocol_error() -> Callable[[Callable[[bytes], object], bytes], None]:
 @pytest.fixture(scope="session")
 def mutations() -> Callable[[bytes, st.DataObject], list[bytes]]:
     return mutate
+
+
+def run_ffmpeg(*arguments: str, stdin: bytes = b"") -> bytes:
+    """ffmpeg's stdout for the given arguments (errors only on stderr)."""
+    command = ["ffmpeg", "-loglevel", "error", *arguments]
+    return subprocess.run(command, input=stdin, capture_output=True, check=True, timeout=60).stdout
+
+
+def receive_ffmpeg_rtp(*arguments: str) -> list[bytes]:
+    """Datagrams ffmpeg (`-re`, the given input/codec arguments) sends to a loopback RTP port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.3)
+        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}"
+        command = ["ffmpeg", "-loglevel", "error", "-re", *arguments, "-f", "rtp", url]
+        sender = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        datagrams = []
+        while True:
+            try:
+                datagrams.append(sock.recvfrom(65536)[0])
+            except TimeoutError:
+                if sender.poll() is not None:
+                    break
+        assert sender.wait() == 0
+    return datagrams
+
+
+@pytest.fixture(scope="session")
+def ffmpeg() -> Callable[..., bytes]:
+    if shutil.which("ffmpeg") is None:
+        pytest.skip("needs ffmpeg")
+    return run_ffmpeg
+
+
+@pytest.fixture(scope="session")
+def ffmpeg_rtp() -> Callable[..., list[bytes]]:
+    if shutil.which("ffmpeg") is None:
+        pytest.skip("needs ffmpeg")
+    return receive_ffmpeg_rtp

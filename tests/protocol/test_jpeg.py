@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import random
-import shutil
-import socket
 import struct
-import subprocess
 
 import cv2
 import numpy as np
@@ -186,28 +183,14 @@ TESTSRC = ["-f", "lavfi", "-i", "testsrc=size=160x120:rate=10", "-t", "2"]
 MJPEG = ["-c:v", "mjpeg", "-huffman", "default", "-pix_fmt", "yuvj420p"]  # what RFC 2435 carries
 
 
-def ffmpeg(*arguments: str, stdin: bytes = b"") -> bytes:
-    command = ["ffmpeg", "-loglevel", "error", *arguments]
-    return subprocess.run(command, input=stdin, capture_output=True, check=True, timeout=60).stdout
-
-
-def receive_ffmpeg_stream() -> list[bytes]:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        sock.settimeout(3)
-        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}"
-        sender = subprocess.Popen(["ffmpeg", "-loglevel", "error", "-re", *TESTSRC, *MJPEG,
-                                   "-f", "rtp", url], stdout=subprocess.DEVNULL)  # fmt: skip
-        depacketizer, frames = JpegDepacketizer(), []
-        try:
-            while len(frames) < 20:
-                packet = rtp.decode_rtp(sock.recvfrom(65536)[0])
-                assert packet.payload_type == jpeg.PAYLOAD_TYPE
-                frame = depacketizer.push(packet)
-                if frame is not None:
-                    frames.append(frame)
-        finally:
-            assert sender.wait(timeout=30) == 0
+def reassemble_ffmpeg_stream(datagrams: list[bytes]) -> list[bytes]:
+    depacketizer, frames = JpegDepacketizer(), []
+    for datagram in datagrams:
+        packet = rtp.decode_rtp(datagram)
+        assert packet.payload_type == jpeg.PAYLOAD_TYPE
+        frame = depacketizer.push(packet)
+        if frame is not None:
+            frames.append(frame)
     return frames
 
 
@@ -216,9 +199,8 @@ def scan_of(data: bytes) -> bytes:
     return data[start + 2 + struct.unpack_from(">H", data, start + 2)[0] :]
 
 
-@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
-def test_ffmpeg_mjpeg_stream_reassembles_and_decodes() -> None:
-    frames = receive_ffmpeg_stream()
+def test_ffmpeg_mjpeg_stream_reassembles_and_decodes(ffmpeg, ffmpeg_rtp) -> None:
+    frames = reassemble_ffmpeg_stream(ffmpeg_rtp(*TESTSRC, *MJPEG))
     assert len(frames) == 20
     # ffmpeg's own file of the same encode: the entropy-coded data must match exactly.
     mjpeg = ffmpeg(*TESTSRC, *MJPEG, "-f", "mjpeg", "-")

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import socket
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -59,31 +56,12 @@ def test_packet_constants() -> None:
     assert (mulaw.PAYLOAD_TYPE, mulaw.CLOCK_RATE, mulaw.SAMPLES_PER_PACKET) == (0, 8000, 160)
 
 
-def ffmpeg(*arguments: str, stdin: bytes = b"") -> bytes:
-    command = ["ffmpeg", "-loglevel", "error", *arguments]
-    return subprocess.run(command, input=stdin, capture_output=True, check=True, timeout=60).stdout
-
-
 SINE = ["-f", "lavfi", "-i", "sine=frequency=440:sample_rate=8000", "-t", "2"]
 
 
-@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
-def test_ffmpeg_pcmu_stream_decodes_as_ffmpeg_decodes_it() -> None:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        sock.settimeout(3)
-        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}"
-        sender = subprocess.Popen(
-            ["ffmpeg", "-loglevel", "error", "-re", *SINE, "-c:a", "pcm_mulaw", "-ar", "8000",
-             "-ac", "1", "-f", "rtp", url], stdout=subprocess.DEVNULL,
-        )  # fmt: skip
-        packets = []
-        try:
-            while len(packets) < 1000:
-                packets.append(rtp.decode_rtp(sock.recvfrom(65536)[0]))
-        except TimeoutError:
-            pass
-        assert sender.wait(timeout=30) == 0
+def test_ffmpeg_pcmu_stream_decodes_as_ffmpeg_decodes_it(ffmpeg, ffmpeg_rtp) -> None:
+    datagrams = ffmpeg_rtp(*SINE, "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1")
+    packets = [rtp.decode_rtp(d) for d in datagrams]
     assert {p.payload_type for p in packets} == {mulaw.PAYLOAD_TYPE}
     packets.sort(key=lambda p: p.sequence)
     assert [p.timestamp - packets[0].timestamp for p in packets[1:3]] == [
@@ -99,8 +77,7 @@ def test_ffmpeg_pcmu_stream_decodes_as_ffmpeg_decodes_it() -> None:
     np.testing.assert_array_equal(ours, theirs)
 
 
-@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
-def test_our_encoding_of_a_sine_matches_ffmpeg_to_one_level() -> None:
+def test_our_encoding_of_a_sine_matches_ffmpeg_to_one_level(ffmpeg) -> None:
     linear = np.frombuffer(ffmpeg(*SINE, "-f", "s16le", "-"), np.int16)
     theirs = np.frombuffer(ffmpeg(*SINE, "-c:a", "pcm_mulaw", "-f", "mulaw", "-"), np.uint8)
     ours = np.frombuffer(mulaw.encode(linear), np.uint8)
