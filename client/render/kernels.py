@@ -1,0 +1,586 @@
+"""Raycasting kernels: one ray per screen column, walls as vertical spans, floors per row.
+
+Conventions shared by every kernel:
+
+- The camera never pitches or rolls. Column c's ray is d = forward + k*left with
+  k = (W/2 - c - 0.5) / focal, so the ray parameter t *is* perpendicular depth.
+- A height h at depth t lands on screen row y = horizon - (h - eye) * focal / t; a span from
+  y_top to y_bottom covers the rows whose centres lie in [y_top, y_bottom). `screen_row`
+  rounds every span boundary the same way, so the front-to-back and painter's modes, which
+  compute the same boundaries, fill exactly the same pixels.
+- Interlacing draws only the rows whose parity is `phase` (phase < 0 draws every row).
+
+Front to back (Build's portal walk): the ray walks from the camera's room to the nearest wall
+of that room, draws the room's ceiling and floor up to it, draws the wall (or a portal's upper
+and lower parts), narrows the column's open rows [top, bottom) and steps into the next room,
+until the column is closed. Nothing is overdrawn and the cost follows what the column sees.
+
+Painter's (the paper's reference): the ray collects its wall hits from the blockmap (grid DDA,
+independent of the room walk), sorted by depth up to the first solid wall, and draws them and
+the rooms between them unclipped from back to front. Everything behind the first solid wall is
+covered by it and the rooms in front of it, so stopping there changes no pixel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+SHADE_LEVELS = 32
+MIN_BRIGHTNESS = 0.2
+BIG_ROW = 1 << 20
+SQRT2 = 1.4142135623730951
+WALK_EPSILON = 1e-7  # metres: walls this far behind the entry point still count (vertex hits)
+U_EPSILON = 1e-9
+NEAR_SPRITE = 0.05  # metres: sprite planes nearer than this are not drawn
+MISSING_TEXEL = 150  # grey for a surface without a texture
+WINDOW = 2  # WallFlag.WINDOW
+
+
+@njit(cache=True, nogil=True)
+def screen_row(h, inv_t, eye, focal, horizon):
+    """The first row whose centre lies below height h seen at depth 1/inv_t."""
+    v = (h - eye) * focal * inv_t
+    if v != v:  # h == eye at t == 0
+        v = 0.0
+    y = horizon - v - 0.5
+    if y < -BIG_ROW:
+        return -BIG_ROW
+    if y > BIG_ROW:
+        return BIG_ROW
+    return math.ceil(y)
+
+
+@njit(cache=True, nogil=True)
+def shade_index(light, distance, falloff_inv):
+    """Room light dimmed linearly with distance (down to MIN_BRIGHTNESS), as a LUT row."""
+    brightness = 1.0 - distance * falloff_inv
+    if brightness < MIN_BRIGHTNESS:
+        brightness = MIN_BRIGHTNESS
+    index = int(light * brightness * (SHADE_LEVELS - 1) + 0.5)
+    return min(max(index, 0), SHADE_LEVELS - 1)
+
+
+@njit(cache=True, nogil=True)
+def mip_level(first, count, footprint):
+    """The mip level (index into the levels table) nearest `footprint` level-0 texels/pixel."""
+    level = 0
+    while footprint >= SQRT2 and level < count - 1:
+        footprint *= 0.5
+        level += 1
+    return first + level
+
+
+@njit(cache=True, nogil=True)
+def first_row(y0, phase):
+    if phase < 0 or (y0 & 1) == phase:
+        return y0
+    return y0 + 1
+
+
+@njit(cache=True, nogil=True)
+def clipped(top, bottom, clip_top, clip_bottom):
+    return max(top, clip_top), min(bottom, clip_bottom)
+
+
+@njit(cache=True, nogil=True)
+def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint, shade,
+                   atlas, lut, tpm):  # fmt: skip
+    """Rows y0..y1 of column c from texture `tex`: u = s metres, v = v_at_row0 + y*dv metres."""
+    texels, level_offset, level_width, level_height, tex_first, tex_count = atlas
+    y = first_row(y0, phase)
+    if tex < 0:
+        value = lut[shade, MISSING_TEXEL]
+        while y < y1:
+            out[y, c, 0] = value
+            out[y, c, 1] = value
+            out[y, c, 2] = value
+            y += step
+        return
+    base = tex_first[tex]
+    level = mip_level(base, tex_count[tex], footprint)
+    w = level_width[level]
+    h = level_height[level]
+    offset = level_offset[level]
+    scale_u = tpm * w / level_width[base]
+    scale_v = tpm * h / level_height[base]
+    column = math.floor(s * scale_u) & (w - 1)
+    v = (v_at_row0 + y * dv) * scale_v
+    dv_texels = dv * scale_v * step
+    for yy in range(y, y1, step):
+        texel = offset + (math.floor(v) & (h - 1)) * w + column
+        out[yy, c, 0] = lut[shade, texels[texel, 0]]
+        out[yy, c, 1] = lut[shade, texels[texel, 1]]
+        out[yy, c, 2] = lut[shade, texels[texel, 2]]
+        v += dv_texels
+
+
+@njit(cache=True, nogil=True)
+def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, dv, shade,
+                    video, grey, lut):  # fmt: skip
+    """A 4-bit video frame stretched over a span: u = s_fraction of its width, v in frame
+    heights; transparent value 0 is drawn (a window has no cut-out)."""
+    buffer, frame_offset, frame_width, frame_height = video
+    w = frame_width[frame]
+    h = frame_height[frame]
+    offset = frame_offset[frame]
+    column = min(max(int(s_fraction * w), 0), w - 1)
+    for yy in range(first_row(y0, phase), y1, step):
+        row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
+        value = lut[shade, grey[buffer[offset + row * w + column]]]
+        out[yy, c, 0] = value
+        out[yy, c, 1] = value
+        out[yy, c, 2] = value
+
+
+@njit(cache=True, nogil=True)
+def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy, inv_row,
+                   atlas, lut, tpm, falloff_inv):  # fmt: skip
+    """A floor or ceiling: per row, distance = (eye - h) * focal * inv_row[y], one divide per
+    row for the whole frame (inv_row is the per-row table)."""
+    texels, level_offset, level_width, level_height, tex_first, tex_count = atlas
+    cx, cy, eye, _, _, _, _, focal, _ = cam
+    height = eye - plane_h
+    footprint_per_inv = abs(height) * tpm
+    for y in range(first_row(y0, phase), y1, step):
+        distance = height * focal * inv_row[y]
+        shade = shade_index(light, distance, falloff_inv)
+        if tex < 0:
+            value = lut[shade, MISSING_TEXEL]
+            out[y, c, 0] = value
+            out[y, c, 1] = value
+            out[y, c, 2] = value
+            continue
+        base = tex_first[tex]
+        level = mip_level(base, tex_count[tex], footprint_per_inv * abs(inv_row[y]))
+        w = level_width[level]
+        h = level_height[level]
+        u = (cx + distance * dx) * tpm * w / level_width[base]
+        v = (cy + distance * dy) * tpm * h / level_height[base]
+        texel = level_offset[level] + (math.floor(v) & (h - 1)) * w
+        texel += math.floor(u) & (w - 1)
+        out[y, c, 0] = lut[shade, texels[texel, 0]]
+        out[y, c, 1] = lut[shade, texels[texel, 1]]
+        out[y, c, 2] = lut[shade, texels[texel, 2]]
+
+
+@njit(cache=True, nogil=True)
+def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, video, atlas,
+                     grey, lut, cam, falloff_inv):  # fmt: skip
+    """One column of sprite j's plane: a 4-bit frame (value 0 transparent when segmented) or
+    an atlas image, stretched over the plane's width and height."""
+    (_, _, _, _, z_bottom, z_top, kind, ref, seg, light) = sprites
+    buffer, frame_offset, frame_width, frame_height = video
+    texels, level_offset, level_width, level_height, tex_first, tex_count = atlas
+    _, _, eye, _, _, _, _, focal, horizon = cam
+    shade = shade_index(light[j], t, falloff_inv)
+    plane_height = z_top[j] - z_bottom[j]
+    # v (fraction of the plane's height from its top) at row y: (z_top - z(y)) / height.
+    dv = t / focal / plane_height
+    v_at_row0 = (z_top[j] - eye + (0.5 - horizon) * t / focal) / plane_height
+    r = ref[j]
+    if kind[j] == 0:
+        w = frame_width[r]
+        h = frame_height[r]
+        offset = frame_offset[r]
+        column = min(max(int(s_fraction * w), 0), w - 1)
+        for yy in range(first_row(y0, phase), y1, step):
+            row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
+            value = buffer[offset + row * w + column]
+            if value == 0 and seg[j]:
+                continue
+            shaded = lut[shade, grey[value]]
+            out[yy, c, 0] = shaded
+            out[yy, c, 1] = shaded
+            out[yy, c, 2] = shaded
+        return
+    base = tex_first[r]
+    level = mip_level(base, tex_count[r], level_height[base] * dv)
+    w = level_width[level]
+    h = level_height[level]
+    column = min(max(int(s_fraction * w), 0), w - 1)
+    for yy in range(first_row(y0, phase), y1, step):
+        row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
+        texel = level_offset[level] + row * w + column
+        out[yy, c, 0] = lut[shade, texels[texel, 0]]
+        out[yy, c, 1] = lut[shade, texels[texel, 1]]
+        out[yy, c, 2] = lut[shade, texels[texel, 2]]
+
+
+@njit(cache=True, nogil=True)
+def classify_hit(w, denom, u, room_guess, geo, video):
+    """(near room, far room or -1 when the wall stops the ray, seen from the front, metres
+    along the seen side) for a ray crossing wall w; `denom` < 0: the ray comes from the front
+    (right-hand) side. A window wall whose video source has a frame stops the ray."""
+    length, front, back, flags, source = geo[4], geo[5], geo[6], geo[7], geo[10]
+    from_front = denom < 0.0
+    if from_front:
+        near, far, s = front[w], back[w], u * length[w]
+    else:
+        near, far, s = back[w], front[w], (1.0 - u) * length[w]
+    if near < 0:
+        near = room_guess
+    if (flags[w] & WINDOW) != 0 and source[w] >= 0 and video[1][source[w]] >= 0:
+        far = -1
+    return near, far, from_front, s
+
+
+@njit(cache=True, nogil=True)
+def record(c, n, w, t, s, near, far, from_front, seg):
+    seg_wall, seg_t, seg_s, seg_near, seg_far, seg_front = (
+        seg[0],
+        seg[1],
+        seg[2],
+        seg[3],
+        seg[4],
+        seg[5],
+    )
+    seg_wall[c, n] = w
+    seg_t[c, n] = t
+    seg_s[c, n] = s
+    seg_near[c, n] = near
+    seg_far[c, n] = far
+    seg_front[c, n] = from_front
+
+
+@njit(cache=True, nogil=True)
+def move(c, source, target, seg):
+    for array in (seg[0], seg[3], seg[4]):
+        array[c, target] = array[c, source]
+    seg[1][c, target] = seg[1][c, source]
+    seg[2][c, target] = seg[2][c, source]
+    seg[5][c, target] = seg[5][c, source]
+
+
+@njit(cache=True, nogil=True)
+def escape(c, n, room, seg):
+    """Close a trace that left the world (or ran out of room) with an endless segment."""
+    if n == seg[1].shape[1]:
+        n -= 1
+    record(c, n, -1, np.inf, 0.0, room, -1, True, seg)
+    return n + 1
+
+
+@njit(cache=True, nogil=True)
+def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
+    """The wall of `room` the ray leaves it through: (wall, t, u, denom); wall -1 if none."""
+    x0, y0, ex, ey, room_start, room_walls = geo[0], geo[1], geo[2], geo[3], geo[11], geo[12]
+    best_t = np.inf
+    best_w = -1
+    best_u = 0.0
+    best_denom = 0.0
+    for k in range(room_start[room], room_start[room + 1]):
+        w = room_walls[k]
+        if w == previous:
+            continue
+        denom = dx * ey[w] - dy * ex[w]
+        if denom == 0.0:
+            continue
+        qx = x0[w] - cx
+        qy = y0[w] - cy
+        t = (qx * ey[w] - qy * ex[w]) / denom
+        if t <= t_enter - WALK_EPSILON or t >= best_t:
+            continue
+        u = (qx * dy - qy * dx) / denom
+        if u < -U_EPSILON or u > 1.0 + U_EPSILON:
+            continue
+        best_t, best_w, best_u, best_denom = t, w, u, denom
+    return best_w, best_t, best_u, best_denom
+
+
+@njit(cache=True, nogil=True)
+def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
+    """Painter's trace: every wall the ray crosses, nearest first, up to the first solid one,
+    from a grid DDA over the blockmap. Returns the number of segments written."""
+    x0, y0, ex, ey = geo[0], geo[1], geo[2], geo[3]
+    ox, oy, cell, nx, ny, cell_start, cell_walls = blockmap
+    seg_t, seg_far = seg[1], seg[4]
+    capacity = seg_t.shape[1]
+    n = 0
+    gx = int((cx - ox) // cell)
+    gy = int((cy - oy) // cell)
+    step_x = 1 if dx > 0 else -1
+    step_y = 1 if dy > 0 else -1
+    t_next_x = ((ox + (gx + (1 if dx > 0 else 0)) * cell) - cx) / dx if dx != 0 else np.inf
+    t_next_y = ((oy + (gy + (1 if dy > 0 else 0)) * cell) - cy) / dy if dy != 0 else np.inf
+    t_step_x = cell / abs(dx) if dx != 0 else np.inf
+    t_step_y = cell / abs(dy) if dy != 0 else np.inf
+    t_cell_in = 0.0
+    room = start_room
+    while 0 <= gx < nx and 0 <= gy < ny and n < capacity:
+        t_cell_out = min(t_next_x, t_next_y)
+        batch = n
+        cell_id = gy * nx + gx
+        for k in range(cell_start[cell_id], cell_start[cell_id + 1]):
+            w = cell_walls[k]
+            denom = dx * ey[w] - dy * ex[w]
+            if denom == 0.0 or n == capacity:
+                continue
+            qx = x0[w] - cx
+            qy = y0[w] - cy
+            t = (qx * ey[w] - qy * ex[w]) / denom
+            u = (qx * dy - qy * dx) / denom
+            # A wall in several cells counts in the cell where the ray meets it.
+            if t < t_cell_in or t >= t_cell_out or t <= 0.0:
+                continue
+            if u < -U_EPSILON or u > 1.0 + U_EPSILON:
+                continue
+            near, far, from_front, s = classify_hit(w, denom, u, room, geo, video)
+            i = n  # insertion into this cell's batch, kept sorted by t
+            while i > batch and seg_t[c, i - 1] > t:
+                move(c, i - 1, i, seg)
+                i -= 1
+            record(c, i, w, t, s, near, far, from_front, seg)
+            n += 1
+        for i in range(batch, n):
+            if seg_far[c, i] < 0:
+                return i + 1
+        if n > 0:
+            room = seg_far[c, n - 1]
+        t_cell_in = t_cell_out
+        if t_next_x < t_next_y:
+            t_next_x += t_step_x
+            gx += step_x
+        else:
+            t_next_y += t_step_y
+            gy += step_y
+    return escape(c, n, room, seg)
+
+
+@njit(cache=True, nogil=True)
+def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx, dy, geo,
+                 rooms, atlas, video, grey, lut, inv_row, params, seg):  # fmt: skip
+    """Draw segment i of column c (its room's ceiling and floor from t_prev to the wall, then
+    the wall or the portal's upper and lower parts) inside [clip_top, clip_bottom).
+    Returns the open rows [top, bottom) the segment leaves for what lies behind it."""
+    _, _, eye, _, _, _, _, focal, horizon = cam
+    floor_h, ceiling_h, floor_tex, ceiling_tex, light = rooms
+    tex, offsets, flags, source, length = geo[8], geo[9], geo[7], geo[10], geo[4]
+    tpm, falloff_inv = params[3], params[4]
+    t = seg[1][c, i]
+    w = seg[0][c, i]
+    room = seg[3][c, i]
+    far = seg[4][c, i]
+    inv_t = 1.0 / t
+    inv_prev = 1.0 / t_prev if t_prev > 0.0 else np.inf
+    near_ceiling = screen_row(ceiling_h[room], inv_t, eye, focal, horizon)
+    near_floor = screen_row(floor_h[room], inv_t, eye, focal, horizon)
+    top, bottom = clipped(screen_row(ceiling_h[room], inv_prev, eye, focal, horizon),
+                          near_ceiling, clip_top, clip_bottom)  # fmt: skip
+    draw_flat_span(out, c, top, bottom, step, phase, ceiling_tex[room], ceiling_h[room],
+                   light[room], cam, dx, dy, inv_row, atlas, lut, tpm, falloff_inv)  # fmt: skip
+    top, bottom = clipped(near_floor, screen_row(floor_h[room], inv_prev, eye, focal, horizon),
+                          clip_top, clip_bottom)  # fmt: skip
+    draw_flat_span(out, c, top, bottom, step, phase, floor_tex[room], floor_h[room],
+                   light[room], cam, dx, dy, inv_row, atlas, lut, tpm, falloff_inv)  # fmt: skip
+    if w < 0:
+        return clip_top, clip_bottom
+    side = 0 if seg[5][c, i] else 3
+    shade = shade_index(light[room], t, falloff_inv)
+    footprint = t / focal * tpm
+    dv = t / focal  # metres of wall per row
+    # v: metres below the near room's ceiling at row 0's centre, plus the side's offset.
+    v_at_row0 = ceiling_h[room] - eye + (0.5 - horizon) * dv
+    s = seg[2][c, i] + offsets[w, 0 if side == 0 else 2]
+    y_offset = offsets[w, 1 if side == 0 else 3]
+    if far < 0:
+        top, bottom = clipped(near_ceiling, near_floor, clip_top, clip_bottom)
+        frame = source[w] if (flags[w] & WINDOW) != 0 and source[w] >= 0 else -1
+        if frame >= 0 and video[1][frame] >= 0:
+            span = ceiling_h[room] - floor_h[room]
+            draw_video_span(out, c, top, bottom, step, phase, frame, seg[2][c, i] / length[w],
+                            v_at_row0 / span, dv / span, shade, video, grey, lut)  # fmt: skip
+        else:
+            draw_wall_span(out, c, top, bottom, step, phase, tex[w, side + 1], s,
+                           v_at_row0 + y_offset, dv, footprint, shade, atlas, lut, tpm)  # fmt: skip
+        return clip_bottom, clip_bottom
+    far_ceiling = screen_row(ceiling_h[far], inv_t, eye, focal, horizon)
+    far_floor = screen_row(floor_h[far], inv_t, eye, focal, horizon)
+    if far_ceiling > near_ceiling:
+        top, bottom = clipped(near_ceiling, far_ceiling, clip_top, clip_bottom)
+        draw_wall_span(out, c, top, bottom, step, phase, tex[w, side], s, v_at_row0 + y_offset,
+                       dv, footprint, shade, atlas, lut, tpm)  # fmt: skip
+    if far_floor < near_floor:
+        top, bottom = clipped(far_floor, near_floor, clip_top, clip_bottom)
+        draw_wall_span(out, c, top, bottom, step, phase, tex[w, side + 2], s,
+                       v_at_row0 + y_offset, dv, footprint, shade, atlas, lut, tpm)  # fmt: skip
+    return clipped(max(near_ceiling, far_ceiling), min(near_floor, far_floor), clip_top,
+                   clip_bottom)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut, inv_row,
+                params, seg, clips, out_height, step, phase, out):  # fmt: skip
+    """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
+    nearer portals left open, until the column is closed. Returns the segment count."""
+    cx, cy = cam[0], cam[1]
+    clip_top, clip_bottom = clips
+    capacity = seg[1].shape[1]
+    room = start_room
+    t_enter = 0.0
+    previous = -1
+    top, bottom = 0, out_height
+    n = 0
+    while True:
+        w, t, u, denom = nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo)
+        if w < 0 or n == capacity - 1:
+            n = escape(c, n, room, seg)
+        else:
+            _, far, from_front, s = classify_hit(w, denom, u, room, geo, video)
+            record(c, n, w, t, s, room, far, from_front, seg)
+            n += 1
+        i = n - 1
+        t_prev = seg[1][c, i - 1] if i > 0 else 0.0
+        top, bottom = draw_segment(out, c, i, t_prev, top, bottom, step, phase, cam, dx, dy,
+                                   geo, rooms, atlas, video, grey, lut, inv_row, params,
+                                   seg)  # fmt: skip
+        clip_top[c, i] = top
+        clip_bottom[c, i] = bottom
+        if top >= bottom or seg[0][c, i] < 0 or seg[4][c, i] < 0:
+            return n
+        previous, t_enter, room = w, t, seg[4][c, i]
+
+
+@njit(cache=True, nogil=True)
+def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
+    """Sprites whose plane column c's ray meets, farthest first: returns their count."""
+    ax, ay, bx, by = sprites[0], sprites[1], sprites[2], sprites[3]
+    hit_id, hit_t, hit_s = hits
+    m = 0
+    for j in range(ax.shape[0]):
+        ex = bx[j] - ax[j]
+        ey = by[j] - ay[j]
+        denom = dx * ey - dy * ex
+        if denom == 0.0:
+            continue
+        qx = ax[j] - cx
+        qy = ay[j] - cy
+        t = (qx * ey - qy * ex) / denom
+        u = (qx * dy - qy * dx) / denom
+        if t <= NEAR_SPRITE or u < 0.0 or u >= 1.0:
+            continue
+        i = m
+        while i > 0 and hit_t[c, i - 1] < t:
+            hit_id[c, i] = hit_id[c, i - 1]
+            hit_t[c, i] = hit_t[c, i - 1]
+            hit_s[c, i] = hit_s[c, i - 1]
+            i -= 1
+        hit_id[c, i] = j
+        hit_t[c, i] = t
+        hit_s[c, i] = u
+        m += 1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hits, video,
+                atlas, grey, lut, falloff_inv):  # fmt: skip
+    _, _, eye, _, _, _, _, focal, horizon = cam
+    j = hits[0][c, p]
+    t = hits[1][c, p]
+    inv_t = 1.0 / t
+    top, bottom = clipped(screen_row(sprites[5][j], inv_t, eye, focal, horizon),
+                          screen_row(sprites[4][j], inv_t, eye, focal, horizon), clip_top,
+                          clip_bottom)  # fmt: skip
+    draw_sprite_span(out, c, top, bottom, step, phase, j, hits[2][c, p], t, sprites, video,
+                     atlas, grey, lut, cam, falloff_inv)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def eye_depth(c, n, eye, rooms, seg):
+    """Depth of the first wall part the horizontal ray at eye height meets."""
+    floor_h, ceiling_h = rooms[0], rooms[1]
+    for i in range(n):
+        far = seg[4][c, i]
+        if seg[0][c, i] < 0 or far < 0:
+            return seg[1][c, i]
+        near = seg[3][c, i]
+        if not max(floor_h[near], floor_h[far]) < eye < min(ceiling_h[near], ceiling_h[far]):
+            return seg[1][c, i]
+    return seg[1][c, n - 1]
+
+
+@njit(cache=True, nogil=True)
+def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
+                  inv_row, params, seg, clips, hits):  # fmt: skip
+    cx, cy, eye, fx, fy, lx, ly, focal, _ = cam
+    start_room, painter, phase, _, falloff_inv = params
+    out_height = out.shape[0]
+    step = 1 if phase < 0 else 2
+    k = (out.shape[1] * 0.5 - (c + 0.5)) / focal
+    dx = fx + k * lx
+    dy = fy + k * ly
+    if start_room < 0:
+        for y in range(first_row(0, phase), out_height, step):
+            out[y, c, 0] = out[y, c, 1] = out[y, c, 2] = 0
+        depth[c] = np.inf
+        return
+    m = collect_sprites(c, cx, cy, dx, dy, sprites, hits)
+    if painter:
+        n = blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg)
+        paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
+                     inv_row, params, seg, hits, step, phase)  # fmt: skip
+    else:
+        n = walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
+                        inv_row, params, seg, clips, out_height, step, phase, out)  # fmt: skip
+        clip_top, clip_bottom = clips
+        for p in range(m):
+            t = hits[1][c, p]
+            top, bottom = 0, out_height
+            for i in range(n - 1, -1, -1):
+                if seg[1][c, i] < t:
+                    top, bottom = clip_top[c, i], clip_bottom[c, i]
+                    break
+            draw_sprite(out, c, p, top, bottom, step, phase, cam, sprites, hits, video, atlas,
+                        grey, lut, falloff_inv)  # fmt: skip
+    depth[c] = eye_depth(c, n, eye, rooms, seg)
+
+
+@njit(cache=True, nogil=True)
+def paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
+                 inv_row, params, seg, hits, step, phase):  # fmt: skip
+    """Back to front, unclipped: segments farthest first, each followed by the sprites that
+    stand in its room segment."""
+    out_height = out.shape[0]
+    falloff_inv = params[4]
+    p = 0
+    while p < m and hits[1][c, p] > seg[1][c, n - 1]:
+        p += 1  # behind the wall that ends the trace
+    for i in range(n - 1, -1, -1):
+        t_prev = seg[1][c, i - 1] if i > 0 else 0.0
+        draw_segment(out, c, i, t_prev, 0, out_height, step, phase, cam, dx, dy, geo, rooms,
+                     atlas, video, grey, lut, inv_row, params, seg)  # fmt: skip
+        while p < m and hits[1][c, p] > t_prev:
+            draw_sprite(out, c, p, 0, out_height, step, phase, cam, sprites, hits, video, atlas,
+                        grey, lut, falloff_inv)  # fmt: skip
+            p += 1
+
+
+@njit(cache=True, nogil=True)
+def fill_inverse_rows(inv_row, horizon):
+    """The per-row table of 1 / (row centre - horizon): the frame's only divide per row."""
+    for y in range(inv_row.shape[0]):
+        offset = y + 0.5 - horizon
+        inv_row[y] = 1.0 / offset if offset != 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def render_frame(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
+                 inv_row, params, seg, clips, hits):  # fmt: skip
+    """Every column on the calling thread."""
+    fill_inverse_rows(inv_row, cam[8])
+    for c in range(out.shape[1]):
+        render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
+                      lut, inv_row, params, seg, clips, hits)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def render_frame_parallel(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
+                          lut, inv_row, params, seg, clips, hits):  # fmt: skip
+    """Columns spread over numba's threads; each column owns its scratch rows."""
+    fill_inverse_rows(inv_row, cam[8])
+    for c in prange(out.shape[1]):
+        render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
+                      lut, inv_row, params, seg, clips, hits)  # fmt: skip
