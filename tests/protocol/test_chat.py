@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import heapq
+import json
 import math
 import random
 import select
 import socket
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 from hypothesis import given
@@ -258,3 +260,29 @@ def test_chat_over_loopback_multicast_with_a_drop_filter() -> None:
             if source is not members[index]:
                 texts = [e.text for e in got if e.source == source.ssrc]
                 assert texts == [f"{source.ssrc}:{k}" for k in range(10)]
+
+
+VECTORS = json.loads((Path(chat.__file__).parent / "vectors" / "chat.json").read_text())
+
+
+def vector_datagram(vector: dict) -> chat.Datagram:
+    kind = vector["kind"]
+    if kind == "request":
+        return Request(vector["sender"], vector["source"], vector["seq"])
+    if kind == "session":
+        return Session(vector["sender"], tuple(tuple(entry) for entry in vector["highest"]))
+    repair = kind == "repair"
+    return Data(vector["sender"], vector["source"], vector["seq"], vector["text"], repair)
+
+
+@pytest.mark.parametrize("vector", VECTORS["valid"], ids=lambda v: v["kind"])
+def test_valid_vectors_both_ways(vector: dict) -> None:
+    raw = bytes.fromhex(vector["hex"])
+    assert chat.decode_datagram(raw) == vector_datagram(vector)
+    assert chat.encode_datagram(vector_datagram(vector)) == raw
+
+
+@pytest.mark.parametrize("vector", VECTORS["invalid"], ids=lambda v: v["why"])
+def test_invalid_vectors_are_refused(vector: dict) -> None:
+    with pytest.raises(ProtocolError):
+        chat.decode_datagram(bytes.fromhex(vector["hex"]))

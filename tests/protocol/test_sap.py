@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import time
@@ -118,3 +119,22 @@ def test_tshark_dissects_our_announcements_cleanly(tmp_path: Path) -> None:
     assert "Session Name (s): SAP lobby" in dissected
     assert "application/sdp" in dissected
     assert "Malformed" not in dissected and "[Expert Info (Error" not in dissected
+
+
+VECTORS = json.loads((Path(sap.__file__).parent / "vectors" / "sap.json").read_text())
+
+
+@pytest.mark.parametrize("vector", VECTORS["valid"], ids=lambda v: f"delete={v['delete']}")
+def test_valid_vectors_both_ways(vector: dict) -> None:
+    packet = sap.SapPacket(
+        vector["origin"], vector["message_id"], vector["payload"].encode(), vector["delete"]
+    )
+    raw = bytes.fromhex(vector["hex"])
+    assert sap.decode(raw) == packet
+    assert sap.encode(packet) == raw
+
+
+@pytest.mark.parametrize("vector", VECTORS["invalid"], ids=lambda v: v["why"])
+def test_invalid_vectors_are_refused(vector: dict) -> None:
+    with pytest.raises(ProtocolError):
+        sap.decode(bytes.fromhex(vector["hex"]))
