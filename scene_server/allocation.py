@@ -18,13 +18,14 @@ from worlds.model import NO_INDEX, Channel, World
 
 UPDATES_KEY = "updates"
 DEFAULT_NETWORK = ipaddress.IPv4Network("239.255.0.0/16")  # RFC 2365 local scope
+DEFAULT_ROOM_PORT, DEFAULT_UPDATE_PORT = 50000, 49990
 
 
 @dataclass(frozen=True)
 class AllocationPolicy:
     network: ipaddress.IPv4Network = DEFAULT_NETWORK
-    room_port: int = 50000
-    update_port: int = 49990
+    room_port: int = DEFAULT_ROOM_PORT
+    update_port: int = DEFAULT_UPDATE_PORT
 
 
 class AllocationError(Exception):

@@ -1,16 +1,110 @@
-"""`cuvr-scene-server`: not built yet; says what it will do."""
+"""`cuvr-scene-server`: serve every world in a directory.
 
+    cuvr-scene-server --worlds DIR --state state.sqlite --listen 127.0.0.1:8700 \\
+        --mcast-if 127.0.0.1
+
+or `cuvr-scene-server --config server.toml`, whose keys are the ServerConfig fields
+(worlds_dir, state_path, listen, mcast_interface, network, tokens = [{token, role, worlds}],
+[limits], ...). Flags given on the command line override the file. SIGTERM or Ctrl-C shut it
+down gracefully: streams are closed, running snapshots finish, the database is closed.
+"""
+
+from __future__ import annotations
+
+import argparse
 import sys
+from dataclasses import replace
+from pathlib import Path
 
-PLAN = (
-    "cuvr-scene-server will store worlds, "
-    "map rooms to multicast groups, stream scenes progressively and order edits."
+from aiohttp import web
+
+from scene_server.app import create_app
+from scene_server.config import (
+    ConfigError,
+    ServerConfig,
+    TokenGrant,
+    config_from_mapping,
+    load_toml,
+    parse_listen,
+    parse_network,
 )
+from scene_server.server import SceneServer
+from scene_server.telemetry import log, setup_logging
+from worlds.errors import WorldError
+
+EXIT_OK, EXIT_CONFIG = 0, 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cuvr-scene-server",
+        description="Serve cuvr worlds: manifests, chunks, progressive streams, ordered edits.",
+    )
+    parser.add_argument("--config", type=Path, help="TOML file standing in for the flags")
+    parser.add_argument("--worlds", type=Path, help="directory of world files (.usda/.usdc)")
+    parser.add_argument("--state", type=Path, help="SQLite state file (default state.sqlite)")
+    parser.add_argument("--listen", help="HOST:PORT to serve HTTP on (default 127.0.0.1:8700)")
+    parser.add_argument("--mcast-if", help="interface address for multicast (default 127.0.0.1)")
+    parser.add_argument("--mcast-range", help="admin-scoped range to allocate from")
+    parser.add_argument("--token", action="append", default=[], metavar="TOKEN:ROLE",
+                        help="a bearer token and its role on every world (repeatable)")  # fmt: skip
+    parser.add_argument("--sap", action="store_true", help="announce rooms with SAP")
+    parser.add_argument("--throttle", type=float, help="pace streams to this many bytes/s")
+    return parser
+
+
+def configure(args: argparse.Namespace) -> ServerConfig:
+    if args.config is not None:
+        config = config_from_mapping(load_toml(args.config), args.config.parent)
+    elif args.worlds is not None:
+        config = ServerConfig(worlds_dir=args.worlds.resolve())
+    else:
+        raise ConfigError("give --worlds DIR or --config FILE")
+    changes: dict[str, object] = {}
+    if args.worlds is not None:
+        changes["worlds_dir"] = args.worlds.resolve()
+    if args.state is not None:
+        changes["state_path"] = args.state.resolve()
+    if args.listen is not None:
+        changes["host"], changes["port"] = parse_listen(args.listen)
+    if args.mcast_if is not None:
+        changes["mcast_interface"] = args.mcast_if
+    if args.mcast_range is not None:
+        changes["network"] = parse_network(args.mcast_range)
+    if args.token:
+        changes["tokens"] = config.tokens + tuple(_token(t) for t in args.token)
+    if args.sap:
+        changes["sap"] = True
+    if args.throttle is not None:
+        changes["throttle_bytes_per_second"] = args.throttle
+    config = replace(config, **changes)
+    if not config.worlds_dir.is_dir():
+        raise ConfigError(f"worlds directory {config.worlds_dir} does not exist")
+    return config
+
+
+def _token(text: str) -> TokenGrant:
+    token, _, role = text.rpartition(":")
+    if not token:
+        raise ConfigError(f"--token {text!r} is not TOKEN:ROLE")
+    return TokenGrant(token, role)
 
 
 def main(argv: list[str] | None = None) -> int:
-    print(PLAN)
-    return 0
+    setup_logging()
+    args = build_parser().parse_args(argv)
+    try:
+        config = configure(args)
+        server = SceneServer(config)
+        server.host_directory()
+    except (ConfigError, WorldError, OSError) as error:
+        print(f"cuvr-scene-server: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))
+    web.run_app(create_app(server), host=config.host, port=config.port, print=None,
+                handle_signals=True, shutdown_timeout=5.0)  # fmt: skip
+    log("stopped")
+    return EXIT_OK
 
 
 if __name__ == "__main__":

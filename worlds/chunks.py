@@ -2,11 +2,11 @@
 
 A chunk is immutable bytes named by their SHA-256, so any HTTP cache can serve it. Kinds:
 
-- ``meta``: the world's string tables (names, textures, channels, links, sources), its table
-  sizes, and whatever vertices or things lie in no room;
+- ``world`` (the meta chunk): the world's string tables (names, textures, channels, links,
+  sources), its table sizes, and whatever vertices or things lie in no room;
 - ``room``: one room's row, every wall touching it (portals appear in both rooms' chunks) with
   their vertices, and the non-exhibit things standing in it;
-- ``texture``: one mip level of one texture, as a PNG (lossless, and small for Doom's flats);
+- ``texture-mip``: one mip level of one texture, as a PNG (lossless, and small for Doom's flats);
 - ``exhibit``: one exhibit thing and the name of its media.
 
 Geometry chunks are a small binary container: ``CUVRCHK1``, a 4-byte big-endian header length,
@@ -44,6 +44,9 @@ MAX_HEADER_BYTES = 1 << 20
 # A decoded texture level may not exceed this many texels (decompression bombs).
 MAX_TEXTURE_TEXELS = 4096 * 4096
 MAX_TEXTURE_SIDE = 4096
+
+# Chunk kinds, spelt as protocol.scene.ChunkKind's JSON names.
+WORLD, ROOM, TEXTURE_MIP, EXHIBIT = "world", "room", "texture-mip", "exhibit"
 
 TABLE_DTYPES = {
     "vertices": VERTEX_DTYPE,
@@ -181,18 +184,18 @@ def pack_world(compiled: CompiledWorld) -> PackedWorld:
     room_ids = []
     exhibits = []
     for room in range(len(world.rooms)):
-        chunk = _make("room", _room_bytes(world, room, room_of_thing, exhibit_mask), room=room)
+        chunk = _make(ROOM, _room_bytes(world, room, room_of_thing, exhibit_mask), room=room)
         chunks.append(chunk)
         room_ids.append(chunk.id)
         mine = np.flatnonzero(exhibit_mask & (room_of_thing == room))
-        exhibit_chunks = [_make("exhibit", _exhibit_bytes(world, i), room=room) for i in mine]
+        exhibit_chunks = [_make(EXHIBIT, _exhibit_bytes(world, i), room=room) for i in mine]
         chunks += exhibit_chunks
         exhibits.append(tuple(c.id for c in exhibit_chunks))
-    meta = _make("meta", _meta_bytes(world, room_of_thing))
+    meta = _make(WORLD, _meta_bytes(world, room_of_thing))
     texture_levels = []
     for texture in range(len(world.textures)):
         levels = [
-            _make("texture", png, texture=texture, level=level, width=w, height=h)
+            _make(TEXTURE_MIP, png, texture=texture, level=level, width=w, height=h)
             for level, (png, w, h) in enumerate(_texture_pngs(compiled.mips, texture))
         ]
         chunks += levels

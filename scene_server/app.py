@@ -1,0 +1,253 @@
+"""The HTTP and WebSocket app: an aiohttp app factory over a `SceneServer`, with thin handlers.
+
+Hostile input gets a clear 4xx and never takes the server down: bodies are size-limited by
+aiohttp, chunk ids must be 64 hex digits, JSON that does not parse is a 400, a batch that breaks
+the world is a 422 with the validator's findings.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Awaitable, Callable
+
+from aiohttp import web
+
+from protocol import scene
+from protocol.sdp import RoomSession, room_sdp
+from scene_server.edits import EditError
+from scene_server.hosting import HostedWorld
+from scene_server.manifest import federation_links, manifest
+from scene_server.server import EditRejected, SceneServer
+from scene_server.stream import StreamSession, Throttle
+from scene_server.telemetry import log
+
+SERVER_KEY = web.AppKey("server", SceneServer)
+CHUNK_ID = re.compile(r"[0-9a-f]{64}")
+EDITING_ROLES = ("editor", "owner")
+Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
+
+
+def create_app(server: SceneServer) -> web.Application:
+    limits = server.config.limits
+    app = web.Application(
+        client_max_size=limits.max_body_bytes,
+        middlewares=[_errors, _RateLimiter(limits.requests_per_second, limits.request_burst)],
+    )
+    app[SERVER_KEY] = server
+    app.on_shutdown.append(_close_streams)
+    app.on_cleanup.append(_stop_server)
+    app.add_routes(
+        [
+            web.get("/healthz", healthz),
+            web.get("/metrics", metrics),
+            web.get("/worlds", list_worlds),
+            web.get("/worlds/{world}", get_manifest),
+            web.get("/worlds/{world}/world.usdc", download_world),
+            web.get("/worlds/{world}/links", links),
+            web.get("/worlds/{world}/rooms/{room}.sdp", room_description),
+            web.get("/worlds/{world}/updates", updates_since),
+            web.post("/worlds/{world}/edits", post_edits),
+            web.get("/worlds/{world}/stream", stream),
+            web.get("/chunks/{chunk}", get_chunk),
+        ]
+    )
+    return app
+
+
+async def _close_streams(app: web.Application) -> None:
+    for ws in list(app[SERVER_KEY].sockets):
+        await ws.close(code=1001, message=b"server shutting down")
+
+
+async def _stop_server(app: web.Application) -> None:
+    server = app[SERVER_KEY]
+    await server.drain()
+    server.close()
+
+
+def _problem(status: type[web.HTTPException], message: str, **extra: object) -> web.HTTPException:
+    body = json.dumps({"error": message, **extra})
+    return status(text=body, content_type="application/json")
+
+
+@web.middleware
+async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
+    try:
+        return await handler(request)
+    except web.HTTPException as error:
+        if error.status >= 400:
+            request.app[SERVER_KEY].metrics.reject(str(error.status))
+        raise
+    except Exception as error:
+        log("request failed", path=request.path, error=repr(error), level=40)
+        raise _problem(web.HTTPInternalServerError, "internal error; see the server log") from None
+
+
+class _RateLimiter:
+    """Per-client-address token buckets, and the connection limit."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, burst
+        self._buckets: dict[str, tuple[float, float]] = {}
+        self.__middleware_version__ = 1
+
+    async def __call__(self, request: web.Request, handler: Handler) -> web.StreamResponse:
+        server = request.app[SERVER_KEY]
+        if server.metrics.clients >= server.config.limits.max_connections:
+            raise _problem(web.HTTPServiceUnavailable, "connection limit reached; retry later")
+        peer = request.remote or "?"
+        now = time.monotonic()
+        tokens, last = self._buckets.get(peer, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        if tokens < 1:
+            raise _problem(web.HTTPTooManyRequests, "rate limit exceeded; slow down")
+        self._buckets[peer] = (tokens - 1, now)
+        return await handler(request)
+
+
+def _hosted(request: web.Request) -> HostedWorld:
+    hosted = request.app[SERVER_KEY].worlds.get(request.match_info["world"])
+    if hosted is None:
+        raise _problem(web.HTTPNotFound, f"no world {request.match_info['world']!r} here")
+    return hosted
+
+
+def _manifest(request: web.Request, hosted: HostedWorld) -> dict:
+    server = request.app[SERVER_KEY]
+    return scene.manifest_json(manifest(hosted, server.allocator, server.public_key_hex))
+
+
+async def healthz(request: web.Request) -> web.Response:
+    return web.Response(text="ok\n")
+
+
+async def metrics(request: web.Request) -> web.Response:
+    text = request.app[SERVER_KEY].metrics.render()
+    return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+async def list_worlds(request: web.Request) -> web.Response:
+    server = request.app[SERVER_KEY]
+    worlds = [
+        {"id": h.id, "name": h.state.world.name, "version": h.state.version,
+         "manifest": f"/worlds/{h.id}", "rooms": len(h.state.world.rooms)}
+        for h in server.worlds.values()
+    ]  # fmt: skip
+    return web.json_response({"worlds": worlds})
+
+
+async def get_manifest(request: web.Request) -> web.Response:
+    return web.json_response(_manifest(request, _hosted(request)))
+
+
+async def links(request: web.Request) -> web.Response:
+    """Federation: this world's LINK walls and the URLs of the rooms they lead to."""
+    return web.json_response({"links": federation_links(_hosted(request).state.world)})
+
+
+async def get_chunk(request: web.Request) -> web.Response:
+    chunk_id = request.match_info["chunk"]
+    if not CHUNK_ID.fullmatch(chunk_id):
+        raise _problem(web.HTTPBadRequest, "a chunk id is 64 lower-case hex digits (SHA-256)")
+    server = request.app[SERVER_KEY]
+    chunk = server.chunk(chunk_id)
+    if chunk is None:
+        raise _problem(web.HTTPNotFound, f"no chunk {chunk_id}")
+    headers = {"ETag": f'"{chunk_id}"', "Cache-Control": "public, max-age=31536000, immutable"}
+    if request.headers.get("If-None-Match", "") in (f'"{chunk_id}"', chunk_id, "*"):
+        return web.Response(status=304, headers=headers)
+    server.metrics.chunks_served += 1
+    server.metrics.bytes_sent += chunk.size
+    return web.Response(body=chunk.data, headers=headers, content_type="application/octet-stream")
+
+
+async def download_world(request: web.Request) -> web.StreamResponse:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    data = await server.usdc(hosted)
+    response = web.StreamResponse(headers={"Content-Type": "application/octet-stream",
+                                           "Content-Length": str(len(data))})  # fmt: skip
+    await response.prepare(request)
+    throttle = Throttle(server.config.throttle_bytes_per_second)
+    for start in range(0, len(data), 64 * 1024):
+        piece = data[start : start + 64 * 1024]
+        await throttle.spend(len(piece))
+        await response.write(piece)
+    server.metrics.bytes_sent += len(data)
+    await response.write_eof()
+    return response
+
+
+async def room_description(request: web.Request) -> web.Response:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    world = hosted.state.world
+    try:
+        room = int(request.match_info["room"])
+        name = world.room_names[room]
+    except (ValueError, IndexError):
+        raise _problem(web.HTTPNotFound, f"no room {request.match_info['room']!r}") from None
+    channel = server.allocator.room_channel(hosted.id, world, room)
+    session = RoomSession(
+        name or f"room{room}", channel.group, channel.port, ttl=server.config.mcast_ttl,
+        origin=server.config.host, session_id=room + 1, session_version=hosted.state.version + 1,
+    )  # fmt: skip
+    return web.Response(body=room_sdp(session), content_type="application/sdp")
+
+
+async def updates_since(request: web.Request) -> web.Response:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    try:
+        since = int(request.query.get("since", "0"))
+    except ValueError:
+        raise _problem(web.HTTPBadRequest, "since must be an integer sequence number") from None
+    if hosted.state.version - since > server.config.limits.max_repair_gap:
+        return web.json_response({"resync": True, "manifest": _manifest(request, hosted)})
+    entries = server.updates_since(hosted.id, since)
+    return web.json_response(
+        {"version": hosted.state.version, "updates": [e.update.hex() for e in entries]}
+    )
+
+
+def _role(request: web.Request, world_id: str) -> str:
+    header = request.headers.get("Authorization", "")
+    if not header.startswith("Bearer "):
+        raise _problem(web.HTTPUnauthorized, "edits need an Authorization: Bearer token")
+    role = request.app[SERVER_KEY].config.role(header.removeprefix("Bearer ").strip(), world_id)
+    if role is None:
+        raise _problem(web.HTTPUnauthorized, "unknown bearer token")
+    return role
+
+
+async def post_edits(request: web.Request) -> web.Response:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    role = _role(request, hosted.id)
+    if role not in EDITING_ROLES:
+        raise _problem(web.HTTPForbidden, f"role {role!r} may not edit; editors and owners may")
+    body = await request.read()
+    try:
+        seq = await server.accept_edit(hosted, body)
+    except EditRejected as rejected:
+        status = {400: web.HTTPBadRequest, 422: web.HTTPUnprocessableEntity}[rejected.status]
+        raise _problem(status, rejected.reason, findings=list(rejected.findings)) from None
+    except EditError as error:
+        raise _problem(web.HTTPUnprocessableEntity, str(error)) from None
+    return web.json_response({"seq": seq, "version": seq})
+
+
+async def stream(request: web.Request) -> web.WebSocketResponse:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    ws = web.WebSocketResponse(max_msg_size=server.config.limits.max_body_bytes, heartbeat=30)
+    await ws.prepare(request)
+    server.metrics.clients += 1
+    server.sockets.add(ws)
+    try:
+        session = StreamSession(ws, hosted, server.metrics, server.config.throttle_bytes_per_second)
+        await session.run()
+    except ConnectionResetError:
+        pass
+    finally:
+        server.metrics.clients -= 1
+        server.sockets.discard(ws)
+        await ws.close()
+    return ws

@@ -1,0 +1,145 @@
+"""Server configuration: command-line flags, or a TOML file standing in for them.
+
+Embedded defaults serve the worlds in a directory from an SQLite file with loopback multicast,
+so `cuvr-scene-server --worlds DIR` is a complete working server.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from scene_server.allocation import DEFAULT_NETWORK, DEFAULT_ROOM_PORT, DEFAULT_UPDATE_PORT
+
+ROLES = ("visitor", "editor", "owner")
+
+
+class ConfigError(Exception):
+    """A configuration value is missing or wrong; the message says which and how to fix it."""
+
+
+@dataclass(frozen=True)
+class TokenGrant:
+    """A bearer token's role on the worlds it names ("*" for all)."""
+
+    token: str
+    role: str
+    worlds: tuple[str, ...] = ("*",)
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ConfigError(f"token role {self.role!r} is not one of {ROLES}")
+
+    def role_for(self, world_id: str) -> str | None:
+        return self.role if "*" in self.worlds or world_id in self.worlds else None
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_body_bytes: int = 256 * 1024
+    max_update_bytes: int = 60_000  # one UDP datagram on the update group
+    max_texture_side: int = 4096
+    max_texture_pixels: int = 4096 * 4096
+    max_connections: int = 2048
+    requests_per_second: float = 200.0
+    request_burst: float = 400.0
+    max_repair_gap: int = 1000  # a client further behind is sent a fresh manifest
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    worlds_dir: Path
+    state_path: Path = Path("state.sqlite")
+    host: str = "127.0.0.1"
+    port: int = 8700
+    mcast_interface: str = "127.0.0.1"
+    mcast_ttl: int = 1
+    network: ipaddress.IPv4Network = DEFAULT_NETWORK
+    room_port: int = DEFAULT_ROOM_PORT
+    update_port: int = DEFAULT_UPDATE_PORT
+    throttle_bytes_per_second: float = 0.0  # pace every stream and download (benchmarks)
+    public_url: str = ""  # how other servers and clients reach us; defaults to http://host:port
+    compact_every: int = 200  # edits between USD snapshots
+    sap: bool = False
+    tokens: tuple[TokenGrant, ...] = ()
+    limits: Limits = field(default_factory=Limits)
+
+    @property
+    def base_url(self) -> str:
+        return self.public_url or f"http://{self.host}:{self.port}"
+
+    @property
+    def snapshot_dir(self) -> Path:
+        return self.state_path.parent / f"{self.state_path.stem}-snapshots"
+
+    def role(self, token: str, world_id: str) -> str | None:
+        for grant in self.tokens:
+            if grant.token == token:
+                return grant.role_for(world_id)
+        return None
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise ConfigError(f"--listen {text!r} is not HOST:PORT (e.g. 127.0.0.1:8700)") from None
+
+
+def load_toml(path: Path) -> dict:
+    try:
+        with path.open("rb") as handle:
+            return tomllib.load(handle)
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read the configuration ({error})") from None
+
+
+def config_from_mapping(values: dict, base: Path) -> ServerConfig:
+    """A ServerConfig from a TOML table; relative paths are relative to `base`."""
+    known = {f.name for f in fields(ServerConfig)} | {"listen"}
+    unknown = set(values) - known
+    if unknown:
+        raise ConfigError(f"unknown configuration keys {sorted(unknown)}; known: {sorted(known)}")
+    if "worlds_dir" not in values:
+        raise ConfigError("worlds_dir is required (the directory of world files to serve)")
+    settings = dict(values)
+    if "listen" in settings:
+        settings["host"], settings["port"] = parse_listen(str(settings.pop("listen")))
+    for name in ("worlds_dir", "state_path"):
+        if name in settings:
+            settings[name] = (base / str(settings[name])).resolve()
+    if "network" in settings:
+        settings["network"] = parse_network(str(settings["network"]))
+    settings["tokens"] = tuple(_grant(t) for t in settings.get("tokens", ()))
+    settings["limits"] = _limits(settings.get("limits", {}))
+    try:
+        return ServerConfig(**settings)
+    except TypeError as error:
+        raise ConfigError(f"bad configuration: {error}") from None
+
+
+def parse_network(text: str) -> ipaddress.IPv4Network:
+    try:
+        network = ipaddress.IPv4Network(text)
+    except ValueError as error:
+        raise ConfigError(f"multicast range {text!r} is not an IPv4 network ({error})") from None
+    if not network.is_multicast:
+        raise ConfigError(f"multicast range {text} is not inside 224.0.0.0/4")
+    return network
+
+
+def _grant(table: dict) -> TokenGrant:
+    try:
+        return TokenGrant(str(table["token"]), str(table["role"]), tuple(table.get("worlds", "*")))
+    except (KeyError, TypeError):
+        raise ConfigError(f"token entry {table!r} needs token, role and maybe worlds") from None
+
+
+def _limits(table: dict) -> Limits:
+    try:
+        return replace(Limits(), **table)
+    except TypeError as error:
+        raise ConfigError(f"[limits]: {error}") from None

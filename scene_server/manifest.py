@@ -1,0 +1,81 @@
+"""A world's manifest (`protocol.scene.Manifest`): what a client needs before its first chunk.
+
+Version; per room its bounding box, the rooms its portals open into, the channel in force (the
+allocation, which may differ from what the world file requested) and the chunks that show it;
+spawn points; every chunk with id, size and kind; the update group; the server's public key.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol import scene
+from scene_server.allocation import Allocator
+from scene_server.hosting import HostedWorld
+from worlds.chunks import Chunk
+from worlds.model import NO_INDEX, ThingKind, WallFlag, World
+
+
+def manifest(hosted: HostedWorld, allocator: Allocator, server_key: str) -> scene.Manifest:
+    state = hosted.state
+    world, packed = state.world, state.packed
+    update = allocator.update_channel(hosted.id)
+    return scene.Manifest(
+        world=hosted.id,
+        version=state.version,
+        rooms=tuple(_room(hosted, allocator, room) for room in range(len(world.rooms))),
+        spawns=_spawns(hosted),
+        chunks=tuple(chunk_ref(world, c) for c in packed.chunks.values()),
+        server_key=server_key,
+        update_group=scene.ChannelRef(update.group, update.port),
+    )
+
+
+def chunk_ref(world: World, chunk: Chunk) -> scene.ChunkRef:
+    if chunk.texture != NO_INDEX:
+        name = world.textures[chunk.texture].name
+    elif chunk.room != NO_INDEX:
+        name = world.room_names[chunk.room]
+    else:
+        name = world.name
+    kind = scene.ChunkKind.from_json(chunk.kind)
+    return scene.ChunkRef(chunk.id, chunk.size, kind, name, max(chunk.level, 0))
+
+
+def _room(hosted: HostedWorld, allocator: Allocator, room: int) -> scene.RoomEntry:
+    state = hosted.state
+    world, compiled, packed = state.world, state.compiled, state.packed
+    neighbours, _ = compiled.neighbours(room)
+    channel = allocator.room_channel(hosted.id, world, room)
+    chunks = [packed.rooms[room], *packed.exhibits[room]]
+    chunks += [c for texture in packed.room_textures[room] for c in packed.texture_levels[texture]]
+    bounds = compiled.room_bounds[room]
+    bbox = tuple(float(v) for v in bounds) if np.isfinite(bounds).all() else (0.0,) * 4
+    return scene.RoomEntry(
+        world.room_names[room],
+        bbox,
+        tuple(sorted(set(neighbours.tolist()))),
+        scene.ChannelRef(channel.group, channel.port),
+        tuple(dict.fromkeys(chunks)),
+    )
+
+
+def _spawns(hosted: HostedWorld) -> tuple[scene.SpawnPoint, ...]:
+    world, compiled = hosted.state.world, hosted.state.compiled
+    spawns = []
+    for thing in world.things[world.things["kind"] == ThingKind.SPAWN]:
+        x, y = float(thing["x"]), float(thing["y"])
+        room = compiled.room_at(x, y)
+        if room != NO_INDEX:  # a spawn outside every room is a validator warning, not ours
+            spawns.append(scene.SpawnPoint(x, y, float(thing["z"]), float(thing["angle"]), room))
+    return tuple(spawns)
+
+
+def federation_links(world: World) -> list[dict]:
+    """LINK walls: the room on this side and the URL of the room on another server."""
+    walls = world.walls
+    linked = np.flatnonzero((walls["flags"] & WallFlag.LINK) & (walls["link"] != NO_INDEX))
+    return [
+        {"wall": int(w), "room": int(walls["front"][w]), "url": world.links[walls["link"][w]]}
+        for w in linked
+    ]

@@ -1,0 +1,193 @@
+"""The scene server's core, apart from HTTP: hosted worlds, allocations, the journal, signing
+and the update group. Handlers in `scene_server.app` stay thin by calling into this."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+from aiohttp import web
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from protocol import scene
+from protocol.edit_batch import decode_batch
+from protocol.errors import ProtocolError
+from protocol.multicast import open_sender
+from scene_server.allocation import AllocationPolicy, Allocator
+from scene_server.config import ServerConfig
+from scene_server.edits import apply_operations
+from scene_server.hosting import HostedWorld, WorldState, build_state
+from scene_server.library import load_hosted, save_snapshot, single_usdc, world_files
+from scene_server.store import JournalEntry, StateStore
+from scene_server.telemetry import Metrics, log
+from worlds.chunks import Chunk
+from worlds.model import World
+from worlds.validate import has_errors, validate
+
+SIGNING_KEY_SETTING = "ed25519-private-key"
+
+
+class EditRejected(Exception):
+    """A batch the server will not accept: HTTP status and what the client should read."""
+
+    def __init__(self, status: int, reason: str, findings: tuple[dict, ...] = ()) -> None:
+        super().__init__(reason)
+        self.status, self.reason, self.findings = status, reason, findings
+
+
+def reject_invalid(world: World) -> None:
+    """Raise EditRejected (422) with the validator's findings if `world` has errors."""
+    findings = validate(world)
+    if has_errors(findings):
+        described = tuple(
+            {"code": f.code, "severity": f.severity.name.lower(), "message": f.message,
+             "walls": list(f.walls), "rooms": list(f.rooms)}
+            for f in findings
+        )  # fmt: skip
+        raise EditRejected(
+            422, "the batch would make the world invalid; nothing applied", described
+        )
+
+
+class SceneServer:
+    def __init__(self, config: ServerConfig) -> None:
+        self.config = config
+        config.state_path.parent.mkdir(parents=True, exist_ok=True)
+        self.store = StateStore(config.state_path)
+        policy = AllocationPolicy(config.network, config.room_port, config.update_port)
+        self.allocator = Allocator(policy, self.store.allocations())
+        self.signing_key = self._signing_key()
+        self.metrics = Metrics()
+        self.worlds: dict[str, HostedWorld] = {}
+        self.chunks: dict[str, Chunk] = {}
+        self.sender: socket.socket = open_sender(config.mcast_interface, config.mcast_ttl)
+        self._downloads: dict[tuple[str, int], bytes] = {}
+        self._compactions: set[asyncio.Task] = set()
+        self.sockets: set[web.WebSocketResponse] = set()
+
+    def _signing_key(self) -> Ed25519PrivateKey:
+        raw = self.store.setting(SIGNING_KEY_SETTING)
+        if raw is None:
+            key = Ed25519PrivateKey.generate()
+            self.store.save_setting(SIGNING_KEY_SETTING, key.private_bytes_raw())
+            return key
+        return Ed25519PrivateKey.from_private_bytes(raw)
+
+    @property
+    def public_key_hex(self) -> str:
+        return scene.public_key_hex(self.signing_key.public_key())
+
+    def close(self) -> None:
+        self.sender.close()
+        self.store.close()
+
+    # -- hosting --
+
+    def host_directory(self) -> None:
+        """Host every world file in the configured directory."""
+        for path in world_files(self.config.worlds_dir):
+            hosted = load_hosted(path, self.store, self.config.limits)
+            if hosted.id in self.worlds:
+                log("world skipped", world=hosted.id, path=str(path), reason="duplicate id")
+                continue
+            self.host(hosted)
+
+    def host(self, hosted: HostedWorld) -> None:
+        """Serve `hosted`, allocating its channels (persisted before they are used)."""
+        self.worlds[hosted.id] = hosted
+        self._allocate(hosted)
+        self._publish(hosted, hosted.state)
+
+    def _allocate(self, hosted: HostedWorld) -> None:
+        fresh = self.allocator.allocate_world(hosted.id, hosted.state.world)
+        if fresh:
+            self.store.save_allocations(fresh)
+            for allocation in fresh:
+                log("channel allocated", world=hosted.id, key=allocation.key,
+                    group=allocation.group, port=allocation.port)  # fmt: skip
+
+    def _publish(self, hosted: HostedWorld, state: WorldState) -> None:
+        hosted.state = state
+        self.chunks.update(state.packed.chunks)
+        self.metrics.world_versions[hosted.id] = state.version
+
+    def chunk(self, chunk_id: str) -> Chunk | None:
+        return self.chunks.get(chunk_id)
+
+    async def usdc(self, hosted: HostedWorld) -> bytes:
+        """The current version as one .usdc file, built once per version."""
+        state = hosted.state
+        key = (hosted.id, state.version)
+        if key not in self._downloads:
+            data = await asyncio.to_thread(single_usdc, state.world)
+            self._downloads = {k: v for k, v in self._downloads.items() if k[0] != hosted.id}
+            self._downloads[key] = data
+        return self._downloads[key]
+
+    def _compact_if_due(self, hosted: HostedWorld) -> None:
+        if hosted.edits_since_snapshot < self.config.compact_every:
+            return
+        hosted.edits_since_snapshot = 0
+        task = asyncio.create_task(self._compact(hosted, hosted.state))
+        self._compactions.add(task)
+        task.add_done_callback(self._compactions.discard)
+
+    async def _compact(self, hosted: HostedWorld, state: WorldState) -> None:
+        """Write a USD snapshot; later restarts load it and replay only the edits after it."""
+        directory = self.config.snapshot_dir
+        path = await asyncio.to_thread(save_snapshot, state.world, directory, hosted.id)
+        self.store.save_snapshot(hosted.id, state.version, path)
+        log("snapshot written", world=hosted.id, version=state.version, path=str(path))
+
+    async def drain(self) -> None:
+        """Let running compactions finish (on shutdown)."""
+        if self._compactions:
+            await asyncio.gather(*self._compactions, return_exceptions=True)
+
+    # -- edits --
+
+    async def accept_edit(self, hosted: HostedWorld, body: bytes) -> int:
+        """Check, journal, apply and broadcast one batch; returns its sequence number.
+
+        The batch is journaled (and on disk) before the new state is swapped in and before
+        anyone hears of it, so an acknowledged edit survives a crash."""
+        try:
+            ops = decode_batch(body)
+        except ProtocolError as error:
+            raise EditRejected(400, str(error)) from None
+        async with hosted.lock:
+            state = hosted.state
+            seq = state.version + 1
+            world = apply_operations(state.world, ops).with_changes(version=seq)
+            reject_invalid(world)
+            update = scene.SceneUpdate(hosted.id, seq, seq, ops)
+            try:
+                signed = scene.encode_update(update, self.signing_key)
+            except ValueError as error:
+                raise EditRejected(400, str(error)) from None
+            next_state = await asyncio.to_thread(build_state, world, hosted.images, seq)
+            self.store.append_edit(JournalEntry(hosted.id, seq, body, signed), time.time())
+            self._publish(hosted, next_state)
+            self._allocate(hosted)
+            self.metrics.edits += 1
+            hosted.edits_since_snapshot += 1
+            self._compact_if_due(hosted)
+        self.multicast_update(hosted.id, seq, signed)
+        hosted.broadcast(signed)
+        log("edit accepted", world=hosted.id, seq=seq, ops=len(ops), bytes=len(body))
+        return seq
+
+    def multicast_update(self, world_id: str, seq: int, signed: bytes) -> None:
+        """Send a signed update to the world's update group, as scene fragments; a lost one
+        is repaired by receivers over HTTP, so a send failure is logged, not fatal."""
+        channel = self.allocator.update_channel(world_id)
+        for datagram in scene.fragment_update(signed, seq):
+            try:
+                self.sender.sendto(datagram, (channel.group, channel.port))
+            except OSError as error:
+                log("update multicast failed", world=world_id, seq=seq, error=str(error))
+                return
+
+    def updates_since(self, world_id: str, since: int) -> list[JournalEntry]:
+        return self.store.edits_since(world_id, since)

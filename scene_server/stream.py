@@ -1,0 +1,142 @@
+"""The progressive stream: one WebSocket per client, chunks pushed in visibility order.
+
+The client sends `Hello` (which world, the chunk ids it holds) and `PoseUpdate`s whenever it
+moves. Whenever the pose changes the server asks the scheduler again and carries on down the
+new order, so turning round re-prioritises at once. When everything is sent it says `Done`, and
+the socket then carries live signed scene updates (`UpdateFrame`); a world edit restarts the
+scheduler for whatever chunks the edit created.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+
+from aiohttp import WSMsgType, web
+
+from protocol import scene
+from protocol.errors import ProtocolError
+from scene_server.hosting import HostedWorld
+from scene_server.manifest import chunk_ref
+from scene_server.schedule import ViewPose, schedule
+from scene_server.telemetry import Metrics
+
+UPDATE_QUEUE_DEPTH = 256
+RESYNC = "resync: you fell behind the world's updates; fetch the manifest again"
+
+
+@dataclass
+class Throttle:
+    """A token bucket pacing sends to `rate` bytes per second (0: unlimited)."""
+
+    rate: float
+    _available: float = 0.0
+    _last: float = field(default_factory=time.monotonic)
+
+    async def spend(self, size: int) -> None:
+        if self.rate <= 0:
+            return
+        now = time.monotonic()
+        self._available = min(self._available + (now - self._last) * self.rate, self.rate / 10)
+        self._last = now
+        self._available -= size
+        if self._available < 0:
+            await asyncio.sleep(-self._available / self.rate)
+
+
+def view_pose(pose: scene.PoseUpdate) -> ViewPose:
+    return ViewPose(pose.x, pose.y, math.cos(pose.yaw), math.sin(pose.yaw), pose.fov / 2)
+
+
+class StreamSession:
+    def __init__(
+        self, ws: web.WebSocketResponse, hosted: HostedWorld, metrics: Metrics, rate: float
+    ) -> None:
+        self.ws, self.hosted, self.metrics = ws, hosted, metrics
+        self.throttle = Throttle(rate)
+        self.pose: ViewPose | None = None
+        self.have: set[str] = set()
+        self.moved = asyncio.Event()
+        self.updates: asyncio.Queue = asyncio.Queue(UPDATE_QUEUE_DEPTH)
+
+    async def run(self) -> None:
+        self.hosted.listeners.add(self.updates)
+        reader = asyncio.create_task(self._read())
+        try:
+            await self._send_loop(reader)
+        finally:
+            self.hosted.listeners.discard(self.updates)
+            reader.cancel()
+
+    async def _read(self) -> None:
+        async for message in self.ws:
+            if message.type != WSMsgType.TEXT:
+                await self._refuse("clients send text frames only")
+                return
+            try:
+                frame = scene.decode_client_frame(message.data)
+            except ProtocolError as error:
+                await self._refuse(str(error))
+                return
+            if isinstance(frame, scene.Hello):
+                self.have.update(frame.have)
+            else:
+                self.pose = view_pose(frame)
+            self.moved.set()
+
+    async def _refuse(self, problem: str) -> None:
+        await self.ws.send_str(scene.encode_text_frame(scene.Error(problem[:4000])))
+        await self.ws.close(code=1008)
+
+    async def _send_loop(self, reader: asyncio.Task) -> None:
+        complete_version = None
+        while not reader.done():
+            await self._flush_updates()
+            if self.pose is None or complete_version == self.hosted.state.version:
+                await self._wait(reader)
+                continue
+            self.moved.clear()
+            state = self.hosted.state
+            for chunk_id in schedule(self.pose, state.compiled, state.packed, self.have):
+                await self._send_chunk(state, chunk_id)
+                await self._flush_updates()
+                if self.moved.is_set() or reader.done():
+                    break
+            else:
+                complete_version = state.version
+                await self.ws.send_str(scene.encode_text_frame(scene.Done(state.version)))
+
+    async def _wait(self, reader: asyncio.Task) -> None:
+        waits = [asyncio.create_task(self.moved.wait()), asyncio.create_task(self.updates.get())]
+        done, pending = await asyncio.wait([*waits, reader], return_when=asyncio.FIRST_COMPLETED)
+        for task in pending:
+            if task is not reader:
+                task.cancel()
+        if waits[1] in done:
+            await self._send_update(waits[1].result())
+        self.moved.clear()
+
+    async def _flush_updates(self) -> None:
+        while not self.updates.empty():
+            await self._send_update(self.updates.get_nowait())
+
+    async def _send_update(self, update: bytes | None) -> None:
+        if update is None:  # we fell behind: the client must fetch a fresh manifest
+            await self.ws.send_str(scene.encode_text_frame(scene.Error(RESYNC)))
+            self.hosted.listeners.add(self.updates)
+            return
+        await self._send(scene.encode_binary_frame(scene.UpdateFrame(update)))
+
+    async def _send_chunk(self, state, chunk_id: str) -> None:
+        chunk = state.packed.chunks[chunk_id]
+        frame = scene.Chunk(chunk_ref(state.world, chunk), chunk.data)
+        await self._send(scene.encode_binary_frame(frame))
+        self.have.add(chunk_id)
+        self.metrics.chunks_served += 1
+
+    async def _send(self, frame: bytes) -> None:
+        await self.throttle.spend(len(frame))
+        await self.ws.send_bytes(frame)
+        self.metrics.bytes_sent += len(frame)
