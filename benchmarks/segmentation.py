@@ -26,15 +26,16 @@ PWC (percentage of wrong classifications); subtractors' shadow label (127) count
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from client.video.capture import FrameSize, OpenCVSource, fit_to_size, luma_from_bgr
+from client.video.capture import FrameSize, OpenCVSource, luma_from_bgr
 from client.video.segmentation import (
     ColourMetric,
     MedianFilter,
@@ -46,6 +47,9 @@ from client.video.segmentation import (
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
 PRIMING_VIEWS = 30
 NOISE_LEVELS = (2.0, 8.0, 16.0)
+# Chosen before measuring: a background time constant of 20 frames.
+DRIFT_RATE = 0.05
+SWEEP = (8, 12, 16, 20, 24, 32, 40)
 
 
 @dataclass(frozen=True)
@@ -210,6 +214,10 @@ OURS = {
     "ours-luma-multires": SegmenterConfig(multiresolution=True),
     "ours-uv-exact": SegmenterConfig(metric=ColourMetric.UV),
     "ours-normchroma-exact": SegmenterConfig(metric=ColourMetric.NORMALISED_CHROMA),
+    "ours-luma-drift": SegmenterConfig(drift_rate=DRIFT_RATE),
+    "ours-normchroma-drift": SegmenterConfig(
+        metric=ColourMetric.NORMALISED_CHROMA, drift_rate=DRIFT_RATE
+    ),
 }
 OURS_DEFAULT = "ours-luma-exact"
 PEERS: dict[str, tuple[Callable[[], cv2.BackgroundSubtractor], bool]] = {
@@ -230,8 +238,8 @@ def run_method(sequence: Sequence, name: str, method: OursMethod | PeerMethod) -
     masks = [method.apply(frame) for frame in sequence.frames]
     elapsed = time.perf_counter() - start
     fps = len(masks) / elapsed
-    if isinstance(method, OursMethod):
-        # Stateless per frame (no drift): time a few more passes for a steadier figure.
+    if isinstance(method, OursMethod) and method.segmenter.config.drift_rate == 0:
+        # Stateless per frame: time a few more passes for a steadier figure.
         passes = []
         for _ in range(5):
             start = time.perf_counter()
@@ -275,18 +283,40 @@ class Verdict:
     peer: str
     peer_f: float
     speedup: float
+    best_ours: str
+    best_ours_f: float
 
 
 def verdict(rows: list[Row]) -> Verdict:
     ours = next(row for row in rows if row.method == OURS_DEFAULT)
     best = max((row for row in rows if row.peer), key=lambda row: row.scores.f_measure)
+    best_ours = max((row for row in rows if not row.peer), key=lambda row: row.scores.f_measure)
     return Verdict(
         rows[0].sequence,
         ours.scores.f_measure,
         best.method,
         best.scores.f_measure,
         ours.fps / best.fps,
+        best_ours.method,
+        best_ours.scores.f_measure,
     )
+
+
+def threshold_sweep(sequence: Sequence) -> None:
+    """Ours at fixed thresholds: the ceiling a user could reach with the visibility control.
+
+    The best of these is tuned on the ground truth, so it is no fair claim; it shows how much
+    of the gap to the peers is the automatic threshold.
+    """
+    print(f"  threshold sweep on {sequence.name} (tuned on ground truth, information only):")
+    for name in (OURS_DEFAULT, "ours-normchroma-exact", "ours-normchroma-drift"):
+        figures = []
+        for threshold in SWEEP:
+            segmenter = Segmenter(replace(OURS[name], threshold=threshold))
+            segmenter.capture_background(sequence.views[0])
+            masks = [segmenter.segment(frame) for frame in sequence.frames]
+            figures.append(f"t{threshold}:{pooled_scores(masks, sequence.truth).f_measure:.3f}")
+        print(f"    {name:24s} " + " ".join(figures))
 
 
 def carphone_check(frames: list[np.ndarray], person: list[np.ndarray]) -> None:
@@ -294,12 +324,16 @@ def carphone_check(frames: list[np.ndarray], person: list[np.ndarray]) -> None:
     grey = [luma_from_bgr(frame).astype(np.float32) for frame in frames]
     left = slice(0, 40)  # the car interior beside the speaker
     shifts = [
-        np.hypot(*cv2.phaseCorrelate(a[:, left], b[:, left])[0]) for a, b in zip(grey, grey[1:])
+        np.hypot(*cv2.phaseCorrelate(a[:, left], b[:, left])[0])
+        for a, b in itertools.pairwise(grey)
     ]
     median_frame = np.median(np.stack(grey), axis=0)
     background = [1 - p for p in person]
     moving = np.mean(
-        [np.mean(np.abs(g - median_frame)[b == 1] > 25) for g, b in zip(grey, background)]
+        [
+            np.mean(np.abs(g - median_frame)[b == 1] > 25)
+            for g, b in zip(grey, background, strict=True)
+        ]
     )
     always_person = np.mean(np.all(np.stack(person) == 1, axis=0))
     print("\ncarphone (not scored)")
@@ -342,6 +376,8 @@ def main() -> None:
     for sequence in sequences:
         rows = run_sequence(sequence)
         print_rows(rows)
+        if not sequence.name.startswith("synthetic"):
+            threshold_sweep(sequence)
         verdicts.append(verdict(rows))
 
     mediapipe_fps = float("nan")
@@ -355,16 +391,18 @@ def main() -> None:
         print(
             f"  {v.sequence:14s} ours F {v.ours_f:.3f}  best peer {v.peer} F {v.peer_f:.3f}"
             f"  F ratio {v.ours_f / v.peer_f:.3f}  speed ratio {v.speedup:.1f}x"
+            f"  (best of our variants, picked after the fact: {v.best_ours} F {v.best_ours_f:.3f})"
         )
     ours_fps = min(
         run_method(seq, OURS_DEFAULT, OursMethod(OURS[OURS_DEFAULT])).fps for seq in sequences
     )
-    f_met = all(v.ours_f >= v.peer_f for v in verdicts)
-    speed_met = all(v.speedup >= 5 for v in verdicts)
+    f_wins = sum(v.ours_f >= v.peer_f for v in verdicts)
+    speed_wins = sum(v.speedup >= 5 for v in verdicts)
+    f_met, speed_met = f_wins == len(verdicts), speed_wins == len(verdicts)
     print(
-        f"SUMMARY segmentation 160x120: F>=best peer on {sum(v.ours_f >= v.peer_f for v in verdicts)}"
+        f"SUMMARY segmentation 160x120: F>=best peer on {f_wins}"
         f"/{len(verdicts)} static sequences ({'met' if f_met else 'NOT met'}), speed >= 5x best"
-        f" peer on {sum(v.speedup >= 5 for v in verdicts)}/{len(verdicts)}"
+        f" peer on {speed_wins}/{len(verdicts)}"
         f" ({'met' if speed_met else 'NOT met'}), min speedup"
         f" {min(v.speedup for v in verdicts):.1f}x, ours {ours_fps:.0f} fps"
         f" ({'met' if ours_fps >= 5000 else 'NOT met'} >= 5000), MediaPipe {mediapipe_fps:.0f} fps"

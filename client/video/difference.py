@@ -15,6 +15,8 @@ from numba import njit
 NORMALISED_CHROMA_SCALE = 128.0
 # Luma floor for normalised chroma: below it U/Y amplifies sensor noise without bound.
 NORMALISED_CHROMA_MIN_LUMA = 16.0
+# Darkest a shadow may make the background, as a luma ratio (MOG2's default shadow tau).
+SHADOW_MIN_RATIO = 0.5
 # The codec's square size; the coarse level of multiresolution differencing works on it.
 BLOCK = 8
 
@@ -55,9 +57,12 @@ def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """max(|dY|, scale * |d(U/Y, V/Y)|) per pixel over YUV planes (U, V offset by 128).
+    """Shading-tolerant distance over YUV planes (U, V offset by 128).
 
-    Dividing chroma by luma makes it insensitive to shading and soft shadows.
+    Darkening a colour by a factor a scales Y, U - 128 and V - 128 alike, so (U/Y, V/Y) stays
+    put under shadows. A pixel darker than the background by a factor in [SHADOW_MIN_RATIO, 1)
+    may be shadow: only its normalised chroma counts. Any other pixel counts its luma
+    difference too, so grey-on-grey figures and highlights are still seen.
     """
     height, width = frame.shape[:2]
     out = np.empty((height, width), np.uint8)
@@ -74,7 +79,9 @@ def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.
                 background[y, x, 2] - 128.0
             ) / scale_b
             chroma = NORMALISED_CHROMA_SCALE * np.sqrt(d_u * d_u + d_v * d_v)
-            out[y, x] = _saturate(max(abs(luma - luma_b), chroma))
+            shading = SHADOW_MIN_RATIO * luma_b <= luma < luma_b
+            d_luma = 0.0 if shading else abs(luma - luma_b)
+            out[y, x] = _saturate(max(d_luma, chroma))
     return out
 
 
@@ -142,12 +149,17 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
 
 @njit(cache=True, nogil=True)
 def drift_background(
-    background: np.ndarray, frame: np.ndarray, mask: np.ndarray, rate: float
+    background: np.ndarray, frame: np.ndarray, mask: np.ndarray, rate: float, luma_limit: float
 ) -> None:
-    """Running average, in place, of the background pixels the mask calls background."""
+    """Running average, in place, of background pixels: those the mask calls background and
+    whose luma (plane 0) is within luma_limit of the background's.
+
+    The luma condition keeps shading-tolerant metrics from learning shadows into the
+    background; slow drift never moves a pixel that far in one frame.
+    """
     height, width, channels = background.shape
     for y in range(height):
         for x in range(width):
-            if mask[y, x] == 0:
+            if mask[y, x] == 0 and abs(frame[y, x, 0] - background[y, x, 0]) <= luma_limit:
                 for c in range(channels):
                     background[y, x, c] += rate * (np.float32(frame[y, x, c]) - background[y, x, c])

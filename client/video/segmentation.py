@@ -102,7 +102,9 @@ class Segmenter:
             packed = _MEDIAN[self.config.median](packed)
         mask = median.unpack_mask(packed)
         if self.config.drift_rate > 0:
-            difference.drift_background(self._background, planes, mask, self.config.drift_rate)
+            difference.drift_background(
+                self._background, planes, mask, self.config.drift_rate, self.config.threshold
+            )
         return mask
 
     def _planes(self, image: np.ndarray) -> np.ndarray:

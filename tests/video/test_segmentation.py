@@ -146,6 +146,29 @@ def test_colour_metrics_see_an_isoluminant_figure(metric: ColourMetric, detects:
     assert np.array_equal(mask, truth) if detects else not mask.any()
 
 
+@pytest.mark.parametrize(
+    ("factor", "metric", "detects"),
+    [
+        (0.7, ColourMetric.LUMA, True),
+        (0.7, ColourMetric.NORMALISED_CHROMA, False),  # a shadow: chroma over luma unchanged
+        (0.35, ColourMetric.NORMALISED_CHROMA, True),  # darker than any shadow band allows
+    ],
+)
+def test_normalised_chroma_ignores_shadows_but_not_dark_figures(
+    factor: float, metric: ColourMetric, detects: bool
+) -> None:
+    # Scaling BGR by a scales Y, U - 128 and V - 128 by a (YUV is linear with a 128 offset),
+    # so U/Y and V/Y stay put; the luma drop is 30% (0.7) or 65% (0.35) of about 140 levels.
+    background = np.empty((32, 32, 3), np.uint8)
+    background[:] = (60, 120, 200)
+    frame = background.copy()
+    frame[8:24, 8:24] = np.rint(np.array((60, 120, 200)) * factor).astype(np.uint8)
+    segmenter = Segmenter(SegmenterConfig(metric=metric, median=MedianFilter.NONE))
+    segmenter.capture_background(background)
+    mask = segmenter.segment(frame)
+    assert mask[8:24, 8:24].all() if detects else not mask.any()
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.integers(0, 40), st.integers(0, 40), st.integers(24, 40), st.integers(24, 40))
 def test_multiresolution_matches_pixel_thresholding_on_clean_large_figures(
@@ -221,6 +244,22 @@ def test_drift_leaves_background_under_the_figure_alone() -> None:
     for _ in range(10):
         segmenter.segment(frame)
     assert np.all(segmenter.background[4:12, 4:12, 0] == 100)
+
+
+def test_drift_does_not_learn_shadows_the_metric_tolerates() -> None:
+    # A 0.7 shadow on luma ~140 drops it ~42 levels: background to normalised chroma, but
+    # beyond the threshold (24) in luma, so drift must leave it out of the average.
+    background = np.empty((16, 16, 3), np.uint8)
+    background[:] = (60, 120, 200)
+    shadowed = background.copy()
+    shadowed[4:12, 4:12] = np.rint(np.array((60, 120, 200)) * 0.7).astype(np.uint8)
+    config = SegmenterConfig(metric=ColourMetric.NORMALISED_CHROMA, drift_rate=0.5)
+    segmenter = Segmenter(config)
+    segmenter.capture_background(background)
+    for _ in range(10):
+        assert not segmenter.segment(shadowed).any()
+    luma = cv2.cvtColor(background, cv2.COLOR_BGR2YUV)[..., 0]
+    assert np.array_equal(segmenter.background[..., 0], luma.astype(np.float32))
 
 
 def test_threshold_from_noise_tracks_the_noise() -> None:
