@@ -23,6 +23,7 @@ from protocol.errors import ProtocolError, check_size
 
 MAGIC = b"CH"
 VERSION = 1
+PORT_OFFSET = 4  # chat shares the pose RTP port (base + 4); see `is_chat`
 MAX_TEXT_BYTES = 1000
 MAX_SESSION_ENTRIES = 100
 MAX_DATAGRAM_BYTES = 8 + 10 + MAX_TEXT_BYTES
@@ -68,6 +69,12 @@ class Session:
 
 
 Datagram = Data | Request | Session
+
+
+def is_chat(datagram: bytes) -> bool:
+    """Tell chat from RTP/RTCP on a shared port: RTP version 2 puts 0b10 in the top bits of
+    byte 0, chat's magic "C" (0x43) puts 0b01 there."""
+    return datagram[:2] == MAGIC
 
 
 def encode_text(text: str) -> bytes:

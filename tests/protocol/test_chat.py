@@ -286,3 +286,10 @@ def test_valid_vectors_both_ways(vector: dict) -> None:
 def test_invalid_vectors_are_refused(vector: dict) -> None:
     with pytest.raises(ProtocolError):
         chat.decode_datagram(bytes.fromhex(vector["hex"]))
+
+
+def test_chat_and_rtp_are_told_apart_on_a_shared_port() -> None:
+    rtp_version_2 = bytes([0x80, 97]) + bytes(10)
+    assert chat.is_chat(chat.encode_datagram(Request(1, 2, 3)))
+    assert not chat.is_chat(rtp_version_2)
+    assert not chat.is_chat(rtp_version_2[:1])
