@@ -53,7 +53,7 @@ import enum
 import ipaddress
 import re
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -78,13 +78,27 @@ from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
 
 UNITS_PER_METRE = 32.0
 VERTEX_MERGE_DISTANCE = 0.5  # map units
-DOOR_SPECIALS = frozenset({1, 26, 27, 28, 31, 32, 33, 34, 46, 117, 118})
+# Line specials that open the sector behind the line when used (EV_VerticalDoor).
+DOOR_SPECIALS = frozenset({1, 26, 27, 28, 31, 32, 33, 34, 117, 118})
+# Line specials that open or raise the doors of the sectors tagged like the line.
+REMOTE_DOOR_SPECIALS = frozenset(
+    {2, 4, 29, 46, 61, 63, 86, 90, 99, 103, 105, 106, 108, 109, 111, 112, 114, 115}
+    | {133, 134, 135, 136, 137}
+)
+DOOR_GAP = 4  # map units: an open Doom door stops this far below its lowest neighbour ceiling
 PLAYER_STARTS = frozenset({1, 2, 3, 4, 11})
 ML_BLOCKING = 0x0001
 SKY_FLAT = "F_SKY1"
 NO_TEXTURE = "-"
 FLAT_SUFFIX = "_FLAT"
 DEFAULT_ABSORPTION = 0.6  # as the builder's rooms
+SIDE_NAME_DTYPE = np.dtype(
+    [
+        (f"{side}_{part}", "S8")
+        for side in ("front", "back")
+        for part in ("upper", "middle", "lower")
+    ]
+)
 BASE_GROUP = "239.255.1.0"
 BASE_PORT = 50000
 
@@ -97,6 +111,9 @@ class RepairKind(enum.StrEnum):
     FLIPPED_LINE = "linedef with only a left side flipped"  # elements: the linedef
     NO_SIDEDEF_LINE = "linedef without sidedefs dropped"  # elements: the linedef
     EMPTY_SECTOR = "sector without linedefs dropped"  # elements: the sector
+    OPENED_DOOR = "closed door opened"  # elements: the sector
+    SOLID_SECTOR = "sector with no height made solid"  # elements: the sector
+    LINE_IN_SOLID = "linedef between solid sectors dropped"  # elements: the linedef
     UNCLOSED_SECTOR = "unclosed sector (not repaired)"  # elements: sector, open vertices
     MISSING_TEXTURE = "texture missing from the WAD (not repaired)"  # elements: none
     START_OUTSIDE = "player start outside every sector (not repaired)"  # elements: thing
@@ -117,6 +134,7 @@ _LINE_DROPS = frozenset(
         RepairKind.DUPLICATE_LINE,
         RepairKind.SELF_REFERENCING_LINE,
         RepairKind.NO_SIDEDEF_LINE,
+        RepairKind.LINE_IN_SOLID,
     }
 )
 
@@ -158,6 +176,12 @@ class _Lines:
     v1: np.ndarray
     right: np.ndarray
     left: np.ndarray  # NO_SIDEDEF for one-sided lines
+    front: np.ndarray  # Doom sector of the right side
+    back: np.ndarray  # Doom sector of the left side, or -1
+    middle: np.ndarray  # S8 name of the front middle texture
+
+    def subset(self, rows: np.ndarray) -> _Lines:
+        return _Lines(*(getattr(self, f.name)[rows] for f in fields(self)))
 
 
 class _Report:
@@ -191,27 +215,29 @@ def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomM
     _check_references(lumps, where)
     report = _Report(lumps, scale)
     lines = _repaired_lines(lumps, report)
-    front = lumps.sidedefs["sector"][lines.right].astype(np.int64)
+    ceiling, solid = _sector_heights(lumps, lines, report)
+    lines = _seal_solid_sectors(lines, lumps, ceiling, solid, report)
     two_sided = lines.left != NO_SIDEDEF
-    left_sector = lumps.sidedefs["sector"][_present(lines.left)].astype(np.int64)
-    back = np.where(two_sided, left_sector, -1)
-    sector_of_room, room_of_sector = _kept_sectors(lumps, front, back, report)
+    sector_of_room, room_of_sector = _kept_sectors(lumps, lines, solid, report)
     vertex_ids, inverse = np.unique(np.concatenate([lines.v0, lines.v1]), return_inverse=True)
     v0, v1 = np.split(inverse, 2)
     vertices = np.zeros(len(vertex_ids), VERTEX_DTYPE)
     vertices["x"] = lumps.vertexes["x"][vertex_ids] / scale
     vertices["y"] = lumps.vertexes["y"][vertex_ids] / scale
-    names = _TextureNames.of(wad, lumps, lines, sector_of_room, report)
+    side_names = _side_names(lumps, lines)
+    names = _TextureNames.of(wad, lumps, side_names, sector_of_room, report)
 
     walls = empty(WALL_DTYPE, len(lines.ids))
     walls["v0"], walls["v1"] = v0, v1
-    walls["front"] = room_of_sector[front]
-    walls["back"] = np.where(two_sided, room_of_sector[np.maximum(back, 0)], NO_INDEX)
+    walls["front"] = room_of_sector[lines.front]
+    walls["back"] = np.where(two_sided, room_of_sector[np.maximum(lines.back, 0)], NO_INDEX)
     walls["flags"] = _wall_flags(lumps.linedefs[lines.ids], two_sided)
-    _side_columns(walls, "front", lumps.sidedefs[lines.right], names, scale, two_sided)
-    left = lumps.sidedefs[_present(lines.left)]
-    _side_columns(walls, "back", left, names, scale, two_sided, only=two_sided)
-    rooms, channels = _rooms(lumps.sectors[sector_of_room], names, scale, where)
+    for column in SIDE_NAME_DTYPE.names:
+        walls[column] = names.wall_indices(side_names[column])
+    _side_offsets(walls, "front", lumps.sidedefs[lines.right], scale, np.ones_like(two_sided))
+    _side_offsets(walls, "back", lumps.sidedefs[_present(lines.left)], scale, two_sided)
+    sectors = lumps.sectors[sector_of_room]
+    rooms, channels = _rooms(sectors, ceiling[sector_of_room], names, scale, where)
     _report_unclosed(walls, vertex_ids, sector_of_room, report)
     world = World(
         vertices=vertices,
@@ -293,7 +319,84 @@ def _repaired_lines(lumps: MapLumps, report: _Report) -> _Lines:
     _report_self_referencing(np.flatnonzero(self_ref), lumps, report)
     keep = ~(no_side | zero | self_ref)
     keep &= ~_duplicates(v0, v1, keep, report)
-    return _Lines(ids[keep], v0[keep], v1[keep], right[keep], left[keep])
+    right, left = right[keep], left[keep]
+    front = sidedefs["sector"][right].astype(np.int64)
+    back = np.where(left != NO_SIDEDEF, sidedefs["sector"][_present(left)].astype(np.int64), -1)
+    middle = sidedefs["middle"][right]
+    return _Lines(ids[keep], v0[keep], v1[keep], right, left, front, back, middle)
+
+
+def _sector_heights(
+    lumps: MapLumps, lines: _Lines, report: _Report
+) -> tuple[np.ndarray, np.ndarray]:
+    """(each sector's ceiling with its closed doors open, the sectors still without height).
+
+    A door sector starts with its ceiling on its floor; used, it rises to DOOR_GAP below the
+    lowest ceiling around it (P_FindLowestCeilingSurrounding). We open every door, manual or
+    remote, so that the world can be walked."""
+    floor = lumps.sectors["floor"].astype(np.int64)
+    ceiling = lumps.sectors["ceiling"].astype(np.int64)
+    portal = lines.back >= 0
+    lowest = np.full(len(ceiling), np.iinfo(np.int64).max)
+    np.minimum.at(lowest, lines.front[portal], ceiling[lines.back[portal]])
+    np.minimum.at(lowest, lines.back[portal], ceiling[lines.front[portal]])
+    specials = lumps.linedefs["special"][lines.ids]
+    door = np.zeros(len(ceiling), bool)
+    door[lines.back[portal & np.isin(specials, list(DOOR_SPECIALS))]] = True
+    tags = lumps.linedefs["tag"][lines.ids][np.isin(specials, list(REMOTE_DOOR_SPECIALS))]
+    door |= np.isin(lumps.sectors["tag"], tags[tags != 0])
+    opened = door & (floor >= ceiling) & (lowest - DOOR_GAP > floor)
+    ceiling = np.where(opened, lowest - DOOR_GAP, ceiling)
+    touched = np.zeros(len(ceiling), bool)
+    touched[lines.front] = touched[lines.back[portal]] = True
+    solid = touched & (floor >= ceiling)
+    for kind, sectors in ((RepairKind.OPENED_DOOR, opened), (RepairKind.SOLID_SECTOR, solid)):
+        for sector in np.flatnonzero(sectors).tolist():
+            line = int(np.flatnonzero((lines.front == sector) | (lines.back == sector))[0])
+            note = f"floor {floor[sector]}, ceiling {lumps.sectors['ceiling'][sector]} units"
+            report.add(Repair(kind, (sector,), report.at_line(int(lines.ids[line])), note))
+    return ceiling, solid
+
+
+def _seal_solid_sectors(
+    lines: _Lines, lumps: MapLumps, ceiling: np.ndarray, solid: np.ndarray, report: _Report
+) -> _Lines:
+    """Remove solid sectors: a line between one and a room becomes a one-sided wall of the
+    room, showing the part of the room's side that faced it; a line with no room is dropped.
+    """
+    front_solid = solid[lines.front]
+    back_solid = np.where(lines.back >= 0, solid[np.maximum(lines.back, 0)], True)
+    dropped = front_solid & back_solid
+    report.lines(RepairKind.LINE_IN_SOLID, lines.ids[dropped])
+    flip = front_solid & ~back_solid
+    sealed = flip | (~front_solid & (lines.back >= 0) & back_solid)
+    room = np.where(flip, lines.back, lines.front)
+    wall = np.where(flip, lines.front, np.maximum(lines.back, 0))
+    floor = lumps.sectors["floor"].astype(np.int64)
+    right = np.where(flip, lines.left, lines.right)
+    side = lumps.sidedefs[right]
+    # The solid sector hides the room's lower part up to its floor and upper part down
+    # from its ceiling; the larger one's texture becomes the wall's face.
+    lower_shown = np.clip(floor[wall] - floor[room], 0, None)
+    upper_shown = np.clip(ceiling[room] - ceiling[wall], 0, None)
+    first, second = (np.where(lower_shown >= upper_shown, side[a], side[b]) for a, b in
+                     (("lower", "upper"), ("upper", "lower")))  # fmt: skip
+    face = np.where(_named(first), first, np.where(_named(second), second, side["middle"]))
+    sealed_lines = _Lines(
+        lines.ids,
+        np.where(flip, lines.v1, lines.v0),
+        np.where(flip, lines.v0, lines.v1),
+        right,
+        np.where(sealed, NO_SIDEDEF, lines.left),
+        room,
+        np.where(sealed, -1, lines.back),
+        np.where(sealed, face, lines.middle),
+    )
+    return sealed_lines.subset(~dropped)
+
+
+def _named(raw_names: np.ndarray) -> np.ndarray:
+    return (raw_names != b"") & (raw_names != NO_TEXTURE.encode())
 
 
 def _report_self_referencing(lines: np.ndarray, lumps: MapLumps, report: _Report) -> None:
@@ -320,13 +423,13 @@ def _duplicates(v0: np.ndarray, v1: np.ndarray, keep: np.ndarray, report: _Repor
 
 
 def _kept_sectors(
-    lumps: MapLumps, front: np.ndarray, back: np.ndarray, report: _Report
+    lumps: MapLumps, lines: _Lines, solid: np.ndarray, report: _Report
 ) -> tuple[np.ndarray, np.ndarray]:
     """(Doom sector of each room, room of each Doom sector or NO_INDEX)."""
     touched = np.zeros(len(lumps.sectors), bool)
-    touched[front] = True
-    touched[back[back >= 0]] = True
-    for sector in np.flatnonzero(~touched).tolist():
+    touched[lines.front] = True
+    touched[lines.back[lines.back >= 0]] = True
+    for sector in np.flatnonzero(~touched & ~solid).tolist():
         report.add(Repair(RepairKind.EMPTY_SECTOR, (sector,), (0.0, 0.0), "no location"))
     sector_of_room = np.flatnonzero(touched)
     room_of_sector = np.full(len(lumps.sectors), NO_INDEX, np.int32)
@@ -349,10 +452,9 @@ class _TextureNames:
     flat_names: tuple[str, ...]  # the world's names for `flats`
 
     @classmethod
-    def of(cls, wad: Wad, lumps: MapLumps, lines: _Lines, sector_of_room, report: _Report):
+    def of(cls, wad: Wad, lumps: MapLumps, side_names, sector_of_room, report: _Report):
         library = wad.library
-        sides = lumps.sidedefs[np.concatenate([lines.right, lines.left[lines.left != NO_SIDEDEF]])]
-        wall_names = _names(np.concatenate([sides["upper"], sides["middle"], sides["lower"]]))
+        wall_names = _names(np.concatenate([side_names[c] for c in SIDE_NAME_DTYPE.names]))
         sectors = lumps.sectors[sector_of_room]
         flats = _names(np.concatenate([sectors["floor_flat"], sectors["ceiling_flat"]]))
         walls = tuple(n for n in wall_names if n not in ("", NO_TEXTURE))
@@ -386,35 +488,36 @@ def _names(raw: np.ndarray) -> tuple[str, ...]:
     return tuple(sorted({lump_name(bytes(n)) for n in np.unique(raw)}))
 
 
-def _side_columns(
-    walls: np.ndarray,
-    side: str,
-    sidedefs: np.ndarray,
-    names: _TextureNames,
-    scale: float,
-    two_sided: np.ndarray,
-    only: np.ndarray | None = None,
-) -> None:
-    """Fill one side's texture and offset columns; `only` limits the rows that have the side."""
-    rows = np.ones(len(walls), bool) if only is None else only
+def _side_names(lumps: MapLumps, lines: _Lines) -> np.ndarray:
+    """The texture name each wall side shows (S8, "-" for none). One-sided walls show only
+    their middle, as in Doom."""
+    two_sided = lines.left != NO_SIDEDEF
+    front, back = lumps.sidedefs[lines.right], lumps.sidedefs[_present(lines.left)]
+    names = np.full(len(lines.ids), NO_TEXTURE.encode(), SIDE_NAME_DTYPE)
+    names["front_middle"] = lines.middle
+    for part in ("upper", "lower"):
+        names[f"front_{part}"] = np.where(two_sided, front[part], names[f"front_{part}"])
     for part in ("upper", "middle", "lower"):
-        indices = names.wall_indices(sidedefs[part])
-        if part != "middle":
-            indices = np.where(two_sided, indices, NO_INDEX)  # Doom draws only mid on one side
-        walls[f"{side}_{part}"] = np.where(rows, indices, NO_INDEX)
-    walls[f"{side}_xoff"] = np.where(rows, sidedefs["xoff"] / scale, 0.0)
-    walls[f"{side}_yoff"] = np.where(rows, sidedefs["yoff"] / scale, 0.0)
+        names[f"back_{part}"] = np.where(two_sided, back[part], names[f"back_{part}"])
+    return names
+
+
+def _side_offsets(
+    walls: np.ndarray, side: str, sidedefs: np.ndarray, scale: float, present: np.ndarray
+) -> None:
+    walls[f"{side}_xoff"] = np.where(present, sidedefs["xoff"] / scale, 0.0)
+    walls[f"{side}_yoff"] = np.where(present, sidedefs["yoff"] / scale, 0.0)
 
 
 def _rooms(
-    sectors: np.ndarray, names: _TextureNames, scale: float, where: str
+    sectors: np.ndarray, ceiling: np.ndarray, names: _TextureNames, scale: float, where: str
 ) -> tuple[np.ndarray, tuple[Channel, ...]]:
     first_group = int(ipaddress.IPv4Address(BASE_GROUP)) + 1
     if first_group + len(sectors) > int(ipaddress.IPv4Address("239.255.255.255")):
         raise WorldError(where, f"has {len(sectors)} sectors, more than 239.255/16 has groups")
     rooms = empty(ROOM_DTYPE, len(sectors))
     rooms["floor"] = sectors["floor"] / scale
-    rooms["ceiling"] = sectors["ceiling"] / scale
+    rooms["ceiling"] = ceiling / scale
     rooms["floor_tex"] = names.flat_indices(sectors["floor_flat"])
     rooms["ceiling_tex"] = names.flat_indices(sectors["ceiling_flat"])
     rooms["light"] = np.clip(sectors["light"] / 255.0, 0.0, 1.0)

@@ -14,7 +14,7 @@ counts without a bound.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -89,6 +89,8 @@ PICTURE_HEADER_DTYPE = np.dtype(
 NO_SIDEDEF = 0xFFFF
 FLAT_SIZE = 64
 TRANSPARENT = -1  # palette index of a texel no patch covers
+# Doom's largest real textures and patches are 1024 texels a side; past this it is corruption.
+MAX_IMAGE_SIZE = 4096
 
 # The lumps that follow a map marker, in order; the first five are the map itself.
 MAP_LUMP_NAMES = (
@@ -307,6 +309,7 @@ class TextureLibrary:
     wad: Wad
     patch_names: tuple[str, ...]
     textures: Mapping[str, TextureDef]
+    decoded: dict[str, np.ndarray] = field(default_factory=dict, repr=False)  # patch cache
 
     def wall_texture(self, name: str) -> np.ndarray:
         """The composited wall texture as (height, width, 3) RGB; uncovered texels are black
@@ -327,10 +330,13 @@ class TextureLibrary:
         if not 0 <= number < len(self.patch_names):
             raise WorldError(where, f"uses patch {number} of {len(self.patch_names)} in PNAMES")
         name = self.patch_names[number]
-        index = self.wad.patches.get(name, self.wad.index(name))
-        if index < 0:
-            raise WorldError(where, f"uses patch {name}, which the WAD does not have")
-        return decode_picture(self.wad.lump(index), f"{self.wad.where} {name}")
+        if name not in self.decoded:
+            index = self.wad.patches.get(name)
+            index = self.wad.index(name) if index is None else index
+            if index < 0:
+                raise WorldError(where, f"uses patch {name}, which the WAD does not have")
+            self.decoded[name] = decode_picture(self.wad.lump(index), f"{self.wad.where} {name}")
+        return self.decoded[name]
 
     def flat(self, name: str) -> np.ndarray:
         """A 64x64 flat as RGB."""
@@ -373,7 +379,7 @@ def _texture_defs(lump: bytes, where: str) -> list[TextureDef]:
         end = offset + header_size + patches * placement_size
         if patches < 0 or end > len(lump):
             raise WorldError(where, f"texture {name} claims {patches} patches past the lump end")
-        if header["width"] <= 0 or header["height"] <= 0:
+        if not (0 < header["width"] <= MAX_IMAGE_SIZE and 0 < header["height"] <= MAX_IMAGE_SIZE):
             raise WorldError(where, f"texture {name} is {header['width']}x{header['height']}")
         placements = np.frombuffer(lump, PATCH_PLACEMENT_DTYPE, patches, offset + header_size)
         defs.append(TextureDef(name, int(header["width"]), int(header["height"]), placements))
@@ -402,7 +408,9 @@ def decode_picture(lump: bytes, where: str) -> np.ndarray:
         raise WorldError(where, f"picture is {len(lump)} bytes, too short for its header")
     header = np.frombuffer(lump, PICTURE_HEADER_DTYPE, 1)[0]
     width, height = int(header["width"]), int(header["height"])
-    if width == 0 or height == 0 or header_size + 4 * width > len(lump):
+    if not (0 < width <= MAX_IMAGE_SIZE and 0 < height <= MAX_IMAGE_SIZE):
+        raise WorldError(where, f"picture is {width}x{height}, not 1 to {MAX_IMAGE_SIZE} a side")
+    if header_size + 4 * width > len(lump):
         raise WorldError(where, f"picture of {width}x{height} does not fit in {len(lump)} bytes")
     columns = np.frombuffer(lump, "<u4", width, header_size).astype(np.int64)
     pixels, bad_column = _decode_posts(np.frombuffer(lump, np.uint8), columns, height)
