@@ -208,6 +208,7 @@ class SrmConfig:
     max_requests: int = 8  # requests per message before it is declared lost
     window: int = 256  # messages per source requested or buffered ahead of delivery
     history: int = 4096  # messages per source kept to answer repair requests
+    backlog: int = 64  # a source first heard at seq s is delivered from s - backlog + 1 on
     hold_down: float = 3.0  # distances during which a repaired message is not repaired again
     max_backoff: int = 6  # request intervals grow by 2**backoff up to this exponent
     max_sources: int = 1024  # further SSRCs are ignored, so a flood cannot exhaust memory
@@ -353,6 +354,8 @@ class ChatSession:
                 self._schedule_requests(state, now)
 
     def _learn_highest(self, state: _Source, seq: int) -> None:
+        if state.highest < 0:  # joined late: catch up on recent messages, not all history
+            state.next_seq = max(0, seq - self.config.backlog + 1)
         state.highest = max(state.highest, seq)
 
     def _deliver(self, source: int, state: _Source) -> None:

@@ -293,3 +293,15 @@ def test_chat_and_rtp_are_told_apart_on_a_shared_port() -> None:
     assert chat.is_chat(chat.encode_datagram(Request(1, 2, 3)))
     assert not chat.is_chat(rtp_version_2)
     assert not chat.is_chat(rtp_version_2[:1])
+
+
+def test_a_late_joiner_catches_up_on_the_backlog_only() -> None:
+    config = SrmConfig(backlog=3)
+    alice, late = ChatSession(1, random.Random(1), config), ChatSession(2, random.Random(2), config)
+    for k in range(10):
+        alice.send_text(f"m{k}", 0.0)
+    group = LossyGroup([alice, late], loss=0.0, delay=config.distance, rng=random.Random(0))
+    group.multicast(0, alice.send_text("m10", 0.0))
+    group.run_until(5.0)
+    got = [e.text for e in group.delivered[1] if isinstance(e, ChatMessage)]
+    assert got == ["m8", "m9", "m10"]
