@@ -325,7 +325,7 @@ class ChatSession:
         self._learn_highest(state, message.seq)
         if state.next_seq <= message.seq < state.next_seq + self.config.window:
             state.requests.pop(message.seq, None)
-            if message.seq not in state.waiting:
+            if state.waiting.get(message.seq) is None:  # new, or a late repair of a given-up one
                 state.waiting[message.seq] = message.text
             self._deliver(message.source, state)
         self._schedule_requests(state, now)
