@@ -164,10 +164,22 @@ def room_from_sdp(data: bytes) -> RoomSession:
             want.kind, want.port, want.protocol, want.formats,
         ) or got.connection is not None:  # fmt: skip
             raise ProtocolError(where, f"m={got.kind} {got.port} is not the room layout")
+        _check_rtpmaps(got, want)
     return RoomSession(
         description.name, connection.address, base, ttl, description.origin,
         description.session_id, description.session_version,
     )  # fmt: skip
+
+
+def _check_rtpmaps(got: Media, want: Media) -> None:
+    """Static payload types may go without an rtpmap (RFC 3551); dynamic ones need ours."""
+    wanted = {rtpmap.payload_type: rtpmap for rtpmap in want.rtpmaps}
+    present = {rtpmap.payload_type for rtpmap in got.rtpmaps}
+    for rtpmap in got.rtpmaps:
+        if rtpmap != wanted[rtpmap.payload_type]:
+            raise ProtocolError("sdp.room", f"a=rtpmap:{rtpmap.payload_type} is not ours")
+    if any(pt >= 96 and pt not in present for pt in wanted):
+        raise ProtocolError("sdp.room", f"m={got.kind} lacks the rtpmap of its dynamic type")
 
 
 # --- parsing -----------------------------------------------------------------------------

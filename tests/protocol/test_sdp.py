@@ -76,6 +76,8 @@ VALID = sdp.room_sdp(sdp.RoomSession("Lobby", "239.255.1.2", 5004)).decode()
         (lambda t: t + "x=unknown\r\n", "not allowed"),
         (lambda t: t.replace("5006", "6006"), "room layout"),
         (lambda t: t.replace("5004", "5005"), "even"),
+        (lambda t: t.replace("CUSM/90000", "H264/90000"), "not ours"),
+        (lambda t: t.replace("a=rtpmap:97 CUVR-POSE/1000\r\n", ""), "lacks the rtpmap"),
         (lambda t: t.replace("s=Lobby", "s=\u2028"), "printable"),
         (lambda t: t.replace("a=tool", "\x01=tool"), "type"),
     ],
@@ -87,6 +89,13 @@ def test_strict_parsing_rejects(change, where: str) -> None:
 
 def test_plain_lf_line_endings_are_accepted() -> None:
     assert sdp.room_from_sdp(VALID.replace("\r\n", "\n").encode()).port == 5004
+
+
+def test_static_payload_types_may_omit_their_rtpmap() -> None:
+    without = VALID.replace("a=rtpmap:0 PCMU/8000\r\n", "").replace(
+        "a=rtpmap:26 JPEG/90000\r\n", ""
+    )
+    assert sdp.room_from_sdp(without.encode()).group == "239.255.1.2"
 
 
 @given(data=st.binary(max_size=400))
