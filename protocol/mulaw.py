@@ -41,9 +41,9 @@ ENCODE_TABLE = _encode_table()
 
 def encode(samples: np.ndarray) -> bytes:
     """µ-law bytes of int16 samples."""
-    return ENCODE_TABLE[np.asarray(samples, np.int16).view(np.uint16)].tobytes()
+    return ENCODE_TABLE.take(np.asarray(samples, np.int16).view(np.uint16)).tobytes()
 
 
 def decode(payload: bytes) -> np.ndarray:
     """int16 samples of µ-law bytes."""
-    return DECODE_TABLE[np.frombuffer(payload, np.uint8)]
+    return DECODE_TABLE.take(np.frombuffer(payload, np.uint8))
