@@ -280,7 +280,7 @@ def test_fragments_reassemble_in_any_order(
 ) -> None:
     signed = scene.encode_update(update, KEY)
     fragments = scene.fragment_update(signed, update.seq)
-    assert all(len(f) <= 20 + scene.FRAGMENT_PAYLOAD for f in fragments)
+    assert all(len(f) <= 18 + scene.FRAGMENT_PAYLOAD for f in fragments)  # SPEC: 18-byte header
     shuffle.shuffle(fragments)
     reassembler = scene.UpdateReassembler()
     results = [reassembler.add(f) for f in fragments]
