@@ -1,0 +1,527 @@
+"""Doom map import on Freedoom's real maps, checked against the WAD's bytes read here with
+`struct`, independently of the importer."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import struct
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from worlds.doom import (
+    PLAYER_STARTS,
+    RepairKind,
+    import_map,
+    texture_images,
+    write_texture,
+)
+from worlds.errors import WorldError
+from worlds.model import NO_INDEX, ThingKind, WallFlag
+from worlds.wad import decode_picture, parse_wad, read_wad
+
+DOOM_DIR = Path("/usr/share/games/doom")
+FREEDOOM2 = DOOM_DIR / "freedoom2.wad"
+FREEDOOM1 = DOOM_DIR / "freedoom1.wad"
+FREEDOOM2_MAPS = [f"MAP{n:02d}" for n in range(1, 33)]
+REPO = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.skipif(
+    not FREEDOOM2.exists(), reason=f"{FREEDOOM2} is absent (Debian package freedoom)"
+)
+
+
+@dataclass(frozen=True)
+class Lump:
+    index: int
+    name: str
+    offset: int
+    size: int
+
+
+class RawWad:
+    """The WAD as bytes plus its directory, parsed with struct for the tests' own counts."""
+
+    def __init__(self, path: Path) -> None:
+        self.data = path.read_bytes()
+        ident, count, offset = struct.unpack_from("<4sii", self.data, 0)
+        assert ident in (b"IWAD", b"PWAD")
+        self.lumps = []
+        for i in range(count):
+            position, size, name = struct.unpack_from("<ii8s", self.data, offset + 16 * i)
+            name = name.split(b"\0")[0].decode()
+            self.lumps.append(Lump(i, name, position, size))
+        self.directory_offset = offset
+
+    def find(self, name: str, after: int = 0) -> Lump:
+        return next(lump for lump in self.lumps[after:] if lump.name == name)
+
+    def map_lump(self, map_name: str, name: str) -> Lump:
+        return self.find(name, self.find(map_name).index)
+
+    def bytes_of(self, lump: Lump) -> bytes:
+        return self.data[lump.offset : lump.offset + lump.size]
+
+    def records(self, map_name: str, name: str, layout: str) -> list[tuple]:
+        return list(struct.iter_unpack(layout, self.bytes_of(self.map_lump(map_name, name))))
+
+
+LINEDEF, SIDEDEF, VERTEX, THING, SECTOR = "<7H", "<hh8s8s8sH", "<hh", "<5h", "<hh8s8shHH"
+
+
+@pytest.fixture(scope="module")
+def raw() -> RawWad:
+    return RawWad(FREEDOOM2)
+
+
+@pytest.fixture(scope="module")
+def wad():
+    return read_wad(FREEDOOM2)
+
+
+_imported: dict = {}
+
+
+@pytest.fixture
+def imported(wad):
+    def get(map_name: str):
+        if map_name not in _imported:
+            _imported[map_name] = import_map(wad, map_name)
+        return _imported[map_name]
+
+    return get
+
+
+def _dropped_lines(doom_map) -> set[int]:
+    return {r.elements[0] for r in doom_map.repairs if r.kind.drops_line}
+
+
+@pytest.mark.parametrize("map_name", FREEDOOM2_MAPS)
+def test_every_freedoom2_map_imports_with_lump_counts(map_name, raw, imported):
+    doom_map = imported(map_name)
+    world = doom_map.world
+    sectors = raw.records(map_name, "SECTORS", SECTOR)
+    linedefs = raw.records(map_name, "LINEDEFS", LINEDEF)
+    sidedefs = raw.records(map_name, "SIDEDEFS", SIDEDEF)
+    removed = {RepairKind.EMPTY_SECTOR, RepairKind.SOLID_SECTOR}
+    removed_sectors = {r.elements[0] for r in doom_map.repairs if r.kind in removed}
+    assert len(world.rooms) == len(sectors) - len(removed_sectors)
+    # Only sectors without height may turn solid, and every room has some.
+    assert all(sectors[s][0] >= sectors[s][1] for s in removed_sectors)
+    assert (world.rooms["floor"] < world.rooms["ceiling"]).all()
+    dropped = _dropped_lines(doom_map)
+    assert len(world.walls) == len(linedefs) - len(dropped)
+    # The lines this test sees as self-referencing must be among those dropped.
+    self_referencing = {
+        i
+        for i, (_, _, _, _, _, right, left) in enumerate(linedefs)
+        if left != 0xFFFF and sidedefs[right][5] == sidedefs[left][5]
+    }
+    assert self_referencing <= dropped
+    assert not [r for r in doom_map.repairs if r.kind.is_defect]
+    assert set(doom_map.linedef_of_wall.tolist()) == set(range(len(linedefs))) - dropped
+
+
+@pytest.mark.parametrize("map_name", FREEDOOM2_MAPS)
+def test_player_starts_become_spawn_points(map_name, raw, imported):
+    world = imported(map_name).world
+    starts = [t for t in raw.records(map_name, "THINGS", THING) if t[3] in PLAYER_STARTS]
+    assert any(t[3] == 1 for t in starts)  # player 1 can always enter
+    assert len(world.things) == len(starts)
+    assert (world.things["kind"] == ThingKind.SPAWN).all()
+    player1 = next(t for t in starts if t[3] == 1)
+    at = np.isclose(world.things["x"] * 32, player1[0]) & np.isclose(
+        world.things["y"] * 32, player1[1]
+    )
+    row = int(np.flatnonzero(at)[0])
+    assert np.degrees(world.things["angle"][row]) == pytest.approx(player1[2], abs=1e-4)
+    assert world.things["z"][row] in world.rooms["floor"]
+
+
+def test_walls_keep_doom_geometry_and_sides(raw, imported):
+    doom_map = imported("MAP01")
+    world = doom_map.world
+    vertices = raw.records("MAP01", "VERTEXES", VERTEX)
+    linedefs = raw.records("MAP01", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP01", "SIDEDEFS", SIDEDEF)
+    sectors = raw.records("MAP01", "SECTORS", SECTOR)
+    start, end = world.wall_points()
+    for wall in range(0, len(world.walls), 7):
+        v1, v2, *_, right, left = linedefs[doom_map.linedef_of_wall[wall]]
+        if any(
+            sectors[sidedefs[s][5]][0] >= sectors[sidedefs[s][5]][1]
+            for s in (right, left)
+            if s != 0xFFFF
+        ):
+            continue  # a door or a sealed sector: tested below
+        assert tuple(start[wall] * 32) == vertices[v1]
+        assert tuple(end[wall] * 32) == vertices[v2]
+        room_sector = doom_map.sector_of_room
+        assert room_sector[world.walls["front"][wall]] == sidedefs[right][5]
+        if left == 0xFFFF:
+            assert world.walls["back"][wall] == NO_INDEX
+        else:
+            assert room_sector[world.walls["back"][wall]] == sidedefs[left][5]
+        middle = sidedefs[right][4].split(b"\0")[0].decode()
+        index = world.walls["front_middle"][wall]
+        assert (world.textures[index].name if index != NO_INDEX else "-") == middle
+        assert world.walls["front_xoff"][wall] * 32 == pytest.approx(sidedefs[right][0])
+
+
+def test_closed_doors_open_to_their_lowest_neighbour_ceiling(raw, imported):
+    doom_map = imported("MAP01")
+    linedefs = raw.records("MAP01", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP01", "SIDEDEFS", SIDEDEF)
+    sectors = raw.records("MAP01", "SECTORS", SECTOR)
+    room_of = {int(s): r for r, s in enumerate(doom_map.sector_of_room)}
+    manual = (1, 26, 27, 28, 31, 32, 33, 34, 117, 118)  # the DR and D1 specials
+    doors = {sidedefs[ld[6]][5] for ld in linedefs if ld[3] in manual and ld[6] != 0xFFFF}
+    closed = [d for d in doors if sectors[d][0] == sectors[d][1]]
+    assert closed
+    for door in closed:
+        neighbours = {
+            sidedefs[ld[5] if sidedefs[ld[6]][5] == door else ld[6]][5]
+            for ld in linedefs
+            if ld[6] != 0xFFFF and door in (sidedefs[ld[5]][5], sidedefs[ld[6]][5])
+        } - {door}
+        expected = min(sectors[n][1] for n in neighbours) - 4
+        assert doom_map.world.rooms["ceiling"][room_of[door]] * 32 == expected
+    door_walls = doom_map.world.walls["flags"] & WallFlag.DOOR != 0
+    door_lines = {i for i, ld in enumerate(linedefs) if ld[3] in manual}
+    assert set(doom_map.linedef_of_wall[door_walls].tolist()) == door_lines
+
+
+def test_sealed_sectors_leave_one_sided_walls_facing_rooms(raw, imported):
+    doom_map = imported("MAP12")
+    solid = {r.elements[0] for r in doom_map.repairs if r.kind is RepairKind.SOLID_SECTOR}
+    assert solid
+    linedefs = raw.records("MAP12", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP12", "SIDEDEFS", SIDEDEF)
+    world = doom_map.world
+    for wall, line in enumerate(doom_map.linedef_of_wall.tolist()):
+        _, _, *_, right, left = linedefs[line]
+        sides = {sidedefs[right][5]} | ({sidedefs[left][5]} if left != 0xFFFF else set())
+        if sides & solid:
+            assert world.walls["back"][wall] == NO_INDEX
+            assert doom_map.sector_of_room[world.walls["front"][wall]] in sides - solid
+
+
+def _texture_directory(raw: RawWad) -> dict[str, tuple[int, int, list[tuple]]]:
+    """TEXTURE1 parsed here: name -> (width, height, [(x, y, patch number), ...])."""
+    lump = raw.bytes_of(raw.find("TEXTURE1"))
+    (count,) = struct.unpack_from("<i", lump, 0)
+    textures = {}
+    for (offset,) in struct.iter_unpack("<i", lump[4 : 4 + 4 * count]):
+        name, _, width, height, _, patches = struct.unpack_from("<8sihhih", lump, offset)
+        placements = [
+            struct.unpack_from("<hhh", lump, offset + 22 + 10 * i)[:3] for i in range(patches)
+        ]
+        textures[name.split(b"\0")[0].decode()] = (width, height, placements)
+    return textures
+
+
+def _picture_rgb(raw: RawWad, patch: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """A patch decoded post by post from the format's description, through PLAYPAL."""
+    palette = np.frombuffer(raw.bytes_of(raw.find("PLAYPAL"))[:768], np.uint8).reshape(256, 3)
+    width, height = struct.unpack_from("<HH", patch, 0)
+    image = np.zeros((height, width, 3), np.uint8)
+    covered = np.zeros((height, width), bool)
+    for x in range(width):
+        (position,) = struct.unpack_from("<I", patch, 8 + 4 * x)
+        while patch[position] != 0xFF:
+            top, length = patch[position], patch[position + 1]
+            column = patch[position + 3 : position + 3 + length]
+            image[top : top + length, x] = palette[list(column)]
+            covered[top : top + length, x] = True
+            position += length + 4
+    return image, covered
+
+
+def test_single_patch_textures_equal_their_patch_through_playpal(raw, wad):
+    textures = _texture_directory(raw)
+    pnames = raw.bytes_of(raw.find("PNAMES"))
+    checked = 0
+    for name, (width, height, placements) in textures.items():
+        if len(placements) != 1 or placements[0][:2] != (0, 0):
+            continue
+        patch_name = pnames[4 + 8 * placements[0][2] : 12 + 8 * placements[0][2]]
+        patch = raw.bytes_of(raw.find(patch_name.split(b"\0")[0].decode().upper()))
+        if struct.unpack_from("<HH", patch, 0) != (width, height):
+            continue
+        expected, covered = _picture_rgb(raw, patch)
+        actual = wad.library.wall_texture(name)
+        assert (actual[covered] == expected[covered]).all(), name
+        assert (actual[~covered] == 0).all(), name  # uncovered texels are the black fill
+        checked += 1
+        if checked == 25:
+            break
+    assert checked == 25
+
+
+def test_map_textures_have_declared_sizes_and_flats_are_palette_lookups(raw, wad, imported):
+    doom_map = imported("MAP12")
+    declared = _texture_directory(raw)
+    palette = np.frombuffer(raw.bytes_of(raw.find("PLAYPAL"))[:768], np.uint8).reshape(256, 3)
+    images = dict(texture_images(wad, doom_map))
+    assert set(images) == set(doom_map.world.texture_names)
+    for name in doom_map.wall_textures:
+        if name in declared:  # the rest are TEXTURE2's
+            assert images[name].shape == (declared[name][1], declared[name][0], 3)
+    flats_start = raw.find("F_START").index
+    for world_name, flat in zip(
+        doom_map.world.texture_names[len(doom_map.wall_textures) :], doom_map.flats, strict=True
+    ):
+        pixels = np.frombuffer(raw.bytes_of(raw.find(flat, flats_start)), np.uint8)
+        assert (images[world_name] == palette[pixels].reshape(64, 64, 3)).all()
+
+
+def test_flat_sharing_a_wall_texture_name_is_renamed(imported):
+    names = imported("MAP12").world.texture_names
+    assert "STEP1" in names and "STEP1_FLAT" in names  # Freedoom has both, MAP12 uses both
+    assert "F_SKY1" in names
+
+
+def test_texture_png_round_trips(tmp_path, wad, imported):
+    name, image = next(texture_images(wad, imported("MAP01")))
+    path = write_texture(tmp_path, name, image)
+    assert path == tmp_path / "textures" / f"{name}.png"
+    assert (cv2.imread(str(path))[:, :, ::-1] == image).all()
+
+
+def test_channels_are_sequential_admin_scoped_groups(imported):
+    world = imported("MAP01").world
+    assert len(world.channels) == len(world.rooms)
+    assert world.channels[0].group == "239.255.1.1"
+    assert world.channels[-1].group == f"239.255.1.{len(world.rooms)}"
+    assert all(c.is_valid() for c in world.channels)
+
+
+@pytest.mark.parametrize("map_name", FREEDOOM2_MAPS)
+def test_every_freedoom2_map_validates(map_name, imported):
+    if importlib.util.find_spec("worlds.validate") is None:
+        pytest.skip("worlds.validate is not written yet")
+    from worlds.validate import validate
+
+    errors = [f for f in validate(imported(map_name).world) if f.severity.value == "error"]
+    assert not errors, errors[:5]
+
+
+def test_freedoom1_episode_names_import():
+    if not FREEDOOM1.exists():
+        pytest.skip(f"{FREEDOOM1} is absent")
+    wad = read_wad(FREEDOOM1)
+    assert wad.map_names()[:2] == ("E1M1", "E1M2")
+    assert len(import_map(wad, "E1M1").world.walls) > 0
+
+
+# Repairs: edit MAP30's records in a copy of the WAD and check each is found.
+
+
+def _edited_linedef(raw: RawWad, index: int, values) -> bytes:
+    data = bytearray(raw.data)
+    struct.pack_into(LINEDEF, data, raw.map_lump("MAP30", "LINEDEFS").offset + 14 * index, *values)
+    return bytes(data)
+
+
+def test_coincident_vertex_is_merged(raw, imported):
+    vertices = raw.records("MAP30", "VERTEXES", VERTEX)
+    linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
+    used = {v for line in linedefs for v in line[:2]}
+    spare = next(i for i in range(len(vertices)) if i not in used)  # a node builder's vertex
+    data = bytearray(raw.data)
+    struct.pack_into("<hh", data, raw.map_lump("MAP30", "VERTEXES").offset + 4 * spare,
+                     *vertices[linedefs[0][1]])  # fmt: skip
+    struct.pack_into("<H", data, raw.map_lump("MAP30", "LINEDEFS").offset + 2, spare)
+    doom_map = import_map(parse_wad(bytes(data), "edited"), "MAP30")
+    merges = [r for r in doom_map.repairs if r.kind is RepairKind.MERGED_VERTICES]
+    assert [set(r.elements) for r in merges] == [{linedefs[0][1], spare}]
+    original = imported("MAP30").world
+    assert len(doom_map.world.vertices) == len(original.vertices)
+    assert (doom_map.world.walls == original.walls).all()
+
+
+def test_zero_length_line_is_dropped_and_its_sectors_reported_open(raw):
+    linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP30", "SIDEDEFS", SIDEDEF)
+    line = next(i for i, ld in enumerate(linedefs) if ld[6] == 0xFFFF)
+    v1, _, *rest = linedefs[line]
+    data = _edited_linedef(raw, line, (v1, v1, *rest))
+    doom_map = import_map(parse_wad(data, "edited"), "MAP30")
+    assert _dropped_lines(doom_map) == {line}
+    kinds = {r.kind for r in doom_map.repairs}
+    assert RepairKind.ZERO_LENGTH_LINE in kinds
+    unclosed = [r for r in doom_map.repairs if r.kind is RepairKind.UNCLOSED_SECTOR]
+    assert [r.elements[0] for r in unclosed] == [sidedefs[linedefs[line][5]][5]]
+    assert set(unclosed[0].elements[1:]) == set(linedefs[line][:2])
+
+
+def test_line_with_only_a_left_side_is_flipped(raw, imported):
+    linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
+    line = next(i for i, ld in enumerate(linedefs) if ld[6] == 0xFFFF)
+    v1, v2, flags, special, tag, right, _ = linedefs[line]
+    data = _edited_linedef(raw, line,
+                   (v2, v1, flags, special, tag, 0xFFFF, right))  # fmt: skip
+    doom_map = import_map(parse_wad(data, "edited"), "MAP30")
+    added = set(doom_map.repairs) - set(imported("MAP30").repairs)
+    assert [(r.kind, r.elements) for r in added] == [(RepairKind.FLIPPED_LINE, (line,))]
+    assert (doom_map.world.walls == imported("MAP30").world.walls).all()
+
+
+def test_duplicate_line_is_dropped(raw):
+    linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
+    data = _edited_linedef(raw, 1, linedefs[0])
+    doom_map = import_map(parse_wad(data, "edited"), "MAP30")
+    duplicates = [r for r in doom_map.repairs if r.kind is RepairKind.DUPLICATE_LINE]
+    assert [r.elements for r in duplicates] == [(1, 0)]
+
+
+# Broken WADs: always a WorldError that names the lump.
+
+
+def _last_used_vertex(raw: RawWad) -> int:
+    return max(v for line in raw.records("MAP30", "LINEDEFS", LINEDEF) for v in line[:2])
+
+
+def _with_lump_size(raw: RawWad, lump: Lump, size: int) -> bytes:
+    data = bytearray(raw.data)
+    struct.pack_into("<i", data, raw.directory_offset + 16 * lump.index + 4, size)
+    return bytes(data)
+
+
+@pytest.mark.parametrize("length", [0, 7, 12, 5000, 28_485_760, -1])
+def test_truncated_wad_is_a_world_error(raw, length):
+    with pytest.raises(WorldError, match=r"too short|does not fit|truncated"):
+        parse_wad(raw.data[:length], "cut.wad")
+
+
+@pytest.mark.parametrize(
+    ("lump", "size", "message"),
+    [
+        ("LINEDEFS", lambda raw, lump: lump.size - 3, "LINEDEFS.*whole number of 14-byte"),
+        ("SIDEDEFS", lambda raw, lump: 10**9, "SIDEDEFS.*past the end"),
+        ("VERTEXES", lambda raw, lump: 4 * _last_used_vertex(raw), "LINEDEFS.*refers to vertex"),
+        ("SECTORS", lambda raw, lump: 26 * 10, "SIDEDEFS.*refers to sector"),
+    ],
+)
+def test_damaged_map_lump_is_a_world_error(raw, lump, size, message):
+    target = raw.map_lump("MAP30", lump)
+    data = _with_lump_size(raw, target, size(raw, target))
+    with pytest.raises(WorldError, match=message):
+        import_map(parse_wad(data, "bad.wad"), "MAP30")
+
+
+def test_damaged_texture_lumps_are_world_errors(raw):
+    pnames = raw.find("PNAMES")
+    data = bytearray(raw.data)
+    struct.pack_into("<i", data, pnames.offset, 10**6)
+    with pytest.raises(WorldError, match="PNAMES"):
+        import_map(parse_wad(bytes(data), "bad.wad"), "MAP30")
+    texture1 = raw.find("TEXTURE1")
+    data = _with_lump_size(raw, texture1, 100)
+    with pytest.raises(WorldError, match="TEXTURE1"):
+        import_map(parse_wad(data, "bad.wad"), "MAP30")
+
+
+def test_random_corruption_gives_a_map_or_a_world_error(raw):
+    """Flip bytes inside the lumps a MAP30 import reads; never another exception type."""
+    rng = np.random.default_rng(30)
+    marker = raw.find("MAP30").index
+    lumps = [raw.map_lump("MAP30", n) for n in ("THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES")]
+    lumps += [raw.map_lump("MAP30", "SECTORS"), raw.find("PNAMES"), raw.find("TEXTURE1")]
+    patches, flats = raw.find("P_START").index, raw.find("F_START").index
+    lumps += raw.lumps[patches + 2 : patches + 22] + raw.lumps[flats + 2 : flats + 12]
+    outcomes = {"map": 0, "error": 0}
+    for _ in range(60):
+        data = np.frombuffer(raw.data, np.uint8).copy()
+        for lump in rng.choice(len(lumps), 3).tolist():
+            target = lumps[lump]
+            position = target.offset + rng.integers(0, max(target.size, 1), 8)
+            data[position] = rng.integers(0, 256, 8)
+        if rng.random() < 0.3:  # and sometimes a directory entry
+            entry = raw.directory_offset + 16 * int(rng.integers(marker, marker + 11))
+            data[entry + int(rng.integers(0, 8))] = int(rng.integers(0, 256))
+        try:
+            wad = parse_wad(data.tobytes(), "fuzzed.wad")
+            doom_map = import_map(wad, "MAP30")
+            dict(texture_images(wad, doom_map))
+            outcomes["map"] += 1
+        except WorldError:
+            outcomes["error"] += 1
+    assert outcomes["error"] > 0 and outcomes["map"] > 0, outcomes
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=400))
+def test_picture_decoder_takes_any_bytes(data):
+    try:
+        pixels = decode_picture(data, "fuzz")
+    except WorldError:
+        return
+    assert pixels.ndim == 2 and pixels.dtype == np.int16
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_wad_directory_parser_takes_any_bytes(data):
+    try:
+        wad = parse_wad(b"PWAD" + data, "fuzz")
+    except WorldError:
+        return
+    for name in wad.map_names():
+        with contextlib.suppress(WorldError):
+            import_map(wad, name)
+
+
+# The command line.
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "tools.world_cli", "import-doom", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        (str(FREEDOOM2), "MAP99"),
+        ("/nonexistent.wad", "MAP01"),
+        (str(REPO / "pyproject.toml"), "MAP01"),
+        (str(FREEDOOM2), "MAP01", "--scale", "-1"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, args):
+    result = _cli(*args, "-o", str(tmp_path / "out.usda"))
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_cli_imports_a_map(tmp_path, raw):
+    if importlib.util.find_spec("worlds.usd_store") is None:
+        pytest.skip("worlds.usd_store is not written yet")
+    from worlds.usd_store import load_world
+
+    out = tmp_path / "map07.usda"
+    result = _cli(str(FREEDOOM2), "MAP07", "-o", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr
+    world = load_world(out)
+    sectors = raw.records("MAP07", "SECTORS", SECTOR)
+    assert len(world.rooms) <= len(sectors)
+    assert len(world.walls) <= raw.map_lump("MAP07", "LINEDEFS").size // 14
+    assert f"{len(world.rooms)} rooms" in result.stdout
+    pngs = {p.stem for p in (tmp_path / "textures").glob("*.png")}
+    assert pngs == set(world.texture_names)
