@@ -347,7 +347,15 @@ def carphone_check(frames: list[np.ndarray], person: list[np.ndarray]) -> None:
 
 def mediapipe_masks(frames: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
     """MediaPipe 0.10.14 selfie segmentation (general model), thresholded at 0.5; and fps."""
-    import mediapipe
+    try:
+        import mediapipe
+    except ImportError as error:
+        raise SystemExit(
+            "MediaPipe is not installed. Install it without its opencv-contrib-python pin,"
+            " which would replace the headless OpenCV: .venv/bin/pip install --no-deps"
+            " mediapipe==0.10.14 absl-py flatbuffers 'protobuf>=4.25.3,<5' matplotlib;"
+            " or pass --no-mediapipe"
+        ) from error
 
     with mediapipe.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0) as model:
         rgb = [cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) for frame in frames]

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from client.video.capture import SyntheticScene
+from client.video.capture import FrameSize, SyntheticScene
 from client.video.segmentation import (
     ColourMetric,
     MedianFilter,
@@ -106,6 +106,31 @@ def test_synthetic_scene_recovers_its_mask_as_well_as_the_noise_allows() -> None
     floor = f_measure(expected_tp - slack, expected_fp + slack, expected_fn + slack)
     assert false_alarm > 0.01  # the noise is real: thresholding alone makes visible speckle
     assert f_measure(tp, fp, fn) >= floor
+
+
+@pytest.mark.parametrize("size", list(FrameSize))
+@pytest.mark.parametrize("filter_", [MedianFilter.EXACT, MedianFilter.SEPARABLE])
+def test_noise_free_scene_gives_the_median_of_its_truth(
+    size: FrameSize, filter_: MedianFilter
+) -> None:
+    # Without noise every figure pixel differs by >= 50 > threshold and every background
+    # pixel by 0, so the mask is the filtered truth. OpenCV's medianBlur (which replicates
+    # edges) is the independent reference; the separable filter must match it wherever the
+    # 3x3 window is decisive.
+    scene = SyntheticScene(seed=11, size=size)
+    segmenter = Segmenter(SegmenterConfig(threshold=25, median=filter_))
+    segmenter.capture_background(scene.frame(-1).bgr)
+    truth = scene.truth(20)
+    mask = segmenter.segment(scene.frame(20).bgr)
+    reference = cv2.medianBlur(truth * 255, 3) // 255
+    if filter_ is MedianFilter.EXACT:
+        assert np.array_equal(mask, reference)
+    else:
+        counts = cv2.boxFilter(
+            truth, cv2.CV_32S, (3, 3), normalize=False, borderType=cv2.BORDER_REPLICATE
+        )
+        decisive = (counts >= 7) | (counts <= 2)
+        assert np.array_equal(mask[decisive], reference[decisive])
 
 
 @settings(max_examples=200, deadline=None)
