@@ -5,6 +5,7 @@ A decoder may reject bytes only with ProtocolError."""
 from __future__ import annotations
 
 import contextlib
+import select
 import shutil
 import socket
 import subprocess
@@ -47,23 +48,37 @@ def run_ffmpeg(*arguments: str, stdin: bytes = b"") -> bytes:
     return subprocess.run(command, input=stdin, capture_output=True, check=True, timeout=60).stdout
 
 
-def receive_ffmpeg_rtp(*arguments: str) -> list[bytes]:
-    """Datagrams ffmpeg (`-re`, the given input/codec arguments) sends to a loopback RTP port."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        sock.settimeout(0.3)
-        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}"
-        command = ["ffmpeg", "-loglevel", "error", "-re", *arguments, "-f", "rtp", url]
+def bound_port_pair() -> tuple[socket.socket, socket.socket]:
+    """UDP sockets on 127.0.0.1 bound to an even port and the odd port above it."""
+    while True:
+        even = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        even.bind(("127.0.0.1", 0))
+        port = even.getsockname()[1]
+        if port % 2 == 0:
+            odd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            with contextlib.suppress(OSError):
+                odd.bind(("127.0.0.1", port + 1))
+                return even, odd
+            odd.close()
+        even.close()
+
+
+def receive_ffmpeg_rtp(*arguments: str) -> tuple[list[bytes], list[bytes]]:
+    """(RTP, RTCP) datagrams ffmpeg (`-re`, the given input/codec arguments) sends to loopback."""
+    rtp_socket, rtcp_socket = bound_port_pair()
+    received: dict[socket.socket, list[bytes]] = {rtp_socket: [], rtcp_socket: []}
+    url = f"rtp://127.0.0.1:{rtp_socket.getsockname()[1]}"
+    command = ["ffmpeg", "-loglevel", "error", "-re", *arguments, "-f", "rtp", url]
+    with rtp_socket, rtcp_socket:
         sender = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        datagrams = []
         while True:
-            try:
-                datagrams.append(sock.recvfrom(65536)[0])
-            except TimeoutError:
-                if sender.poll() is not None:
-                    break
+            ready, _, _ = select.select(list(received), [], [], 0.3)
+            if not ready and sender.poll() is not None:
+                break
+            for sock in ready:
+                received[sock].append(sock.recv(65536))
         assert sender.wait() == 0
-    return datagrams
+    return received[rtp_socket], received[rtcp_socket]
 
 
 @pytest.fixture(scope="session")
@@ -74,7 +89,7 @@ def ffmpeg() -> Callable[..., bytes]:
 
 
 @pytest.fixture(scope="session")
-def ffmpeg_rtp() -> Callable[..., list[bytes]]:
+def ffmpeg_rtp() -> Callable[..., tuple[list[bytes], list[bytes]]]:
     if shutil.which("ffmpeg") is None:
         pytest.skip("needs ffmpeg")
     return receive_ffmpeg_rtp

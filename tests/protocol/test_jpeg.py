@@ -95,6 +95,25 @@ def test_reassembled_jpeg_decodes_to_the_original_pixels(layout: str, q: int) ->
     np.testing.assert_array_equal(jpeg.decode_pixels(rebuilt), jpeg.decode_pixels(original))
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    size=st.tuples(st.integers(1, 20), st.integers(1, 15)),
+    quality=st.integers(1, 99),
+    in_band=st.booleans(),
+    layout=st.sampled_from(sorted(OPTIONS)),
+    max_payload=st.integers(160, 1400),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_packetise_reassemble_round_trip(size, quality, in_band, layout, max_payload, seed):
+    width, height = 16 * size[0], 16 * size[1]
+    noise = np.random.default_rng(seed).integers(0, 64, (height, width, 3), dtype=np.uint8)
+    original = libjpeg(gradient_image(width, height) // 2 + noise, quality, *OPTIONS[layout])
+    payloads = jpeg.packetize_jpeg(original, max_payload, q=255 if in_band else quality)
+    assert all(len(p) <= max_payload for p in payloads)
+    rebuilt = reassemble(send(payloads))
+    np.testing.assert_array_equal(jpeg.decode_pixels(rebuilt), jpeg.decode_pixels(original))
+
+
 def test_fragments_out_of_order_within_a_frame() -> None:
     original = libjpeg(gradient_image(320, 240))
     packets = send(jpeg.packetize_jpeg(original, max_payload=300))
@@ -200,7 +219,7 @@ def scan_of(data: bytes) -> bytes:
 
 
 def test_ffmpeg_mjpeg_stream_reassembles_and_decodes(ffmpeg, ffmpeg_rtp) -> None:
-    frames = reassemble_ffmpeg_stream(ffmpeg_rtp(*TESTSRC, *MJPEG))
+    frames = reassemble_ffmpeg_stream(ffmpeg_rtp(*TESTSRC, *MJPEG)[0])
     assert len(frames) == 20
     # ffmpeg's own file of the same encode: the entropy-coded data must match exactly.
     mjpeg = ffmpeg(*TESTSRC, *MJPEG, "-f", "mjpeg", "-")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,14 @@ from protocol import mulaw, rtp
 
 VECTORS = json.loads((Path(__file__).parents[2] / "protocol/vectors/mulaw.json").read_text())
 ALL_CODES = bytes(range(256))
+
+
+def check_sender_report(rtcp: list[bytes], packets: list[rtp.RtpPacket]) -> None:
+    """ffmpeg's RTCP: an SR from the stream's SSRC, stamped with the wall clock."""
+    reports = [p for d in rtcp for p in rtp.decode_rtcp(d) if isinstance(p, rtp.SenderReport)]
+    assert reports and {r.ssrc for r in reports} == {packets[0].ssrc}
+    ntp_seconds = reports[0].ntp_timestamp / 2**32 - 2_208_988_800
+    assert abs(ntp_seconds - time.time()) < 60
 
 
 @pytest.mark.parametrize("vector", VECTORS["encode"], ids=lambda v: str(v["sample"]))
@@ -60,8 +69,9 @@ SINE = ["-f", "lavfi", "-i", "sine=frequency=440:sample_rate=8000", "-t", "2"]
 
 
 def test_ffmpeg_pcmu_stream_decodes_as_ffmpeg_decodes_it(ffmpeg, ffmpeg_rtp) -> None:
-    datagrams = ffmpeg_rtp(*SINE, "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1")
+    datagrams, rtcp = ffmpeg_rtp(*SINE, "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1")
     packets = [rtp.decode_rtp(d) for d in datagrams]
+    check_sender_report(rtcp, packets)
     assert {p.payload_type for p in packets} == {mulaw.PAYLOAD_TYPE}
     packets.sort(key=lambda p: p.sequence)
     assert [p.timestamp - packets[0].timestamp for p in packets[1:3]] == [
