@@ -1,0 +1,140 @@
+"""Real scene-server processes on loopback, and the worlds they serve.
+
+`server_process` starts `python -m tools.server_cli` on a free port and waits for /healthz;
+`doom_worlds` imports Freedoom2 MAP12 once per session with the `cuvr-world import-doom` CLI.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from worlds.builder import RoomSpec, build_world, exhibit, spawn
+from worlds.usd_store import save_world
+
+REPO = Path(__file__).resolve().parents[2]
+FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
+EDITOR, VISITOR = "editor-token", "visitor-token"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@dataclass
+class ServerProcess:
+    process: subprocess.Popen
+    port: int
+    log: Path
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def kill(self, sig: int = signal.SIGKILL) -> int:
+        self.process.send_signal(sig)
+        return self.process.wait(timeout=20)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+
+def start_server(worlds: Path, state: Path, *extra: str, port: int | None = None) -> ServerProcess:
+    port = port or free_port()
+    log = state.with_suffix(f".{port}.log")
+    command = [
+        sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds), "--state", str(state),
+        "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
+        "--token", f"{EDITOR}:editor", "--token", f"{VISITOR}:visitor", *extra,
+    ]  # fmt: skip
+    with log.open("ab") as out:
+        process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                   env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    server = ServerProcess(process, port, log)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if not server.alive():
+            raise RuntimeError(f"server exited {process.returncode}: {log.read_text()[-2000:]}")
+        try:
+            with urllib.request.urlopen(f"{server.url}/healthz", timeout=1) as reply:
+                if reply.status == 200:
+                    return server
+        except OSError:
+            time.sleep(0.1)
+    server.kill()
+    raise RuntimeError(f"server did not come up: {log.read_text()[-2000:]}")
+
+
+@pytest.fixture
+def server_process(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
+    started: list[ServerProcess] = []
+
+    def start(worlds: Path, *extra: str, state: Path | None = None, port=None) -> ServerProcess:
+        server = start_server(worlds, state or tmp_path / "state.sqlite", *extra, port=port)
+        started.append(server)
+        return server
+
+    yield start
+    for server in started:
+        if server.alive():
+            server.kill(signal.SIGTERM)
+
+
+def gallery_world(name: str = "gallery", base_group: str = "239.255.1.0"):
+    """A hub opening into `east` and into a corridor `north`; from the corridor's east wall,
+    out of the spawn's sight, a `bend` leads to two big rooms. Seen from the spawn (9, 2)
+    facing north, hub, east and north are visible; bend and the big rooms are not, though
+    hidden_b's r/d beats north's, so only a visibility-aware order puts north first.
+
+        hidden_a (8..14, 20..30)   hidden_b (14..24, 12..30)
+        north (4..6, 10..20) -- bend (6..14, 15..20)
+        hub (0..10, 0..10) -- east (10..20, 2..8)
+    """
+    rooms = [
+        RoomSpec("hub", [(0, 0), (10, 0), (10, 10), (0, 10)]),
+        RoomSpec("east", [(10, 2), (20, 2), (20, 8), (10, 8)], wall_tex="brick"),
+        RoomSpec("north", [(4, 10), (6, 10), (6, 20), (4, 20)]),
+        RoomSpec("bend", [(6, 15), (14, 15), (14, 20), (6, 20)]),
+        RoomSpec("hidden_a", [(8, 20), (14, 20), (14, 30), (8, 30)], wall_tex="stone"),
+        RoomSpec("hidden_b", [(14, 12), (24, 12), (24, 30), (14, 30)], wall_tex="stone"),
+    ]
+    things = [spawn(9.0, 2.0, math.pi / 2), exhibit(15.0, 7.9, -math.pi / 2, "brick")]
+    return build_world(rooms, things, name=name, base_group=base_group)
+
+
+@pytest.fixture(scope="session")
+def gallery():
+    return gallery_world()
+
+
+@pytest.fixture
+def gallery_dir(tmp_path: Path) -> Path:
+    folder = tmp_path / "worlds"
+    save_world(gallery_world(), folder / "gallery.usda")
+    return folder
+
+
+@pytest.fixture(scope="session")
+def doom_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if not FREEDOOM2.is_file():
+        pytest.skip("Debian freedoom is not installed")
+    folder = tmp_path_factory.mktemp("doom")
+    subprocess.run(
+        [sys.executable, "-m", "tools.world_cli", "import-doom", str(FREEDOOM2), "MAP12",
+         "-o", str(folder / "map12.usdc")],
+        cwd=REPO, check=True, capture_output=True,
+    )  # fmt: skip
+    return folder

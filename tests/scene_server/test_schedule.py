@@ -1,0 +1,101 @@
+"""The scheduler alone: a pure function of pose, world and cache.
+
+The gallery (see conftest) is drawn so that visibility is known by construction: from the
+spawn (9, 2) facing north, hub, east and north are in sight; bend, hidden_a and hidden_b are
+not, though hidden_b looks bigger (r/d) than north.
+"""
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from scene_server.schedule import COARSE_SIDE, ViewPose, schedule, visible_rooms
+from worlds.builder import RoomSpec, build_world
+from worlds.chunks import ROOM, TEXTURE_MIP, WORLD, pack_world
+from worlds.compiled import compile_world
+
+VISIBLE = {"hub", "east", "north"}
+HIDDEN = {"bend", "hidden_a", "hidden_b"}
+SPAWN = ViewPose(9.0, 2.0, 0.0, 1.0)
+
+
+def _rooms_in_order(packed, world, order):
+    return [world.room_names[packed.chunks[c].room] for c in order if packed.chunks[c].kind == ROOM]
+
+
+def test_spawn_room_then_visible_rooms_then_hidden_ones(gallery):
+    compiled = compile_world(gallery)
+    packed = pack_world(compiled)
+    order = schedule(SPAWN, compiled, packed)
+    assert packed.chunks[order[0]].kind == WORLD
+    rooms = _rooms_in_order(packed, gallery, order)
+    assert rooms[0] == "hub"
+    assert set(rooms[:3]) == VISIBLE
+    assert set(rooms[3:]) == HIDDEN
+    assert sorted(order) == sorted(packed.chunks)  # everything, once
+
+
+def test_visibility_follows_line_of_sight(gallery):
+    compiled = compile_world(gallery)
+    names = {gallery.room_names[r] for r in visible_rooms(compiled, SPAWN.x, SPAWN.y)}
+    assert names == VISIBLE
+    # Standing in the bend, the corridor, the bend and both big rooms are in sight.
+    names = {gallery.room_names[r] for r in visible_rooms(compiled, 10.0, 17.5)}
+    assert {"bend", "hidden_a", "hidden_b", "north"} <= names
+    assert "east" not in names
+
+
+def test_rooms_in_the_view_cone_come_before_those_behind():
+    # Three equal rooms in a row; from the middle one, facing +x, east is ahead, west behind.
+    rooms = [RoomSpec(n, [(x, 0), (x + 4, 0), (x + 4, 4), (x, 4)]) for n, x in
+             (("west", 0), ("middle", 4), ("east", 8))]  # fmt: skip
+    world = build_world(rooms)
+    compiled = compile_world(world)
+    packed = pack_world(compiled)
+    for facing, expected in ((1.0, ["middle", "east", "west"]), (-1.0, ["middle", "west", "east"])):
+        order = schedule(ViewPose(6.0, 2.0, facing, 0.0), compiled, packed)
+        assert _rooms_in_order(packed, world, order) == expected
+
+
+def test_coarse_mips_of_the_visible_rooms_before_any_fine_mip(gallery):
+    compiled = compile_world(gallery)
+    packed = pack_world(compiled)
+    order = schedule(SPAWN, compiled, packed)
+    sides = [
+        max(packed.chunks[c].width, packed.chunks[c].height)
+        for c in order
+        if packed.chunks[c].kind == TEXTURE_MIP
+    ]
+    first_fine = next(i for i, side in enumerate(sides) if side > COARSE_SIDE)
+    assert all(side <= COARSE_SIDE for side in sides[:first_fine])
+    # Per texture, levels arrive coarse to fine.
+    for levels in packed.texture_levels:
+        positions = [order.index(c) for c in levels]
+        assert positions == sorted(positions)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_never_sends_what_the_client_has(gallery, data):
+    compiled = compile_world(gallery)
+    packed = pack_world(compiled)
+    ids = sorted(packed.chunks)
+    have = set(data.draw(st.lists(st.sampled_from(ids), unique=True)))
+    x = data.draw(st.floats(0.5, 9.5))
+    y = data.draw(st.floats(0.5, 9.5))
+    angle = data.draw(st.floats(0, 2 * math.pi))
+    pose = ViewPose(x, y, math.cos(angle), math.sin(angle))
+    full = schedule(pose, compiled, packed)
+    partial = schedule(pose, compiled, packed, have)
+    assert partial == [c for c in full if c not in have]
+    assert schedule(pose, compiled, packed, have) == partial  # pure: same inputs, same list
+
+
+def test_pose_outside_every_room_still_gets_the_whole_world(gallery):
+    compiled = compile_world(gallery)
+    packed = pack_world(compiled)
+    order = schedule(ViewPose(-50.0, -50.0), compiled, packed)
+    assert sorted(order) == sorted(packed.chunks)
+    assert np.isfinite(compiled.room_bounds).all()
