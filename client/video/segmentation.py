@@ -80,7 +80,12 @@ class Segmenter:
     def capture_background(self, image: np.ndarray) -> None:
         """Take `image` (BGR, or grey for the luma metric) as the empty scene; drops drift."""
         planes = self._planes(image)
-        median.require_packable_width(planes.shape[1])
+        height, width = planes.shape[:2]
+        if width % 8 or (self.config.multiresolution and height % difference.BLOCK):
+            raise SegmentationError(
+                f"frame size {width}x{height} does not fit: masks pack 8 pixels to a byte and"
+                " multiresolution works on 8x8 blocks; use a CU-SeeMe frame size"
+            )
         self._background = planes.astype(np.float32)
 
     def segment(self, image: np.ndarray) -> np.ndarray:

@@ -319,3 +319,8 @@ def test_misuse_gets_clear_errors() -> None:
         segmenter.segment(np.zeros((16, 8, 3), np.uint8))
     with pytest.raises(SegmentationError, match="uint8"):
         segmenter.segment(np.zeros((8, 8, 3), np.float32))
+    with pytest.raises(SegmentationError, match="12x8 does not fit"):
+        segmenter.capture_background(np.zeros((8, 12, 3), np.uint8))
+    coarse = Segmenter(SegmenterConfig(multiresolution=True))
+    with pytest.raises(SegmentationError, match="8x12 does not fit"):
+        coarse.capture_background(np.zeros((12, 8), np.uint8))
