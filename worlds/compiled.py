@@ -209,6 +209,7 @@ def _room_at(x, y, x0, y0, x1, y1, front, back, ox, oy, cell, nx, ny, start, cel
     cx = max(cx, 0)
     best = np.inf
     best_wall = -1
+    best_slope = np.inf
     while cx < nx:
         c = cy * nx + cx
         for k in range(start[c], start[c + 1]):
@@ -216,10 +217,15 @@ def _room_at(x, y, x0, y0, x1, y1, front, back, ox, oy, cell, nx, ny, start, cel
             ya, yb = y0[w], y1[w]
             if (ya <= y) == (yb <= y):
                 continue  # the wall does not straddle the ray's line (half-open rule)
-            xi = x0[w] + (y - ya) * (x1[w] - x0[w]) / (yb - ya)
-            if x <= xi < best:
+            slope = (x1[w] - x0[w]) / (yb - ya)
+            xi = x0[w] + (y - ya) * slope
+            # The ray may meet two walls at a shared vertex; the half-open rule counts the
+            # vertex as lying just below the ray, so the nearer wall there is the one that is
+            # nearer just above it: the smaller dx/dy.
+            if x <= xi and (xi < best or (xi == best and slope < best_slope)):
                 best = xi
                 best_wall = w
+                best_slope = slope
         if best_wall >= 0 and best <= ox + (cx + 1) * cell:
             break
         cx += 1
