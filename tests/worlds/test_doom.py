@@ -319,7 +319,12 @@ def test_freedoom1_episode_names_import():
         pytest.skip(f"{FREEDOOM1} is absent")
     wad = read_wad(FREEDOOM1)
     assert wad.map_names()[:2] == ("E1M1", "E1M2")
-    assert len(import_map(wad, "E1M1").world.walls) > 0
+    doom_map = import_map(wad, "E1M1")
+    # Deathmatch start 162 sits level with a vertex where two walls meet: room lookup must
+    # pick the wall nearer just above the ray, or the start falls outside every room.
+    assert not [r for r in doom_map.repairs if r.kind.is_defect]
+    things = RawWad(FREEDOOM1).records("E1M1", "THINGS", THING)
+    assert len(doom_map.world.things) == sum(t[3] in PLAYER_STARTS for t in things)
 
 
 # Repairs: edit MAP30's records in a copy of the WAD and check each is found.
