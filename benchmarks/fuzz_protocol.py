@@ -138,7 +138,7 @@ def our_targets() -> list[Target]:
 
 
 def other_targets() -> list[Target]:
-    """Decoders of the rest of protocol/, when their modules exist."""
+    """Decoders of the rest of protocol/ (chat, scene, SDP, SAP), when their modules exist."""
     targets = []
     if importlib.util.find_spec("protocol.chat"):
         from protocol import chat
@@ -154,6 +154,14 @@ def other_targets() -> list[Target]:
         targets.append(Target("scene.fragment", scene.decode_fragment, fragments))
         frames = [scene.encode_binary_frame(scene.UpdateFrame(b"signed update"))]
         targets.append(Target("scene.server_frame", scene.decode_server_frame, frames))
+    if importlib.util.find_spec("protocol.sdp") and importlib.util.find_spec("protocol.sap"):
+        from protocol import sap, sdp
+
+        description = sdp.room_sdp(sdp.RoomSession("Lobby", "239.255.0.1", 50000))
+        targets.append(Target("sdp", sdp.parse, [description]))
+        packets = [sap.announcement(description, "127.0.0.1"),
+                   sap.deletion(description, "127.0.0.1")]  # fmt: skip
+        targets.append(Target("sap", sap.decode, [sap.encode(p) for p in packets]))
     return targets
 
 
