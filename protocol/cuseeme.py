@@ -229,11 +229,18 @@ def _payload_cuts(ends: np.ndarray, room: int) -> np.ndarray:
 
 
 def frame_type_for(shape: tuple[int, ...]) -> int:
-    """The frame type of a (height, width) image; ProtocolError for any other size."""
+    """The frame type of a (height, width) image; ValueError for any other size."""
     for frame_type, size in FRAME_SIZES.items():
         if tuple(shape) == size:
             return frame_type
-    raise ProtocolError("cuseeme.frame", f"image shape {tuple(shape)} is not 120x160 or 240x320")
+    raise ValueError(f"image shape {tuple(shape)} is not 120x160 or 240x320 (height x width)")
+
+
+def _checked_pixels(image: np.ndarray) -> np.ndarray:
+    values = np.asarray(image)
+    if values.size and (values.min() < 0 or values.max() > 15):
+        raise ValueError(f"pixel values {values.min()}..{values.max()} are not 4-bit (0..15)")
+    return np.ascontiguousarray(values, np.uint8)
 
 
 def square_count(frame_type: int) -> int:
@@ -251,7 +258,7 @@ def apply_segmentation(image: np.ndarray, foreground: np.ndarray | None) -> np.n
 
 def encode_squares(image: np.ndarray, square_ids: np.ndarray | None = None) -> bytes:
     """One payload (frame type + squares) holding the given squares (default: all) of `image`."""
-    pixels = np.ascontiguousarray(image, np.uint8)
+    pixels = _checked_pixels(image)
     frame_type = frame_type_for(pixels.shape)
     ids = _square_ids(frame_type, square_ids)
     body, _ = _encode_squares(_gather_rows(pixels, ids), ids)
@@ -260,15 +267,24 @@ def encode_squares(image: np.ndarray, square_ids: np.ndarray | None = None) -> b
 
 def encode_square(square: np.ndarray, square_id: int) -> bytes:
     """The bytes of one square (id, codes, row data) from its 8x8 pixels."""
-    rows = _gather_rows(np.ascontiguousarray(square, np.uint8), np.zeros(1, np.int64))
+    pixels = _checked_pixels(square)
+    if pixels.shape != (SQUARE, SQUARE):
+        raise ValueError(f"a square is 8x8 pixels, not {pixels.shape}")
+    if not 0 <= square_id < square_count(FRAME_TYPE_LARGE):
+        raise ValueError(f"square id {square_id} is outside 0..1199")
+    rows = _gather_rows(pixels, np.zeros(1, np.int64))
     body, _ = _encode_squares(rows, np.array([square_id], np.int64))
     return body.tobytes()
 
 
 def _square_ids(frame_type: int, square_ids: np.ndarray | None) -> np.ndarray:
+    count = square_count(frame_type)
     if square_ids is None:
-        return np.arange(square_count(frame_type), dtype=np.int64)
-    return np.asarray(square_ids, np.int64)
+        return np.arange(count, dtype=np.int64)
+    ids = np.asarray(square_ids, np.int64)
+    if ids.size and not 0 <= ids.min() <= ids.max() < count:
+        raise ValueError(f"square ids must lie in 0..{count - 1}")
+    return ids
 
 
 @dataclass(frozen=True)
@@ -357,7 +373,7 @@ class CuSeeMeEncoder:
 
     def encode(self, image: np.ndarray, foreground: np.ndarray | None = None) -> EncodedFrame:
         """Payloads for the next frame of `image` (4-bit), with an optional foreground mask."""
-        pixels = np.ascontiguousarray(apply_segmentation(image, foreground))
+        pixels = _checked_pixels(apply_segmentation(image, foreground))
         if frame_type_for(pixels.shape) != self.frame_type:
             raise ValueError(f"image shape {pixels.shape} does not match frame type")
         due = (self.frame_index + self._square_slots) % self.refresh_frames == 0

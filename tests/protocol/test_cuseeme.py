@@ -206,3 +206,19 @@ def test_luma_mapping_is_white_zero_black_fifteen() -> None:
     levels = np.arange(16, dtype=np.uint8)
     np.testing.assert_array_equal(cuseeme.to_luma(levels), 255 - 17 * levels)
     np.testing.assert_array_equal(cuseeme.from_luma(cuseeme.to_luma(levels)), levels)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: cuseeme.encode_squares(np.zeros((100, 160), np.uint8)),
+        lambda: cuseeme.encode_squares(np.full((120, 160), 16, np.uint8)),
+        lambda: cuseeme.encode_squares(np.full((120, 160), 256, np.int32)),
+        lambda: cuseeme.encode_squares(np.zeros((120, 160), np.uint8), np.array([300])),
+        lambda: cuseeme.encode_square(np.zeros((8, 8), np.uint8), 1200),
+        lambda: CuSeeMeEncoder().encode(np.zeros((240, 320), np.uint8)),
+    ],
+)
+def test_encoder_refuses_bad_images_and_ids(call) -> None:
+    with pytest.raises(ValueError, match=r"shape|4-bit|ids|outside|frame type"):
+        call()
