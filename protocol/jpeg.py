@@ -24,6 +24,8 @@ TYPE_420 = 1
 RESTART_TYPE_OFFSET = 64
 MAX_FRAME_BYTES = 1 << 22
 """A frame larger than this (4 MiB) is dropped rather than buffered."""
+MAX_FRAGMENTS = 4096
+"""A frame in more fragments than this is dropped (bounds memory for empty fragments)."""
 
 _MAIN_HEADER = struct.Struct(">I4B")
 _RESTART_HEADER = struct.Struct(">HH")
@@ -255,9 +257,11 @@ class JpegDepacketizer:
             self._discard_partial()
             self._timestamp = packet.timestamp
         self._size += len(fragment.data)
-        if self._size > MAX_FRAME_BYTES:
+        if self._size > MAX_FRAME_BYTES or len(self._fragments) >= MAX_FRAGMENTS:
             self._discard_partial()
-            raise ProtocolError("jpeg.frame", f"frame exceeds {MAX_FRAME_BYTES} bytes")
+            raise ProtocolError(
+                "jpeg.frame", f"frame exceeds {MAX_FRAME_BYTES} bytes or {MAX_FRAGMENTS} fragments"
+            )
         self._fragments[fragment.offset] = fragment
         if not packet.marker:
             return None

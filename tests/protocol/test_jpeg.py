@@ -248,3 +248,15 @@ def block_means(frames: np.ndarray) -> np.ndarray:
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(255**2 / ((a - b) ** 2).mean()))
+
+
+def test_oversized_frames_are_refused() -> None:
+    depacketizer = JpegDepacketizer()
+    empty = [jpeg.JpegFragment(offset, 1, 50, 16, 16, b"").encode() for offset in range(4097)]
+    with pytest.raises(ProtocolError, match="fragments"):
+        for packet in send(empty):
+            depacketizer.push(packet)
+    big = jpeg.JpegFragment(0, 1, 50, 16, 16, bytes(60000)).encode()
+    with pytest.raises(ProtocolError, match="bytes"):
+        for sequence in range(80):
+            depacketizer.push(rtp.RtpPacket(26, sequence, 5, 1, big))
