@@ -1,0 +1,534 @@
+"""The canonical world store: a USD stage, one payload per room.
+
+A world saved as `plaza.usda` (or `.usdc`) is two layers side by side:
+
+- `plaza.usda`, the root layer: `/World` (CuvrWorldAPI: name, version, the world-wide vertex
+  array and the texture, channel, link and source tables), `/World/Things` (CuvrThingsAPI, one
+  array per thing column) and one stub prim per room under `/World/Rooms`, in room order, each
+  carrying a payload;
+- `plaza.rooms.usda`, the rooms layer the payloads point into: per room a root prim with
+  CuvrRoomAPI (scalar properties) and CuvrWallsAPI (one array per wall column, for the walls
+  whose front side faces the room, plus `cuvr:walls:id`, each wall's row in the world's wall
+  table), and the derived `Geometry` meshes (walls, floor, ceiling) that usdview and Blender
+  show.
+
+Vertices are world-wide (in the always-loaded root layer) so walls keep their shared vertex
+indices; a room loaded alone still has every coordinate it needs. Opening the root with
+`Usd.Stage.LoadNone` and loading one room path loads that room's data and nothing else.
+
+Anything this module does not understand survives a load and save through `World.extras`:
+unknown attributes (type name and value) and relationships (target paths) on our prims, and
+whole unknown prims (their spec subtree, as usda text, under the key `SPEC_KEY`).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from worlds import usd_schema
+from worlds.errors import WorldError
+from worlds.geometry import RoomMesh, room_meshes
+from worlds.model import (
+    ROOM_DTYPE,
+    THING_DTYPE,
+    VERTEX_DTYPE,
+    WALL_DTYPE,
+    Channel,
+    Texture,
+    World,
+)
+from worlds.usd_schema import (
+    ROOM_API,
+    ROOM_COLUMNS,
+    THING_COLUMNS,
+    THINGS_API,
+    WALL_COLUMNS,
+    WALL_ID,
+    WALLS_API,
+    WORLD_API,
+    WORLD_COLUMNS,
+    Column,
+)
+
+usd_schema.register()
+
+from pxr import Sdf, Tf, Usd, UsdGeom, Vt  # noqa: E402  (the schemas must register first)
+
+log = logging.getLogger(__name__)
+
+FORMATS = (".usda", ".usdc")
+WORLD_PATH = Sdf.Path("/World")
+ROOMS_PATH = WORLD_PATH.AppendChild("Rooms")
+THINGS_PATH = WORLD_PATH.AppendChild("Things")
+GEOMETRY = "Geometry"
+SPEC_KEY = "__spec__"  # extras key holding an unknown prim's spec subtree as usda text
+FORMAT_VERSION = 1
+
+_ARRAY_TYPES = {
+    "int[]": Vt.IntArray,
+    "uchar[]": Vt.UCharArray,
+    "float[]": Vt.FloatArray,
+    "double[]": Vt.DoubleArray,
+}
+_ACCEPTED_KINDS = {"i": "iub", "u": "iub", "f": "fiu"}  # model column kind -> stored kinds
+_NUMPY_TYPES = {"int": np.int32, "uchar": np.uint8, "float": np.float32, "double": np.float64}
+
+
+def rooms_layer_path(world_path: Path | str) -> Path:
+    world_path = Path(world_path)
+    return world_path.with_name(f"{world_path.stem}.rooms{world_path.suffix}")
+
+
+def _check_format(path: Path) -> None:
+    if path.suffix not in FORMATS:
+        raise WorldError(str(path), f"unknown world format {path.suffix!r}", "use .usda or .usdc")
+
+
+# ---------------------------------------------------------------------------------------------
+# Saving
+
+
+def save_world(world: World, path: Path | str, geometry: bool = True) -> None:
+    """Write `world` as `path` plus its rooms layer; the format follows the extension."""
+    path = Path(path)
+    _check_format(path)
+    root = Sdf.Layer.CreateAnonymous(path.suffix)
+    rooms = Sdf.Layer.CreateAnonymous(path.suffix)
+    prim_names = room_prim_names(world.room_names)
+    meshes = room_meshes(world) if geometry else ()
+    with Sdf.ChangeBlock():
+        _author_root(root, world, prim_names, rooms_layer_path(path).name)
+        _author_rooms(rooms, world, prim_names, meshes)
+        _author_extras(root, world.extras)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for layer, target in ((root, path), (rooms, rooms_layer_path(path))):
+        if not layer.Export(str(target)):
+            raise WorldError(str(target), "could not be written", "check the folder is writable")
+        _forget_cached(target)
+
+
+def room_prim_names(room_names: tuple[str, ...]) -> tuple[str, ...]:
+    """Valid, unique prim names for the rooms, in room order."""
+    used: set[str] = set()
+    names = []
+    for name in room_names:
+        base = Tf.MakeValidIdentifier(name) if name else "room"
+        candidate, suffix = base, 2
+        while candidate in used:
+            candidate, suffix = f"{base}_{suffix}", suffix + 1
+        used.add(candidate)
+        names.append(candidate)
+    return tuple(names)
+
+
+def _forget_cached(path: Path) -> None:
+    """Make a layer of this file that someone still holds in memory show what is on disk."""
+    cached = Sdf.Layer.Find(str(path))
+    if cached is not None:
+        cached.Reload(force=True)
+
+
+def _define(layer: Sdf.Layer, path: Sdf.Path, type_name: str = "", apis=()) -> Sdf.PrimSpec:
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = type_name
+    if apis:
+        spec.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=list(apis)))
+    return spec
+
+
+def _set(spec: Sdf.PrimSpec, column: Column, value: object) -> None:
+    attribute = Sdf.AttributeSpec(
+        spec, column.attribute, Sdf.ValueTypeNames.Find(column.usd_type), Sdf.VariabilityUniform
+    )
+    attribute.default = value
+
+
+def _array(column: Column, values: np.ndarray):
+    return _ARRAY_TYPES[column.usd_type].FromNumpy(
+        # A copy: views into structured arrays export a buffer format VtArray refuses.
+        values.astype(_NUMPY_TYPES[column.usd_type[:-2]])
+    )
+
+
+def _world_values(world: World) -> dict[str, object]:
+    return {
+        "cuvr:name": world.name,
+        "cuvr:version": int(world.version),
+        "cuvr:vertices:x": Vt.DoubleArray.FromNumpy(world.vertices["x"].copy()),
+        "cuvr:vertices:y": Vt.DoubleArray.FromNumpy(world.vertices["y"].copy()),
+        "cuvr:textures:name": Vt.StringArray([t.name for t in world.textures]),
+        "cuvr:textures:path": Sdf.AssetPathArray([t.path for t in world.textures]),
+        "cuvr:channels:group": Vt.StringArray([c.group for c in world.channels]),
+        "cuvr:channels:port": Vt.IntArray([c.port for c in world.channels]),
+        "cuvr:links": Vt.StringArray(list(world.links)),
+        "cuvr:sources": Vt.StringArray(list(world.sources)),
+    }
+
+
+def _author_root(layer: Sdf.Layer, world: World, prim_names, rooms_file: str) -> None:
+    layer.defaultPrim = WORLD_PATH.name
+    layer.customLayerData = {"cuvr:format": FORMAT_VERSION}
+    layer.pseudoRoot.SetInfo(UsdGeom.Tokens.upAxis, UsdGeom.Tokens.z)
+    layer.pseudoRoot.SetInfo(UsdGeom.Tokens.metersPerUnit, 1.0)
+    world_spec = _define(layer, WORLD_PATH, "Xform", [WORLD_API])
+    values = _world_values(world)
+    for column in WORLD_COLUMNS:
+        _set(world_spec, column, values[column.attribute])
+    rooms_spec = _define(layer, ROOMS_PATH, "Scope")
+    orphans = ~np.isin(world.walls["front"], np.arange(len(world.rooms)))
+    if orphans.any():  # walls without a valid front room (only a broken world has them)
+        rooms_spec.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=[WALLS_API]))
+        _set_walls(rooms_spec, world.walls, np.flatnonzero(orphans))
+    for name in prim_names:
+        stub = _define(layer, ROOMS_PATH.AppendChild(name), "Xform")
+        stub.payloadList.Prepend(Sdf.Payload(f"./{rooms_file}", Sdf.Path(f"/{name}")))
+    things_spec = _define(layer, THINGS_PATH, "Scope", [THINGS_API])
+    for column in THING_COLUMNS:
+        _set(things_spec, column, _array(column, world.things[column.column]))
+
+
+def _set_walls(spec: Sdf.PrimSpec, walls: np.ndarray, rows: np.ndarray) -> None:
+    _set(spec, WALL_ID, _array(WALL_ID, rows))
+    for column in WALL_COLUMNS[1:]:
+        _set(spec, column, _array(column, walls[column.column][rows]))
+
+
+def _author_rooms(layer: Sdf.Layer, world: World, prim_names, meshes) -> None:
+    walls_by_room = _rows_by_room(world.walls["front"], len(world.rooms))
+    for room, name in enumerate(prim_names):
+        spec = _define(layer, Sdf.Path(f"/{name}"), "Xform", [ROOM_API, WALLS_API])
+        _set(spec, ROOM_COLUMNS[0], world.room_names[room])
+        for column in ROOM_COLUMNS[1:]:
+            _set(spec, column, world.rooms[column.column][room].item())
+        _set_walls(spec, world.walls, walls_by_room[room])
+        if meshes:
+            _author_geometry(layer, spec.path.AppendChild(GEOMETRY), meshes[room])
+
+
+def _rows_by_room(front: np.ndarray, room_count: int) -> list[np.ndarray]:
+    order = np.argsort(front, kind="stable")
+    bounds = np.searchsorted(front[order], np.arange(room_count + 1))
+    return [order[bounds[r] : bounds[r + 1]] for r in range(room_count)]
+
+
+def _author_geometry(layer: Sdf.Layer, path: Sdf.Path, mesh: RoomMesh) -> None:
+    _define(layer, path, "Scope")
+    for name, faces in (
+        ("Walls", mesh.wall_quads),
+        ("Floor", mesh.floor),
+        ("Ceiling", mesh.ceiling),
+    ):
+        _author_mesh(_define(layer, path.AppendChild(name), "Mesh"), faces)
+
+
+def _ints(values: np.ndarray) -> Vt.IntArray:
+    return Vt.IntArray.FromNumpy(values.astype(np.int32))
+
+
+def _author_mesh(spec: Sdf.PrimSpec, faces: np.ndarray) -> None:
+    """One mesh of unshared corners: faces is (f, corners, 3)."""
+    count, corners = faces.shape[:2]
+    points = faces.reshape(-1, 3).astype(np.float32)
+    types = Sdf.ValueTypeNames
+    for name, type_name, value in (
+        ("points", types.Point3fArray, Vt.Vec3fArray.FromNumpy(points)),
+        ("faceVertexCounts", types.IntArray, _ints(np.full(count, corners))),
+        ("faceVertexIndices", types.IntArray, _ints(np.arange(len(points)))),
+    ):
+        Sdf.AttributeSpec(spec, name, type_name).default = value
+    extent = np.array([points.min(axis=0), points.max(axis=0)]) if count else np.zeros((2, 3))
+    Sdf.AttributeSpec(spec, "extent", types.Float3Array).default = Vt.Vec3fArray.FromNumpy(
+        extent.astype(np.float32)
+    )
+    Sdf.AttributeSpec(
+        spec, "subdivisionScheme", types.Token, Sdf.VariabilityUniform
+    ).default = UsdGeom.Tokens.none
+
+
+def _author_extras(layer: Sdf.Layer, extras) -> None:
+    """Extras go to the root layer, over the composed paths they came from, so relationship
+    targets outside a room's payload stay valid."""
+    for prim_path, properties in extras.items():
+        path = Sdf.Path(prim_path)
+        for name, (type_name, value) in properties.items():
+            if name == SPEC_KEY:
+                _paste_spec(layer, path, str(value))
+            else:
+                _author_property(layer, path, name, type_name, value)
+
+
+def _author_property(layer, path: Sdf.Path, name: str, type_name: str, value) -> None:
+    owner = layer.GetPrimAtPath(path) or Sdf.CreatePrimInLayer(layer, path)
+    if type_name == "relationship":
+        relationship = Sdf.RelationshipSpec(owner, name, custom=True)
+        for target in value:
+            relationship.targetPathList.explicitItems.append(Sdf.Path(target))
+        return
+    value_type = Sdf.ValueTypeNames.Find(type_name)
+    if not value_type:
+        raise WorldError(str(path), f"extra attribute {name!r} has unknown type {type_name!r}")
+    Sdf.AttributeSpec(owner, name, value_type, declaresCustom=True).default = value
+
+
+def _paste_spec(layer: Sdf.Layer, path: Sdf.Path, usda: str) -> None:
+    source = Sdf.Layer.CreateAnonymous(".usda")
+    source.ImportFromString(usda)
+    Sdf.CreatePrimInLayer(layer, path.GetParentPath())  # an `over` if nothing is there yet
+    Sdf.CopySpec(source, Sdf.Path(f"/{path.name}"), layer, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
+    """Open a world's stage, every room loaded or (load_rooms=False) none."""
+    path = Path(path)
+    _check_format(path)
+    for layer_path in (path, rooms_layer_path(path)):
+        if not layer_path.is_file():
+            raise WorldError(str(layer_path), "no such file", "is the path right?")
+        _forget_cached(layer_path)
+    load = Usd.Stage.LoadAll if load_rooms else Usd.Stage.LoadNone
+    try:
+        return Usd.Stage.Open(str(path), load)
+    except Tf.ErrorException as error:
+        raise WorldError(str(path), _usd_problem(error), "the file is damaged or not USD") from None
+
+
+def _usd_problem(error: Exception) -> str:
+    """USD's own reason, shorn of source locations and parser internals, on one line."""
+    reasons = [part.split(" : '", 1)[-1] for part in str(error).split("Error in ")[1:]]
+    reason = reasons[0] if reasons else str(error)
+    reason = re.sub(r" matching .*? at '", " at '", reason, flags=re.DOTALL)
+    return " ".join(reason.strip().rstrip("'").split())
+
+
+def load_world(path: Path | str) -> World:
+    path = Path(path)
+    stage = open_stage(path)
+    errors = stage.GetCompositionErrors()
+    if errors:
+        raise WorldError(str(path), str(errors[0]), "restore the missing file or fix the path")
+    world_prim = stage.GetPrimAtPath(WORLD_PATH)
+    if not world_prim or not world_prim.HasAPI(WORLD_API):
+        raise WorldError(str(path), f"has no {WORLD_PATH} prim with {WORLD_API}")
+    reader = _Reader(path)
+    values = {c.attribute: reader.value(world_prim, c, check_type=True) for c in WORLD_COLUMNS}
+    room_prims, walls = _load_rooms(reader, stage.GetPrimAtPath(ROOMS_PATH))
+    rooms = reader.rows(room_prims, ROOM_COLUMNS[1:], ROOM_DTYPE)
+    things_prim = stage.GetPrimAtPath(THINGS_PATH)
+    things = reader.table(things_prim, THING_COLUMNS, THING_DTYPE) if things_prim else None
+    return World(
+        vertices=_vertices(values),
+        walls=walls,
+        rooms=rooms,
+        things=things if things is not None else np.zeros(0, THING_DTYPE),
+        room_names=tuple(reader.value(p, ROOM_COLUMNS[0]) for p in room_prims),
+        textures=tuple(
+            Texture(name, asset.path)
+            for name, asset in zip(
+                values["cuvr:textures:name"], values["cuvr:textures:path"], strict=True
+            )
+        ),
+        channels=tuple(
+            Channel(group, int(port))
+            for group, port in zip(
+                values["cuvr:channels:group"], values["cuvr:channels:port"], strict=True
+            )
+        ),
+        links=tuple(values["cuvr:links"]),
+        sources=tuple(values["cuvr:sources"]),
+        name=values["cuvr:name"],
+        version=int(values["cuvr:version"]),
+        extras=_collect_extras(stage),
+    )
+
+
+def _vertices(values: Mapping[str, object]) -> np.ndarray:
+    x, y = np.asarray(values["cuvr:vertices:x"]), np.asarray(values["cuvr:vertices:y"])
+    if len(x) != len(y):
+        raise WorldError(str(WORLD_PATH), f"{len(x)} vertex x values but {len(y)} y values")
+    vertices = np.zeros(len(x), dtype=VERTEX_DTYPE)
+    vertices["x"], vertices["y"] = x, y
+    return vertices
+
+
+class _Reader:
+    """Reads our attributes, turning missing or mistyped ones into WorldErrors."""
+
+    def __init__(self, world_path: Path) -> None:
+        self.world_path = world_path
+
+    def fail(self, prim: Usd.Prim, problem: str) -> WorldError:
+        return WorldError(f"{self.world_path}: {prim.GetPath()}", problem)
+
+    def value(self, prim: Usd.Prim, column: Column, check_type: bool = False):
+        attribute = prim.GetAttribute(column.attribute)
+        value = attribute.Get() if attribute else None
+        if value is None:
+            if column.usd_type.endswith("[]"):
+                return ()
+            raise self.fail(prim, f"has no {column.attribute}")
+        # Checking every attribute's type name would double the cost of a load; the table
+        # readers check numeric kinds with numpy instead.
+        if check_type and str(attribute.GetTypeName()) != column.usd_type:
+            raise self.fail(
+                prim, f"{column.attribute} is {attribute.GetTypeName()}, not {column.usd_type}"
+            )
+        return value
+
+    def column(self, prim: Usd.Prim, column: Column, values, dtype: np.dtype) -> np.ndarray:
+        array = np.asarray(values) if len(values) else np.zeros(0, dtype)
+        if array.dtype.kind not in _ACCEPTED_KINDS[dtype.kind]:
+            raise self.fail(prim, f"{column.attribute} holds {array.dtype} values, not {dtype}")
+        return array
+
+    def table(self, prim: Usd.Prim, columns, dtype: np.dtype) -> np.ndarray:
+        arrays = {
+            c.attribute: self.column(prim, c, self.value(prim, c), dtype[c.column]) for c in columns
+        }
+        lengths = {len(a) for a in arrays.values()}
+        if len(lengths) > 1:
+            sizes = ", ".join(f"{name} {len(a)}" for name, a in arrays.items())
+            raise self.fail(prim, f"its arrays differ in length ({sizes})")
+        table = np.zeros(lengths.pop() if lengths else 0, dtype=dtype)
+        for column in columns:
+            table[column.column] = arrays[column.attribute]
+        return table
+
+    def rows(self, prims: list[Usd.Prim], columns, dtype: np.dtype) -> np.ndarray:
+        """One row per prim from scalar attributes."""
+        table = np.zeros(len(prims), dtype=dtype)
+        for column in columns:
+            values = [self.value(p, column) for p in prims]
+            for prim, value in zip(prims, values, strict=True):
+                if not isinstance(value, int | float):
+                    raise self.fail(prim, f"{column.attribute} is {value!r}, not a number")
+            table[column.column] = values
+        return table
+
+
+def _load_rooms(reader: _Reader, rooms_prim: Usd.Prim) -> tuple[list[Usd.Prim], np.ndarray]:
+    if not rooms_prim:
+        raise WorldError(str(reader.world_path), f"has no {ROOMS_PATH} prim")
+    room_prims = [p for p in rooms_prim.GetChildren() if _is_room(p)]
+    for prim in room_prims:
+        if not prim.HasAPI(ROOM_API):
+            raise reader.fail(prim, f"its payload holds no {ROOM_API} prim")
+    owners = [*room_prims, rooms_prim] if rooms_prim.HasAPI(WALLS_API) else room_prims
+    parts = [reader.table(p, WALL_COLUMNS, _WALL_PART_DTYPE) for p in owners]
+    merged = np.concatenate(parts) if parts else np.zeros(0, _WALL_PART_DTYPE)
+    ids = merged["id"]
+    if not np.array_equal(np.sort(ids), np.arange(len(ids))):
+        raise reader.fail(
+            rooms_prim, f"cuvr:walls:id of its rooms is not a permutation of 0..{len(ids) - 1}"
+        )
+    walls = np.zeros(len(ids), dtype=WALL_DTYPE)
+    for name in WALL_DTYPE.names:
+        walls[name][ids] = merged[name]
+    return room_prims, walls
+
+
+_WALL_PART_DTYPE = np.dtype([("id", "i4"), *((n, WALL_DTYPE[n]) for n in WALL_DTYPE.names)])
+
+
+def _is_room(prim: Usd.Prim) -> bool:
+    return prim.HasAuthoredPayloads() or prim.HasAPI(ROOM_API)
+
+
+# ---------------------------------------------------------------------------------------------
+# Extras: what we do not understand, kept verbatim
+
+
+def _known_properties() -> dict[str, frozenset[str]]:
+    def names(*columns: tuple[Column, ...]) -> frozenset[str]:
+        return frozenset(c.attribute for group in columns for c in group)
+
+    return {
+        WORLD_API: names(WORLD_COLUMNS),
+        ROOM_API: names(ROOM_COLUMNS),
+        WALLS_API: names(WALL_COLUMNS),
+        THINGS_API: names(THING_COLUMNS),
+    }
+
+
+_KNOWN = _known_properties()
+
+
+def _known_prims(stage: Usd.Stage) -> Iterator[tuple[Usd.Prim, frozenset[str], list[Usd.Prim]]]:
+    """Our prims, the property names we own on each, and their children we do not know."""
+    world = stage.GetPrimAtPath(WORLD_PATH)
+    rooms = stage.GetPrimAtPath(ROOMS_PATH)
+    things = stage.GetPrimAtPath(THINGS_PATH)
+    pseudo_root = stage.GetPseudoRoot()
+    yield pseudo_root, frozenset(), [p for p in pseudo_root.GetAllChildren() if p != world]
+    yield world, _KNOWN[WORLD_API], [p for p in world.GetAllChildren() if p not in (rooms, things)]
+    children = rooms.GetAllChildren()
+    room_prims = [p for p in children if _is_room(p)]
+    yield rooms, _KNOWN[WALLS_API], [p for p in children if not _is_room(p)]
+    for room in room_prims:
+        strangers = [p for p in room.GetAllChildren() if p.GetName() != GEOMETRY]
+        yield room, _KNOWN[ROOM_API] | _KNOWN[WALLS_API], strangers
+    if things:
+        yield things, _KNOWN[THINGS_API], list(things.GetAllChildren())
+
+
+def _collect_extras(stage: Usd.Stage) -> dict[str, dict[str, tuple[str, object]]]:
+    extras: dict[str, dict[str, tuple[str, object]]] = {}
+    for prim, known, strangers in _known_prims(stage):
+        properties = {}
+        names = prim.GetAuthoredPropertyNames() if prim != prim.GetStage().GetPseudoRoot() else []
+        for prop in (prim.GetProperty(n) for n in names if n not in known):
+            if isinstance(prop, Usd.Relationship):
+                properties[prop.GetName()] = ("relationship", tuple(map(str, prop.GetTargets())))
+            else:
+                properties[prop.GetName()] = (str(prop.GetTypeName()), prop.Get())
+        if properties:
+            extras[str(prim.GetPath())] = properties
+        for stranger in strangers:
+            extras[str(stranger.GetPath())] = {SPEC_KEY: ("usda", _spec_text(stranger))}
+    return extras
+
+
+def _spec_text(prim: Usd.Prim) -> str:
+    """The strongest spec of `prim` and everything under it, as a usda layer."""
+    spec = prim.GetPrimStack()[0]
+    holder = Sdf.Layer.CreateAnonymous(".usda")
+    Sdf.CopySpec(spec.layer, spec.path, holder, Sdf.Path(f"/{spec.name}"))
+    return holder.ExportToString()
+
+
+# ---------------------------------------------------------------------------------------------
+# Textures
+
+
+def read_texture(path: Path) -> np.ndarray | str:
+    """An RGB uint8 image, or why it could not be read."""
+    if not path.is_file():
+        return f"{path}: missing"
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        return f"{path}: not a readable image"
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def load_textures(world: World, world_path: Path | str) -> dict[str, np.ndarray]:
+    """The world's texture images by name. Missing or broken files are logged and left out,
+    so the compiled world gives them a placeholder."""
+    folder = Path(world_path).parent
+    images = {}
+    for texture in world.textures:
+        result = read_texture(folder / texture.path)
+        if isinstance(result, str):
+            log.warning("texture %s: %s", texture.name, result)
+        else:
+            images[texture.name] = result
+    return images
