@@ -111,6 +111,7 @@ class RepairKind(enum.StrEnum):
     FLIPPED_LINE = "linedef with only a left side flipped"  # elements: the linedef
     NO_SIDEDEF_LINE = "linedef without sidedefs dropped"  # elements: the linedef
     EMPTY_SECTOR = "sector without linedefs dropped"  # elements: the sector
+    SLIVER_SECTOR = "sector with no area between coincident linedefs dropped"  # sector
     OPENED_DOOR = "closed door opened"  # elements: the sector
     SOLID_SECTOR = "sector with no height made solid"  # elements: the sector
     LINE_IN_SOLID = "linedef between solid sectors dropped"  # elements: the linedef
@@ -123,11 +124,18 @@ class RepairKind(enum.StrEnum):
         return self in _LINE_DROPS
 
     @property
+    def drops_sector(self) -> bool:
+        return self in _SECTOR_DROPS
+
+    @property
     def is_defect(self) -> bool:
         """Reported but not repaired: the map itself is wrong here."""
         return self in _DEFECTS
 
 
+_SECTOR_DROPS = frozenset(
+    {RepairKind.EMPTY_SECTOR, RepairKind.SLIVER_SECTOR, RepairKind.SOLID_SECTOR}
+)
 _LINE_DROPS = frozenset(
     {
         RepairKind.ZERO_LENGTH_LINE,
@@ -214,11 +222,11 @@ def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomM
     where = f"{wad.where} {lumps.name}"
     _check_references(lumps, where)
     report = _Report(lumps, scale)
-    lines = _repaired_lines(lumps, report)
+    lines, slivers = _repaired_lines(lumps, report)
     ceiling, solid = _sector_heights(lumps, lines, report)
     lines = _seal_solid_sectors(lines, lumps, ceiling, solid, report)
     two_sided = lines.left != NO_SIDEDEF
-    sector_of_room, room_of_sector = _kept_sectors(lumps, lines, solid, report)
+    sector_of_room, room_of_sector = _kept_sectors(lumps, lines, solid | slivers, report)
     vertex_ids, inverse = np.unique(np.concatenate([lines.v0, lines.v1]), return_inverse=True)
     v0, v1 = np.split(inverse, 2)
     vertices = np.zeros(len(vertex_ids), VERTEX_DTYPE)
@@ -297,7 +305,8 @@ def _merged_vertices(lumps: MapLumps, report: _Report) -> np.ndarray:
     return canonical
 
 
-def _repaired_lines(lumps: MapLumps, report: _Report) -> _Lines:
+def _repaired_lines(lumps: MapLumps, report: _Report) -> tuple[_Lines, np.ndarray]:
+    """The lines that survive repair, and the sliver sectors their repair removed."""
     canonical = _merged_vertices(lumps, report)
     linedefs, sidedefs = lumps.linedefs, lumps.sidedefs
     ids = np.arange(len(linedefs))
@@ -318,12 +327,14 @@ def _repaired_lines(lumps: MapLumps, report: _Report) -> _Lines:
     self_ref &= sidedefs["sector"][_present(right)] == sidedefs["sector"][_present(left)]
     _report_self_referencing(np.flatnonzero(self_ref), lumps, report)
     keep = ~(no_side | zero | self_ref)
-    keep &= ~_duplicates(v0, v1, keep, report)
+    duplicates = _duplicates(v0, v1, keep, report)
+    slivers = _absorb_slivers(duplicates, keep, v0, v1, right, left, lumps, report)
+    keep[duplicates[:, 0]] = False
     right, left = right[keep], left[keep]
     front = sidedefs["sector"][right].astype(np.int64)
     back = np.where(left != NO_SIDEDEF, sidedefs["sector"][_present(left)].astype(np.int64), -1)
     middle = sidedefs["middle"][right]
-    return _Lines(ids[keep], v0[keep], v1[keep], right, left, front, back, middle)
+    return _Lines(ids[keep], v0[keep], v1[keep], right, left, front, back, middle), slivers
 
 
 def _sector_heights(
@@ -411,25 +422,65 @@ def _report_self_referencing(lines: np.ndarray, lumps: MapLumps, report: _Report
 
 
 def _duplicates(v0: np.ndarray, v1: np.ndarray, keep: np.ndarray, report: _Report) -> np.ndarray:
-    """Kept lines joining the same two vertices as an earlier kept line."""
+    """(duplicate, original) rows: kept lines joining the same two vertices as an earlier
+    kept line."""
     key = np.minimum(v0, v1) * (1 << 32) + np.maximum(v0, v1)
     key = np.where(keep, key, -1 - np.arange(len(key)))  # dropped lines match nothing
     _, first, group = np.unique(key, return_index=True, return_inverse=True)
-    duplicate = first[group] != np.arange(len(key))
-    for line in np.flatnonzero(duplicate).tolist():
-        kept = int(first[group[line]])
+    duplicate = np.flatnonzero(first[group] != np.arange(len(key)))
+    pairs = np.column_stack([duplicate, first[group[duplicate]]])
+    for line, kept in pairs.tolist():
         report.add(Repair(RepairKind.DUPLICATE_LINE, (line, kept), report.at_line(line)))
-    return duplicate
+    return pairs
+
+
+def _absorb_slivers(
+    pairs: np.ndarray,
+    keep: np.ndarray,
+    v0: np.ndarray,
+    v1: np.ndarray,
+    right: np.ndarray,
+    left: np.ndarray,
+    lumps: MapLumps,
+    report: _Report,
+) -> np.ndarray:
+    """Two coincident lines that are a sector's only lines enclose no area: drop the sector
+    and let the kept line join the sectors outside it, taking the duplicate's outer side
+    where the sliver was (in place, on v0, v1, right and left)."""
+    sector = lumps.sidedefs["sector"].astype(np.int64)
+    side_sectors = np.where(np.column_stack([right, left]) == NO_SIDEDEF, -1,
+                            sector[_present(np.column_stack([right, left]))])  # fmt: skip
+    counted = side_sectors[keep]
+    lines_of = np.bincount(counted[counted >= 0], minlength=len(lumps.sectors))
+    slivers = np.zeros(len(lumps.sectors), bool)
+    for line, kept in pairs.tolist():
+        common = set(side_sectors[line].tolist()) & set(side_sectors[kept].tolist()) - {-1}
+        sliver = next((s for s in sorted(common) if lines_of[s] == 2), None)
+        if sliver is None:
+            continue
+        outer = left[line] if side_sectors[line, 0] == sliver else right[line]
+        if side_sectors[kept, 0] == sliver:
+            right[kept] = outer
+        else:
+            left[kept] = outer
+        if right[kept] == NO_SIDEDEF:
+            right[kept], left[kept] = left[kept], NO_SIDEDEF
+            v0[kept], v1[kept] = v1[kept], v0[kept]
+        slivers[sliver] = True
+        note = f"linedefs {line} and {kept} were its only sides; {kept} now replaces both"
+        report.add(Repair(RepairKind.SLIVER_SECTOR, (sliver,), report.at_line(kept), note))
+    return slivers
 
 
 def _kept_sectors(
-    lumps: MapLumps, lines: _Lines, solid: np.ndarray, report: _Report
+    lumps: MapLumps, lines: _Lines, accounted: np.ndarray, report: _Report
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(Doom sector of each room, room of each Doom sector or NO_INDEX)."""
+    """(Doom sector of each room, room of each Doom sector or NO_INDEX). Sectors left without
+    lines, other than those `accounted` for by earlier repairs, are reported empty."""
     touched = np.zeros(len(lumps.sectors), bool)
     touched[lines.front] = True
     touched[lines.back[lines.back >= 0]] = True
-    for sector in np.flatnonzero(~touched & ~solid).tolist():
+    for sector in np.flatnonzero(~touched & ~accounted).tolist():
         report.add(Repair(RepairKind.EMPTY_SECTOR, (sector,), (0.0, 0.0), "no location"))
     sector_of_room = np.flatnonzero(touched)
     room_of_sector = np.full(len(lumps.sectors), NO_INDEX, np.int32)

@@ -111,10 +111,10 @@ def test_every_freedoom2_map_imports_with_lump_counts(map_name, raw, imported):
     sectors = raw.records(map_name, "SECTORS", SECTOR)
     linedefs = raw.records(map_name, "LINEDEFS", LINEDEF)
     sidedefs = raw.records(map_name, "SIDEDEFS", SIDEDEF)
-    removed = {RepairKind.EMPTY_SECTOR, RepairKind.SOLID_SECTOR}
-    removed_sectors = {r.elements[0] for r in doom_map.repairs if r.kind in removed}
+    removed_sectors = {r.elements[0] for r in doom_map.repairs if r.kind.drops_sector}
     assert len(world.rooms) == len(sectors) - len(removed_sectors)
-    # Only sectors without height may turn solid, and every room has some.
+    # Freedoom2 has no empty or sliver sectors: only sectors without height go, and every
+    # room has some.
     assert all(sectors[s][0] >= sectors[s][1] for s in removed_sectors)
     assert (world.rooms["floor"] < world.rooms["ceiling"]).all()
     dropped = _dropped_lines(doom_map)
@@ -312,6 +312,41 @@ def test_every_freedoom2_map_validates(map_name, imported):
 
     errors = [f for f in validate(imported(map_name).world) if f.severity.value == "error"]
     assert not errors, errors[:5]
+
+
+def test_sliver_sector_between_coincident_lines_is_absorbed():
+    """Freedoom1 E3M6: linedefs 845 and 863 join the same vertices and are sector 110's only
+    sides, so 110 encloses nothing; 845 must come out joining 863's outer sector to 109."""
+    if not FREEDOOM1.exists():
+        pytest.skip(f"{FREEDOOM1} is absent")
+    raw1 = RawWad(FREEDOOM1)
+    linedefs = raw1.records("E3M6", "LINEDEFS", LINEDEF)
+    sidedefs = raw1.records("E3M6", "SIDEDEFS", SIDEDEF)
+    sector_sides = {
+        i: {sidedefs[s][5] for s in ld[5:] if s != 0xFFFF} for i, ld in enumerate(linedefs)
+    }
+    sliver_lines = [i for i, sides in sector_sides.items() if 110 in sides]
+    assert sliver_lines == [845, 863]
+    doom_map = import_map(read_wad(FREEDOOM1), "E3M6")
+    kinds = {r.kind: r.elements for r in doom_map.repairs}
+    assert kinds[RepairKind.SLIVER_SECTOR] == (110,)
+    assert kinds[RepairKind.DUPLICATE_LINE] == (863, 845)
+    assert not [r for r in doom_map.repairs if r.kind.is_defect]
+    wall = int(np.flatnonzero(doom_map.linedef_of_wall == 845)[0])
+    world = doom_map.world
+    joined = {doom_map.sector_of_room[world.walls[side][wall]] for side in ("front", "back")}
+    assert joined == (sector_sides[845] | sector_sides[863]) - {110}
+
+
+def test_every_freedoom1_map_validates():
+    if not FREEDOOM1.exists() or importlib.util.find_spec("worlds.validate") is None:
+        pytest.skip("needs freedoom1.wad and worlds.validate")
+    from worlds.validate import validate
+
+    wad = read_wad(FREEDOOM1)
+    for map_name in wad.map_names():
+        findings = validate(import_map(wad, map_name).world)
+        assert not [f for f in findings if f.severity.value == "error"], map_name
 
 
 def test_freedoom1_episode_names_import():
