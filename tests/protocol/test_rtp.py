@@ -8,12 +8,14 @@ import struct
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol import rtp
+from protocol import cuseeme, mulaw, rtp
 from protocol.errors import ProtocolError
+from protocol.pose import Pose
 from protocol.rtp import (
     Goodbye,
     ReceiverReport,
@@ -240,8 +242,13 @@ def tshark(pcap: Path, *fields: str) -> list[list[str]]:
 
 @pytest.mark.skipif(shutil.which("tshark") is None, reason="needs tshark")
 def test_tshark_dissects_our_rtp_and_rtcp(tmp_path: Path) -> None:
-    media = rtp.packetize_frame([bytes(range(100))] * 3, 96, 0x1234ABCD, 65534, 90_000)
-    media.append(RtpPacket(0, 7, 160, 0x55, b"\xff" * 160, csrcs=(1, 2), padding=4))
+    video = cuseeme.CuSeeMeEncoder(max_payload=1024).encode(
+        np.random.default_rng(0).integers(0, 16, (120, 160), dtype=np.uint8)
+    )
+    assert len(video.payloads) > 3
+    media = rtp.packetize_frame(video.payloads[:3], 96, 0x1234ABCD, 65534, 90_000)
+    media.append(RtpPacket(0, 7, 160, 0x55, mulaw.encode(np.zeros(160)), csrcs=(1, 2), padding=4))
+    media.append(RtpPacket(97, 8, 1000, 0x56, Pose((1, 2, 3), (0, 0, 1)).encode(), marker=True))
     block = ReportBlock(0x1234ABCD, 64, 3, 70000, 12, 0x7E800000, 0x8000)
     compound = rtp.encode_rtcp([
         SenderReport(0x55, 0x83AA7E80_80000000, 160, 1, 160, (block,)),
@@ -252,8 +259,9 @@ def test_tshark_dissects_our_rtp_and_rtcp(tmp_path: Path) -> None:
     write_pcap(pcap, [(50002, p.encode()) for p in media] + [(50003, compound)])
 
     rows = tshark(pcap, "rtp.seq", "rtp.p_type", "rtp.marker", "rtp.ssrc", "_ws.malformed")
-    assert [r[:3] for r in rows[:4]] == [
-        ["65534", "96", "0"], ["65535", "96", "0"], ["0", "96", "1"], ["7", "0", "0"]
+    assert [r[:3] for r in rows[:5]] == [
+        ["65534", "96", "0"], ["65535", "96", "0"], ["0", "96", "1"], ["7", "0", "0"],
+        ["8", "97", "1"],
     ]  # fmt: skip
     assert all(r[4] == "" for r in rows)
 
