@@ -46,7 +46,7 @@ SIDE_TEXTURES = (
     "front_upper", "front_middle", "front_lower", "back_upper", "back_middle", "back_lower"
 )  # fmt: skip
 
-_CROSS, _OVERLAP = 1, 2
+_CROSS, _OVERLAP = 1, 3  # pair kinds; 2 is UNCERTAIN, from the orientation filter
 
 
 class Severity(enum.Enum):
@@ -641,7 +641,7 @@ def _check_rooms(c: _Context, pairs: list[tuple[int, int, int]]) -> list[Finding
     for r in np.flatnonzero(wall_count < 3):
         findings.append(_error(
             "room-too-few-walls",
-            f"{_room(world, r)} has {wall_count[r]} wall{'s' * (wall_count[r] != 1)}; a room "
+            f"{_room(world, r)} has {wall_count[r]} wall{'s' * int(wall_count[r] != 1)}; a room "
             "needs at least 3",
             rooms=(int(r),), walls=tuple(int(w) for w in wall[room == r]),
         ))  # fmt: skip
@@ -772,7 +772,7 @@ def _check_areas(c: _Context, loops: _Loops, skip: set[int]) -> list[Finding]:
         if r in skip:
             continue
         walls = tuple(int(w) for w in np.unique(loops.edge_wall[loops.edge_room == r]))
-        if outer[r] == 0:
+        if outer[r] == 0 and enclosed[r] < 0:
             findings.append(_error(
                 "room-inside-out",
                 f"{_room(c.world, r)} lies outside its own walls: every wall faces away from "
