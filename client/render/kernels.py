@@ -36,10 +36,11 @@ WALK_EPSILON = 1e-7  # metres: walls this far behind the entry point still count
 U_EPSILON = 1e-9
 NEAR_SPRITE = 0.05  # metres: sprite planes nearer than this are not drawn
 MISSING_TEXEL = 150  # grey for a surface without a texture
+TEXEL_BIAS = float(1 << 24)  # a multiple of every texture size, larger than any world
 WINDOW = 2  # WallFlag.WINDOW
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def screen_row(h, inv_t, eye, focal, horizon):
     """The first row whose centre lies below height h seen at depth 1/inv_t."""
     v = (h - eye) * focal * inv_t
@@ -53,7 +54,7 @@ def screen_row(h, inv_t, eye, focal, horizon):
     return math.ceil(y)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def shade_index(light, distance, falloff_inv):
     """Room light dimmed linearly with distance (down to MIN_BRIGHTNESS), as a LUT row."""
     brightness = 1.0 - distance * falloff_inv
@@ -63,7 +64,7 @@ def shade_index(light, distance, falloff_inv):
     return min(max(index, 0), SHADE_LEVELS - 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def mip_level(first, count, footprint):
     """The mip level (index into the levels table) nearest `footprint` level-0 texels/pixel."""
     level = 0
@@ -73,19 +74,19 @@ def mip_level(first, count, footprint):
     return first + level
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def first_row(y0, phase):
     if phase < 0 or (y0 & 1) == phase:
         return y0
     return y0 + 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def clipped(top, bottom, clip_top, clip_bottom):
     return max(top, clip_top), min(bottom, clip_bottom)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint, shade,
                    atlas, lut, tpm):  # fmt: skip
     """Rows y0..y1 of column c from texture `tex`: u = s metres, v = v_at_row0 + y*dv metres."""
@@ -94,9 +95,9 @@ def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint
     if tex < 0:
         value = lut[shade, MISSING_TEXEL]
         while y < y1:
-            out[y, c, 0] = value
-            out[y, c, 1] = value
-            out[y, c, 2] = value
+            out[c, y, 0] = value
+            out[c, y, 1] = value
+            out[c, y, 2] = value
             y += step
         return
     base = tex_first[tex]
@@ -111,13 +112,13 @@ def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint
     dv_texels = dv * scale_v * step
     for yy in range(y, y1, step):
         texel = offset + (math.floor(v) & (h - 1)) * w + column
-        out[yy, c, 0] = lut[shade, texels[texel, 0]]
-        out[yy, c, 1] = lut[shade, texels[texel, 1]]
-        out[yy, c, 2] = lut[shade, texels[texel, 2]]
+        out[c, yy, 0] = lut[shade, texels[texel, 0]]
+        out[c, yy, 1] = lut[shade, texels[texel, 1]]
+        out[c, yy, 2] = lut[shade, texels[texel, 2]]
         v += dv_texels
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, dv, shade,
                     video, grey, lut):  # fmt: skip
     """A 4-bit video frame stretched over a span: u = s_fraction of its width, v in frame
@@ -130,43 +131,67 @@ def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, d
     for yy in range(first_row(y0, phase), y1, step):
         row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
         value = lut[shade, grey[buffer[offset + row * w + column]]]
-        out[yy, c, 0] = value
-        out[yy, c, 1] = value
-        out[yy, c, 2] = value
+        out[c, yy, 0] = value
+        out[c, yy, 1] = value
+        out[c, yy, 2] = value
 
 
-@njit(cache=True, nogil=True)
-def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy, inv_row,
+@njit(cache=True, nogil=True, _nrt=False)
+def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy, row_distance,
                    atlas, lut, tpm, falloff_inv):  # fmt: skip
-    """A floor or ceiling: per row, distance = (eye - h) * focal * inv_row[y], one divide per
-    row for the whole frame (inv_row is the per-row table)."""
+    """A floor or ceiling: row y lies at distance (eye - h) * row_distance[y], the frame's
+    one divide per row. Rows are walked near to far, so the mip level only ever steps up."""
     texels, level_offset, level_width, level_height, tex_first, tex_count = atlas
     cx, cy, eye, _, _, _, _, focal, _ = cam
     height = eye - plane_h
-    footprint_per_inv = abs(height) * tpm
-    for y in range(first_row(y0, phase), y1, step):
-        distance = height * focal * inv_row[y]
+    y = first_row(y0, phase)
+    if y >= y1:
+        return
+    last = y + (y1 - 1 - y) // step * step
+    if height > 0:  # a floor: nearest at the bottom
+        y, last, step = last, y, -step
+    if tex < 0:
+        for yy in range(y, last + step, step):
+            value = lut[shade_index(light, height * row_distance[yy], falloff_inv), MISSING_TEXEL]
+            out[c, yy, 0] = value
+            out[c, yy, 1] = value
+            out[c, yy, 2] = value
+        return
+    base = tex_first[tex]
+    top_level = base + tex_count[tex] - 1
+    level = base
+    threshold = SQRT2
+    w = level_width[level]
+    h = level_height[level]
+    offset = level_offset[level]
+    shift = 0
+    footprint_scale = tpm / focal
+    # Texel coordinates at level 0, biased positive so truncation floors them.
+    u_camera = cx * tpm + TEXEL_BIAS
+    v_camera = cy * tpm + TEXEL_BIAS
+    du = dx * tpm
+    dv = dy * tpm
+    for yy in range(y, last + step, step):
+        distance = height * row_distance[yy]
+        footprint = distance * footprint_scale
+        if footprint >= threshold and level < top_level:
+            while footprint >= threshold and level < top_level:
+                level += 1
+                shift += 1
+                threshold *= 2.0
+            w = level_width[level]
+            h = level_height[level]
+            offset = level_offset[level]
         shade = shade_index(light, distance, falloff_inv)
-        if tex < 0:
-            value = lut[shade, MISSING_TEXEL]
-            out[y, c, 0] = value
-            out[y, c, 1] = value
-            out[y, c, 2] = value
-            continue
-        base = tex_first[tex]
-        level = mip_level(base, tex_count[tex], footprint_per_inv * abs(inv_row[y]))
-        w = level_width[level]
-        h = level_height[level]
-        u = (cx + distance * dx) * tpm * w / level_width[base]
-        v = (cy + distance * dy) * tpm * h / level_height[base]
-        texel = level_offset[level] + (math.floor(v) & (h - 1)) * w
-        texel += math.floor(u) & (w - 1)
-        out[y, c, 0] = lut[shade, texels[texel, 0]]
-        out[y, c, 1] = lut[shade, texels[texel, 1]]
-        out[y, c, 2] = lut[shade, texels[texel, 2]]
+        iu = (int(u_camera + distance * du) >> shift) & (w - 1)
+        iv = (int(v_camera + distance * dv) >> shift) & (h - 1)
+        texel = offset + iv * w + iu
+        out[c, yy, 0] = lut[shade, texels[texel, 0]]
+        out[c, yy, 1] = lut[shade, texels[texel, 1]]
+        out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, video, atlas,
                      grey, lut, cam, falloff_inv):  # fmt: skip
     """One column of sprite j's plane: a 4-bit frame (value 0 transparent when segmented) or
@@ -192,9 +217,9 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
             if value == 0 and seg[j]:
                 continue
             shaded = lut[shade, grey[value]]
-            out[yy, c, 0] = shaded
-            out[yy, c, 1] = shaded
-            out[yy, c, 2] = shaded
+            out[c, yy, 0] = shaded
+            out[c, yy, 1] = shaded
+            out[c, yy, 2] = shaded
         return
     base = tex_first[r]
     level = mip_level(base, tex_count[r], level_height[base] * dv)
@@ -204,12 +229,12 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
     for yy in range(first_row(y0, phase), y1, step):
         row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
         texel = level_offset[level] + row * w + column
-        out[yy, c, 0] = lut[shade, texels[texel, 0]]
-        out[yy, c, 1] = lut[shade, texels[texel, 1]]
-        out[yy, c, 2] = lut[shade, texels[texel, 2]]
+        out[c, yy, 0] = lut[shade, texels[texel, 0]]
+        out[c, yy, 1] = lut[shade, texels[texel, 1]]
+        out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def classify_hit(w, denom, u, room_guess, geo, video):
     """(near room, far room or -1 when the wall stops the ray, seen from the front, metres
     along the seen side) for a ray crossing wall w; `denom` < 0: the ray comes from the front
@@ -227,7 +252,7 @@ def classify_hit(w, denom, u, room_guess, geo, video):
     return near, far, from_front, s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def record(c, n, w, t, s, near, far, from_front, seg):
     seg_wall, seg_t, seg_s, seg_near, seg_far, seg_front = (
         seg[0],
@@ -245,7 +270,7 @@ def record(c, n, w, t, s, near, far, from_front, seg):
     seg_front[c, n] = from_front
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def move(c, source, target, seg):
     for array in (seg[0], seg[3], seg[4]):
         array[c, target] = array[c, source]
@@ -254,7 +279,7 @@ def move(c, source, target, seg):
     seg[5][c, target] = seg[5][c, source]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def escape(c, n, room, seg):
     """Close a trace that left the world (or ran out of room) with an endless segment."""
     if n == seg[1].shape[1]:
@@ -263,7 +288,7 @@ def escape(c, n, room, seg):
     return n + 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     """The wall of `room` the ray leaves it through: (wall, t, u, denom); wall -1 if none."""
     x0, y0, ex, ey, room_start, room_walls = geo[0], geo[1], geo[2], geo[3], geo[11], geo[12]
@@ -290,7 +315,7 @@ def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     return best_w, best_t, best_u, best_denom
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     """Painter's trace: every wall the ray crosses, nearest first, up to the first solid one,
     from a grid DDA over the blockmap. Returns the number of segments written."""
@@ -349,9 +374,9 @@ def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     return escape(c, n, room, seg)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx, dy, geo,
-                 rooms, atlas, video, grey, lut, inv_row, params, seg):  # fmt: skip
+                 rooms, atlas, video, grey, lut, row_distance, params, seg):  # fmt: skip
     """Draw segment i of column c (its room's ceiling and floor from t_prev to the wall, then
     the wall or the portal's upper and lower parts) inside [clip_top, clip_bottom).
     Returns the open rows [top, bottom) the segment leaves for what lies behind it."""
@@ -370,11 +395,13 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
     top, bottom = clipped(screen_row(ceiling_h[room], inv_prev, eye, focal, horizon),
                           near_ceiling, clip_top, clip_bottom)  # fmt: skip
     draw_flat_span(out, c, top, bottom, step, phase, ceiling_tex[room], ceiling_h[room],
-                   light[room], cam, dx, dy, inv_row, atlas, lut, tpm, falloff_inv)  # fmt: skip
+                   light[room], cam, dx, dy, row_distance, atlas, lut, tpm,
+                   falloff_inv)  # fmt: skip
     top, bottom = clipped(near_floor, screen_row(floor_h[room], inv_prev, eye, focal, horizon),
                           clip_top, clip_bottom)  # fmt: skip
     draw_flat_span(out, c, top, bottom, step, phase, floor_tex[room], floor_h[room],
-                   light[room], cam, dx, dy, inv_row, atlas, lut, tpm, falloff_inv)  # fmt: skip
+                   light[room], cam, dx, dy, row_distance, atlas, lut, tpm,
+                   falloff_inv)  # fmt: skip
     if w < 0:
         return clip_top, clip_bottom
     side = 0 if seg[5][c, i] else 3
@@ -410,8 +437,8 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
                    clip_bottom)  # fmt: skip
 
 
-@njit(cache=True, nogil=True)
-def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut, inv_row,
+@njit(cache=True, nogil=True, _nrt=False)
+def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut, row_distance,
                 params, seg, clips, out_height, step, phase, out):  # fmt: skip
     """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
     nearer portals left open, until the column is closed. Returns the segment count."""
@@ -434,7 +461,7 @@ def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
         i = n - 1
         t_prev = seg[1][c, i - 1] if i > 0 else 0.0
         top, bottom = draw_segment(out, c, i, t_prev, top, bottom, step, phase, cam, dx, dy,
-                                   geo, rooms, atlas, video, grey, lut, inv_row, params,
+                                   geo, rooms, atlas, video, grey, lut, row_distance, params,
                                    seg)  # fmt: skip
         clip_top[c, i] = top
         clip_bottom[c, i] = bottom
@@ -443,7 +470,7 @@ def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
         previous, t_enter, room = w, t, seg[4][c, i]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     """Sprites whose plane column c's ray meets, farthest first: returns their count."""
     ax, ay, bx, by = sprites[0], sprites[1], sprites[2], sprites[3]
@@ -474,7 +501,7 @@ def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     return m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hits, video,
                 atlas, grey, lut, falloff_inv):  # fmt: skip
     _, _, eye, _, _, _, _, focal, horizon = cam
@@ -488,7 +515,7 @@ def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hit
                      atlas, grey, lut, cam, falloff_inv)  # fmt: skip
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def eye_depth(c, n, eye, rooms, seg):
     """Depth of the first wall part the horizontal ray at eye height meets."""
     floor_h, ceiling_h = rooms[0], rooms[1]
@@ -502,29 +529,29 @@ def eye_depth(c, n, eye, rooms, seg):
     return seg[1][c, n - 1]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
-                  inv_row, params, seg, clips, hits):  # fmt: skip
+                  row_distance, params, seg, clips, hits):  # fmt: skip
     cx, cy, eye, fx, fy, lx, ly, focal, _ = cam
     start_room, painter, phase, _, falloff_inv = params
-    out_height = out.shape[0]
+    out_height = out.shape[1]
     step = 1 if phase < 0 else 2
-    k = (out.shape[1] * 0.5 - (c + 0.5)) / focal
+    k = (out.shape[0] * 0.5 - (c + 0.5)) / focal
     dx = fx + k * lx
     dy = fy + k * ly
     if start_room < 0:
         for y in range(first_row(0, phase), out_height, step):
-            out[y, c, 0] = out[y, c, 1] = out[y, c, 2] = 0
+            out[c, y, 0] = out[c, y, 1] = out[c, y, 2] = 0
         depth[c] = np.inf
         return
     m = collect_sprites(c, cx, cy, dx, dy, sprites, hits)
     if painter:
         n = blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg)
         paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
-                     inv_row, params, seg, hits, step, phase)  # fmt: skip
+                     row_distance, params, seg, hits, step, phase)  # fmt: skip
     else:
         n = walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
-                        inv_row, params, seg, clips, out_height, step, phase, out)  # fmt: skip
+                        row_distance, params, seg, clips, out_height, step, phase, out)  # fmt: skip
         clip_top, clip_bottom = clips
         for p in range(m):
             t = hits[1][c, p]
@@ -538,12 +565,12 @@ def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprite
     depth[c] = eye_depth(c, n, eye, rooms, seg)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
-                 inv_row, params, seg, hits, step, phase):  # fmt: skip
+                 row_distance, params, seg, hits, step, phase):  # fmt: skip
     """Back to front, unclipped: segments farthest first, each followed by the sprites that
     stand in its room segment."""
-    out_height = out.shape[0]
+    out_height = out.shape[1]
     falloff_inv = params[4]
     p = 0
     while p < m and hits[1][c, p] > seg[1][c, n - 1]:
@@ -551,36 +578,37 @@ def paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, g
     for i in range(n - 1, -1, -1):
         t_prev = seg[1][c, i - 1] if i > 0 else 0.0
         draw_segment(out, c, i, t_prev, 0, out_height, step, phase, cam, dx, dy, geo, rooms,
-                     atlas, video, grey, lut, inv_row, params, seg)  # fmt: skip
+                     atlas, video, grey, lut, row_distance, params, seg)  # fmt: skip
         while p < m and hits[1][c, p] > t_prev:
             draw_sprite(out, c, p, 0, out_height, step, phase, cam, sprites, hits, video, atlas,
                         grey, lut, falloff_inv)  # fmt: skip
             p += 1
 
 
-@njit(cache=True, nogil=True)
-def fill_inverse_rows(inv_row, horizon):
-    """The per-row table of 1 / (row centre - horizon): the frame's only divide per row."""
-    for y in range(inv_row.shape[0]):
+@njit(cache=True, nogil=True, _nrt=False)
+def fill_row_distances(row_distance, focal, horizon):
+    """Per row, the distance at which a plane 1 m below the eye shows on that row: the
+    frame's only divide per row."""
+    for y in range(row_distance.shape[0]):
         offset = y + 0.5 - horizon
-        inv_row[y] = 1.0 / offset if offset != 0.0 else 0.0
+        row_distance[y] = focal / offset if offset != 0.0 else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def render_frame(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
-                 inv_row, params, seg, clips, hits):  # fmt: skip
+                 row_distance, params, seg, clips, hits):  # fmt: skip
     """Every column on the calling thread."""
-    fill_inverse_rows(inv_row, cam[8])
-    for c in range(out.shape[1]):
+    fill_row_distances(row_distance, cam[7], cam[8])
+    for c in range(out.shape[0]):
         render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                      lut, inv_row, params, seg, clips, hits)  # fmt: skip
+                      lut, row_distance, params, seg, clips, hits)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True, _nrt=False)
 def render_frame_parallel(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                          lut, inv_row, params, seg, clips, hits):  # fmt: skip
+                          lut, row_distance, params, seg, clips, hits):  # fmt: skip
     """Columns spread over numba's threads; each column owns its scratch rows."""
-    fill_inverse_rows(inv_row, cam[8])
-    for c in prange(out.shape[1]):
+    fill_row_distances(row_distance, cam[7], cam[8])
+    for c in prange(out.shape[0]):
         render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                      lut, inv_row, params, seg, clips, hits)  # fmt: skip
+                      lut, row_distance, params, seg, clips, hits)  # fmt: skip

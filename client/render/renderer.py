@@ -10,6 +10,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import cv2
 import numba
 import numpy as np
 
@@ -69,7 +70,9 @@ class Renderer:
         self.width, self.height, self.threads = width, height, threads
         self.texels_per_metre = texels_per_metre
         self._lut = shade_table()
-        self._inv_row = np.zeros(height)
+        self._row_distance = np.zeros(height)
+        # Kernels draw columns, so they draw into a column-major image, transposed at the end.
+        self._columns = np.zeros((width, height, 3), np.uint8)
         self._depth = np.zeros(width)
         self._seg = (
             np.zeros((width, MAX_SEGMENTS), np.int32),  # wall (-1: the ray left the world)
@@ -131,9 +134,10 @@ class Renderer:
         if self.threads > 1:
             numba.set_num_threads(min(self.threads, numba.config.NUMBA_NUM_THREADS))
             kernel = kernels.render_frame_parallel
-        kernel(out, self._depth, cam, tables.geo, tables.blockmap, tables.rooms, tables.atlas,
-               video, sprite_table, GREY_LUT, self._lut, self._inv_row, params, self._seg,
-               self._clips, self._hits)  # fmt: skip
+        kernel(self._columns, self._depth, cam, tables.geo, tables.blockmap, tables.rooms,
+               tables.atlas, video, sprite_table, GREY_LUT, self._lut, self._row_distance,
+               params, self._seg, self._clips, self._hits)  # fmt: skip
+        cv2.transpose(self._columns, out)
         return self._depth
 
     def _camera_tuple(self, camera: Camera) -> tuple[float, ...]:
