@@ -31,15 +31,21 @@ class RoomMesh:
         return 2 * len(self.wall_quads) + len(self.floor) + len(self.ceiling)
 
 
-def room_polygon(world: World, room: int) -> shapely.Polygon | shapely.MultiPolygon:
-    """The floor plan of `room` from the walls on either side of it (holes are inner loops)."""
+def room_polygons(world: World) -> list[shapely.Polygon | shapely.MultiPolygon]:
+    """Each room's floor plan, from the walls on either side of it (holes are inner loops)."""
     start, end = world.wall_points()
-    mine = (world.walls["front"] == room) | (world.walls["back"] == room)
-    if not mine.any():
-        return shapely.Polygon()
-    lines = shapely.linestrings(np.stack([start[mine], end[mine]], axis=1))
-    area = shapely.build_area(shapely.unary_union(lines))
-    return area if isinstance(area, shapely.Polygon | shapely.MultiPolygon) else shapely.Polygon()
+    sides = np.concatenate([world.walls["front"], world.walls["back"]])
+    wall = np.concatenate([np.arange(len(world.walls))] * 2)
+    order = np.argsort(sides, kind="stable")
+    bounds = np.searchsorted(sides[order], np.arange(len(world.rooms) + 1))
+    polygons = []
+    for room in range(len(world.rooms)):
+        mine = np.unique(wall[order[bounds[room] : bounds[room + 1]]])
+        lines = shapely.linestrings(np.stack([start[mine], end[mine]], axis=1))
+        area = shapely.build_area(shapely.unary_union(lines)) if len(mine) else None
+        valid = isinstance(area, shapely.Polygon | shapely.MultiPolygon)
+        polygons.append(area if valid else shapely.Polygon())
+    return polygons
 
 
 def triangulate(area: shapely.Polygon | shapely.MultiPolygon) -> np.ndarray:
@@ -63,8 +69,20 @@ def _triangulate_polygon(polygon: shapely.Polygon) -> np.ndarray:
     return triangles
 
 
-def _wall_parts(world: World) -> tuple[np.ndarray, np.ndarray]:
-    """Every visible wall part: the room it faces and its (4, 3) corners."""
+@dataclass(frozen=True, eq=False)
+class WallParts:
+    """Every visible wall part, row-aligned: the room it faces, the wall it is part of, the
+    side texture it shows (an index into World.textures, or -1) and its (4, 3) corners."""
+
+    owner: np.ndarray
+    wall: np.ndarray
+    texture: np.ndarray
+    quads: np.ndarray
+
+
+def wall_parts(world: World) -> WallParts:
+    """Solid walls' middles, then portals' front lower, front upper, back lower, back upper
+    parts; a part of no height is left out."""
     walls, rooms = world.walls, world.rooms
     start, end = world.wall_points()
     front, back = walls["front"], walls["back"]
@@ -74,16 +92,16 @@ def _wall_parts(world: World) -> tuple[np.ndarray, np.ndarray]:
     ff, fc = floor[front], ceiling[front]
     bf, bc = floor[np.where(portal, back, 0)], ceiling[np.where(portal, back, 0)]
     solid = valid_front & ~portal
-    # (mask, facing room, bottom, top, seen from the front side?)
+    # (mask, facing room, bottom, top, seen from the front side?, texture column)
     parts = [
-        (solid, front, ff, fc, True),
-        (portal, front, ff, np.minimum(bf, fc), True),  # front lower
-        (portal, front, np.maximum(bc, ff), fc, True),  # front upper
-        (portal, back, bf, np.minimum(ff, bc), False),  # back lower
-        (portal, back, np.maximum(fc, bf), bc, False),  # back upper
+        (solid, front, ff, fc, True, "front_middle"),
+        (portal, front, ff, np.minimum(bf, fc), True, "front_lower"),
+        (portal, front, np.maximum(bc, ff), fc, True, "front_upper"),
+        (portal, back, bf, np.minimum(ff, bc), False, "back_lower"),
+        (portal, back, np.maximum(fc, bf), bc, False, "back_upper"),
     ]
-    owners, quads = [], []
-    for mask, room, bottom, top, from_front in parts:
+    owners, ids, textures, quads = [], [], [], []
+    for mask, room, bottom, top, from_front, texture in parts:
         keep = mask & (top > bottom)
         a, b = (start[keep], end[keep]) if from_front else (end[keep], start[keep])
         lo, hi = bottom[keep, None], top[keep, None]
@@ -94,16 +112,19 @@ def _wall_parts(world: World) -> tuple[np.ndarray, np.ndarray]:
             )
         )
         owners.append(room[keep])
-    return np.concatenate(owners), np.concatenate(quads)
+        ids.append(np.flatnonzero(keep))
+        textures.append(walls[texture][keep])
+    return WallParts(*(np.concatenate(c) for c in (owners, ids, textures, quads)))
 
 
 def room_meshes(world: World) -> tuple[RoomMesh, ...]:
-    owners, quads = _wall_parts(world)
+    parts = wall_parts(world)
+    owners, quads = parts.owner, parts.quads
     order = np.argsort(owners, kind="stable")
     bounds = np.searchsorted(owners[order], np.arange(len(world.rooms) + 1))
     meshes = []
-    for room in range(len(world.rooms)):
-        flat = triangulate(room_polygon(world, room))
+    for room, polygon in enumerate(room_polygons(world)):
+        flat = triangulate(polygon)
         floor_z, ceiling_z = world.rooms["floor"][room], world.rooms["ceiling"][room]
         floor = np.concatenate([flat, np.full((*flat.shape[:2], 1), floor_z)], axis=2)
         ceiling = np.concatenate([flat, np.full((*flat.shape[:2], 1), ceiling_z)], axis=2)
