@@ -11,15 +11,16 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import dataclass
 
+from protocol import cuseeme, jpeg, mulaw, pose
 from protocol.errors import ProtocolError
 
 MAX_SDP_BYTES = 65536
 
 AUDIO_OFFSET, VIDEO_OFFSET, POSE_OFFSET = 0, 2, 4
-PCMU_PAYLOAD_TYPE = 0
-CUSEEME_PAYLOAD_TYPE = 96  # must equal protocol.cuseeme.PAYLOAD_TYPE
-JPEG_PAYLOAD_TYPE = 26
-POSE_PAYLOAD_TYPE = 97  # must equal protocol.pose.PAYLOAD_TYPE
+PCMU_PAYLOAD_TYPE = mulaw.PAYLOAD_TYPE
+CUSEEME_PAYLOAD_TYPE = cuseeme.PAYLOAD_TYPE
+JPEG_PAYLOAD_TYPE = jpeg.PAYLOAD_TYPE
+POSE_PAYLOAD_TYPE = pose.PAYLOAD_TYPE
 CUSEEME_ENCODING = "CUSM"
 POSE_ENCODING = "CUVR-POSE"
 
