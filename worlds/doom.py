@@ -392,7 +392,9 @@ def _seal_solid_sectors(
     upper_shown = np.clip(ceiling[room] - ceiling[wall], 0, None)
     first, second = (np.where(lower_shown >= upper_shown, side[a], side[b]) for a, b in
                      (("lower", "upper"), ("upper", "lower")))  # fmt: skip
-    face = np.where(_named(first), first, np.where(_named(second), second, side["middle"]))
+    sky = _sky_sectors(lumps)
+    fallback = np.where(sky[room] & sky[wall], SKY_FLAT.encode(), side["middle"])
+    face = np.where(_named(first), first, np.where(_named(second), second, fallback))
     sealed_lines = _Lines(
         lines.ids,
         np.where(flip, lines.v1, lines.v0),
@@ -404,6 +406,10 @@ def _seal_solid_sectors(
         np.where(sealed, face, lines.middle),
     )
     return sealed_lines.subset(~dropped)
+
+
+def _sky_sectors(lumps: MapLumps) -> np.ndarray:
+    return np.char.upper(lumps.sectors["ceiling_flat"]) == SKY_FLAT.encode()
 
 
 def _named(raw_names: np.ndarray) -> np.ndarray:
@@ -508,7 +514,9 @@ class _TextureNames:
         wall_names = _names(np.concatenate([side_names[c] for c in SIDE_NAME_DTYPE.names]))
         sectors = lumps.sectors[sector_of_room]
         flats = _names(np.concatenate([sectors["floor_flat"], sectors["ceiling_flat"]]))
-        walls = tuple(n for n in wall_names if n not in ("", NO_TEXTURE))
+        walls = tuple(n for n in wall_names if n not in ("", NO_TEXTURE, SKY_FLAT))
+        if SKY_FLAT in wall_names and SKY_FLAT not in flats:
+            flats = tuple(sorted((*flats, SKY_FLAT)))
         for name in [n for n in walls if n not in library.textures]:
             report.add(Repair(RepairKind.MISSING_TEXTURE, (), (0.0, 0.0), f"wall texture {name}"))
         for name in [n for n in flats if n not in wad.flats]:
@@ -522,17 +530,20 @@ class _TextureNames:
         )
 
     def wall_indices(self, raw_names: np.ndarray) -> np.ndarray:
-        return self._indices(raw_names, self.walls, 0)
+        """Wall texture names to indices; the sky flat's name on a wall means sky."""
+        positions = {name: i for i, name in enumerate(self.walls)}
+        if SKY_FLAT in self.flats:
+            positions[SKY_FLAT] = len(self.walls) + self.flats.index(SKY_FLAT)
+        return _indices(raw_names, positions)
 
     def flat_indices(self, raw_names: np.ndarray) -> np.ndarray:
-        return self._indices(raw_names, self.flats, len(self.walls))
+        return _indices(raw_names, {n: len(self.walls) + i for i, n in enumerate(self.flats)})
 
-    @staticmethod
-    def _indices(raw_names: np.ndarray, table: tuple[str, ...], first: int) -> np.ndarray:
-        unique, inverse = np.unique(raw_names, return_inverse=True)
-        position = {name: first + i for i, name in enumerate(table)}
-        lookup = np.array([position.get(lump_name(bytes(n)), NO_INDEX) for n in unique], np.int32)
-        return lookup[inverse]
+
+def _indices(raw_names: np.ndarray, positions: dict[str, int]) -> np.ndarray:
+    unique, inverse = np.unique(raw_names, return_inverse=True)
+    lookup = np.array([positions.get(lump_name(bytes(n)), NO_INDEX) for n in unique], np.int32)
+    return lookup[inverse]
 
 
 def _names(raw: np.ndarray) -> tuple[str, ...]:
@@ -550,6 +561,11 @@ def _side_names(lumps: MapLumps, lines: _Lines) -> np.ndarray:
         names[f"front_{part}"] = np.where(two_sided, front[part], names[f"front_{part}"])
     for part in ("upper", "middle", "lower"):
         names[f"back_{part}"] = np.where(two_sided, back[part], names[f"back_{part}"])
+    sky = _sky_sectors(lumps)
+    sky_hack = two_sided & sky[lines.front] & sky[np.maximum(lines.back, 0)]
+    for column in ("front_upper", "back_upper"):
+        untextured = sky_hack & ~_named(names[column])
+        names[column] = np.where(untextured, SKY_FLAT.encode(), names[column])
     return names
 
 
@@ -617,7 +633,7 @@ def _spawns(lumps: MapLumps, world: World, scale: float, report: _Report) -> np.
     things["angle"] = np.radians(chosen["angle"].astype(np.float64))
     if len(starts) == 0:
         return things
-    compiled = compile_world(world, {})
+    compiled = compile_world(world.with_changes(textures=()))  # geometry only: no mips
     for row, thing in enumerate(starts.tolist()):
         room = compiled.room_at(float(things["x"][row]), float(things["y"][row]))
         if room == NO_INDEX:
