@@ -69,13 +69,19 @@ def _triangulate_polygon(polygon: shapely.Polygon) -> np.ndarray:
     return triangles
 
 
+# The wall parts, named as the texture columns they show.
+PARTS = ("front_middle", "front_lower", "front_upper", "back_lower", "back_upper")
+
+
 @dataclass(frozen=True, eq=False)
 class WallParts:
-    """Every visible wall part, row-aligned: the room it faces, the wall it is part of, the
-    side texture it shows (an index into World.textures, or -1) and its (4, 3) corners."""
+    """Every visible wall part, row-aligned: the room it faces, the wall it is part of, which
+    part it is (an index into PARTS), the side texture it shows (an index into
+    World.textures, or -1) and its (4, 3) corners."""
 
     owner: np.ndarray
     wall: np.ndarray
+    part: np.ndarray
     texture: np.ndarray
     quads: np.ndarray
 
@@ -94,14 +100,14 @@ def wall_parts(world: World) -> WallParts:
     solid = valid_front & ~portal
     # (mask, facing room, bottom, top, seen from the front side?, texture column)
     parts = [
-        (solid, front, ff, fc, True, "front_middle"),
-        (portal, front, ff, np.minimum(bf, fc), True, "front_lower"),
-        (portal, front, np.maximum(bc, ff), fc, True, "front_upper"),
-        (portal, back, bf, np.minimum(ff, bc), False, "back_lower"),
-        (portal, back, np.maximum(fc, bf), bc, False, "back_upper"),
+        (solid, front, ff, fc, True),
+        (portal, front, ff, np.minimum(bf, fc), True),
+        (portal, front, np.maximum(bc, ff), fc, True),
+        (portal, back, bf, np.minimum(ff, bc), False),
+        (portal, back, np.maximum(fc, bf), bc, False),
     ]
-    owners, ids, textures, quads = [], [], [], []
-    for mask, room, bottom, top, from_front, texture in parts:
+    owners, ids, kinds, textures, quads = [], [], [], [], []
+    for kind, (mask, room, bottom, top, from_front) in enumerate(parts):
         keep = mask & (top > bottom)
         a, b = (start[keep], end[keep]) if from_front else (end[keep], start[keep])
         lo, hi = bottom[keep, None], top[keep, None]
@@ -113,8 +119,9 @@ def wall_parts(world: World) -> WallParts:
         )
         owners.append(room[keep])
         ids.append(np.flatnonzero(keep))
-        textures.append(walls[texture][keep])
-    return WallParts(*(np.concatenate(c) for c in (owners, ids, textures, quads)))
+        kinds.append(np.full(len(ids[-1]), kind))
+        textures.append(walls[PARTS[kind]][keep])
+    return WallParts(*(np.concatenate(c) for c in (owners, ids, kinds, textures, quads)))
 
 
 def room_meshes(world: World) -> tuple[RoomMesh, ...]:
