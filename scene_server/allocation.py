@@ -59,31 +59,39 @@ class Allocator:
         for allocation in existing:
             self._remember(allocation)
 
-    def _remember(self, allocation: Allocation) -> None:
+    def _remember(self, allocation: Allocation) -> Allocation:
         self._by_key[allocation.world, allocation.key] = allocation
         self._taken.add(allocation.group)
+        return allocation
 
     def lookup(self, world_id: str, key: str) -> Allocation | None:
         return self._by_key.get((world_id, key))
 
     def allocate_world(self, world_id: str, world: World) -> list[Allocation]:
-        """Allocate whatever `world` needs that it does not have yet; returns the new ones."""
-        rooms = dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms)))
-        keys = [UPDATES_KEY, *rooms]
-        fresh = []
-        for key in keys:
-            if (world_id, key) in self._by_key:
-                continue
-            port = self.policy.update_port if key == UPDATES_KEY else self.policy.room_port
-            allocation = self._choose(world_id, key, requested(world, key), port)
-            self._remember(allocation)
-            fresh.append(allocation)
-        return fresh
+        return self.allocate_worlds([(world_id, world)])
 
-    def _choose(self, world_id: str, key: str, request: Channel | None, port: int) -> Allocation:
-        if request is not None and self._grantable(request):
-            return Allocation(world_id, key, request.group, request.port)
-        return Allocation(world_id, key, self._free_group(), port)
+    def allocate_worlds(self, worlds: Iterable[tuple[str, World]]) -> list[Allocation]:
+        """Allocate whatever the worlds need that they do not have yet; returns the new ones.
+        Every grantable request is honoured before anything is allocated freely, so a free
+        allocation never takes a group some world asks for."""
+        missing = [
+            (world_id, key, requested(world, key))
+            for world_id, world in worlds
+            for key in (
+                UPDATES_KEY,
+                *dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms))),
+            )
+            if (world_id, key) not in self._by_key
+        ]
+        fresh = []
+        for world_id, key, request in missing:
+            if request is not None and self._grantable(request):
+                fresh.append(self._remember(Allocation(world_id, key, request.group, request.port)))
+        for world_id, key, _ in missing:
+            if (world_id, key) not in self._by_key:
+                port = self.policy.update_port if key == UPDATES_KEY else self.policy.room_port
+                fresh.append(self._remember(Allocation(world_id, key, self._free_group(), port)))
+        return fresh
 
     def _grantable(self, request: Channel) -> bool:
         if not request.is_valid():

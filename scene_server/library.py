@@ -63,6 +63,9 @@ def load_textures_limited(world: World, world_path: Path, limits: Limits) -> dic
     images = {}
     for texture in world.textures:
         path = world_path.parent / texture.path
+        if not path.is_file():
+            log("texture missing", texture=texture.name, path=str(path))
+            continue
         try:
             check_texture_header(path, limits)
         except (ChunkError, OSError) as error:

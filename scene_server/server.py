@@ -19,7 +19,7 @@ from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
 from scene_server.library import load_hosted, save_snapshot, single_usdc, world_files
-from scene_server.store import JournalEntry, StateStore
+from scene_server.store import Allocation, JournalEntry, StateStore
 from scene_server.telemetry import Metrics, log
 from worlds.chunks import Chunk
 from worlds.model import World
@@ -86,11 +86,17 @@ class SceneServer:
 
     def host_directory(self) -> None:
         """Host every world file in the configured directory."""
+        loaded: dict[str, HostedWorld] = {}
         for path in world_files(self.config.worlds_dir):
             hosted = load_hosted(path, self.store, self.config.limits)
-            if hosted.id in self.worlds:
+            if hosted.id in loaded:
                 log("world skipped", world=hosted.id, path=str(path), reason="duplicate id")
                 continue
+            loaded[hosted.id] = hosted
+        self._save_allocations(
+            self.allocator.allocate_worlds((h.id, h.state.world) for h in loaded.values())
+        )
+        for hosted in loaded.values():
             self.host(hosted)
 
     def host(self, hosted: HostedWorld) -> None:
@@ -100,11 +106,13 @@ class SceneServer:
         self._publish(hosted, hosted.state)
 
     def _allocate(self, hosted: HostedWorld) -> None:
-        fresh = self.allocator.allocate_world(hosted.id, hosted.state.world)
+        self._save_allocations(self.allocator.allocate_world(hosted.id, hosted.state.world))
+
+    def _save_allocations(self, fresh: list[Allocation]) -> None:
         if fresh:
             self.store.save_allocations(fresh)
             for allocation in fresh:
-                log("channel allocated", world=hosted.id, key=allocation.key,
+                log("channel allocated", world=allocation.world, key=allocation.key,
                     group=allocation.group, port=allocation.port)  # fmt: skip
 
     def _publish(self, hosted: HostedWorld, state: WorldState) -> None:

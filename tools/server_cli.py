@@ -18,6 +18,7 @@ from pathlib import Path
 
 from aiohttp import web
 
+from scene_server.allocation import AllocationError
 from scene_server.app import create_app
 from scene_server.config import (
     ConfigError,
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         config = configure(args)
         server = SceneServer(config)
         server.host_directory()
-    except (ConfigError, WorldError, OSError) as error:
+    except (ConfigError, AllocationError, WorldError, OSError) as error:
         print(f"cuvr-scene-server: {error}", file=sys.stderr)
         return EXIT_CONFIG
     log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -196,7 +197,9 @@ def pack_world(compiled: CompiledWorld) -> PackedWorld:
     for texture in range(len(world.textures)):
         levels = [
             _make(TEXTURE_MIP, png, texture=texture, level=level, width=w, height=h)
-            for level, (png, w, h) in enumerate(_texture_pngs(compiled.mips, texture))
+            for level, (png, w, h) in enumerate(
+                _texture_pngs(compiled.mips, texture, world.textures[texture].name)
+            )
         ]
         chunks += levels
         texture_levels.append(tuple(c.id for c in reversed(levels)))
@@ -291,7 +294,7 @@ def _meta_bytes(world: World, room_of_thing: np.ndarray) -> bytes:
     )
 
 
-def _texture_pngs(mips: MipAtlas, texture: int) -> list[tuple[bytes, int, int]]:
+def _texture_pngs(mips: MipAtlas, texture: int, name: str) -> list[tuple[bytes, int, int]]:
     """Each mip level of `texture`, full size first, as lossless PNG."""
     first, count = int(mips.first_level[texture]), int(mips.level_count[texture])
     result = []
@@ -301,8 +304,17 @@ def _texture_pngs(mips: MipAtlas, texture: int) -> list[tuple[bytes, int, int]]:
         ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         if not ok:
             raise ChunkError(f"texture {texture}", "PNG encoding failed")
-        result.append((png.tobytes(), w, h))
+        result.append((_with_name(png.tobytes(), name), w, h))
     return result
+
+
+def _with_name(png: bytes, name: str) -> bytes:
+    """The PNG with a tEXt chunk naming its texture right after IHDR, so two textures whose
+    levels happen to look alike are still two chunks, each naming one texture."""
+    body = b"tEXt" + b"cuvr-texture\0" + name.encode("latin-1", "replace")
+    text = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", zlib.crc32(body))
+    end_of_ihdr = 8 + 4 + 4 + 13 + 4
+    return png[:end_of_ihdr] + text + png[end_of_ihdr:]
 
 
 # -- assembly ----------------------------------------------------------------------------------

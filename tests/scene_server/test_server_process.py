@@ -1,0 +1,378 @@
+"""A real `cuvr-scene-server` process on loopback, driven over HTTP, WebSocket and multicast."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import random
+import select
+import signal
+import time
+
+import aiohttp
+import numpy as np
+import pytest
+
+from protocol import scene
+from protocol.edit_batch import encode_batch
+from protocol.multicast import join, open_receiver
+from protocol.sdp import room_from_sdp
+from worlds.chunks import assemble_world, decode_container, decode_texture
+from worlds.compiled import compile_world
+from worlds.usd_store import load_textures, load_world, save_world
+
+EDITOR, VISITOR = "editor-token", "visitor-token"
+
+
+def _mcast_range() -> list[str]:
+    """A /20 of our own (MAP12 has 1,661 rooms), so tests running side by side never hear
+    each other's updates."""
+    return ["--mcast-range", f"239.255.{16 * random.randint(4, 14)}.0/20"]
+
+
+def run(coroutine):
+    return asyncio.run(asyncio.wait_for(coroutine, 120))
+
+
+async def _manifest(session: aiohttp.ClientSession, url: str, world: str) -> scene.Manifest:
+    async with session.get(f"{url}/worlds/{world}") as reply:
+        assert reply.status == 200
+        return scene.decode_manifest(await reply.read())
+
+
+async def _stream(url: str, world: str, pose: scene.PoseUpdate, have=()) -> list[scene.Chunk]:
+    """Every chunk the server pushes, in order, until it says Done."""
+    chunks = []
+    stream = f"{url}/worlds/{world}/stream"
+    async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
+        await ws.send_str(scene.encode_text_frame(scene.Hello(world, tuple(have))))
+        await ws.send_str(scene.encode_text_frame(pose))
+        async for message in ws:
+            frame = scene.decode_server_frame(message.data)
+            if isinstance(frame, scene.Chunk):
+                chunks.append(frame)
+            elif isinstance(frame, scene.Done):
+                return chunks
+            elif isinstance(frame, scene.Error):
+                raise AssertionError(frame.message)
+    raise AssertionError("stream closed before Done")
+
+
+def _spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
+    spawn = manifest.spawns[0]
+    return scene.PoseUpdate(spawn.x, spawn.y, spawn.z, spawn.yaw, math.radians(90), spawn.room)
+
+
+async def _post(session, url: str, world: str, ops, token: str | None = EDITOR, raw=None):
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    body = raw if raw is not None else encode_batch(ops)
+    async with session.post(f"{url}/worlds/{world}/edits", data=body, headers=headers) as reply:
+        text = await reply.text()
+        return reply.status, json.loads(text) if reply.content_type == "application/json" else text
+
+
+# -- streaming ---------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_streamed_freedoom_map_reassembles_to_the_servers_world(doom_dir, server_process):
+    server = server_process(doom_dir, *_mcast_range())
+
+    async def fetch():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "map12")
+        return manifest, await _stream(server.url, "map12", _spawn_pose(manifest))
+
+    manifest, chunks = run(fetch())
+    by_kind: dict[scene.ChunkKind, list[scene.Chunk]] = {}
+    for chunk in chunks:
+        by_kind.setdefault(chunk.ref.kind, []).append(chunk)
+    assert {c.ref.id for c in chunks} == {c.id for c in manifest.chunks}
+    assert len(chunks) == len(manifest.chunks)  # nothing twice
+    rooms = sorted(by_kind[scene.ChunkKind.ROOM], key=lambda c: decode_container(c.data)[0]["room"])
+    world = assemble_world(
+        by_kind[scene.ChunkKind.WORLD][0].data,
+        [c.data for c in rooms],
+        [c.data for c in by_kind.get(scene.ChunkKind.EXHIBIT, [])],
+    )
+    # The server's world, read independently from its file.
+    source = load_world(doom_dir / "map12.usdc")
+    for name in ("vertices", "walls", "rooms", "things"):
+        np.testing.assert_array_equal(getattr(world, name), getattr(source, name), err_msg=name)
+    assert world.room_names == source.room_names and world.textures == source.textures
+    assert world.channels == source.channels
+    # Every texture at every level matches the mip chain of the source's own images.
+    mips = compile_world(source, load_textures(source, doom_dir / "map12.usdc")).mips
+    names = source.texture_names
+    for chunk in by_kind[scene.ChunkKind.TEXTURE_MIP]:
+        texture = names.index(chunk.ref.name)
+        row = mips.levels[mips.first_level[texture] + chunk.ref.level]
+        offset, w, h = int(row["offset"]), int(row["width"]), int(row["height"])
+        expected = mips.texels[offset : offset + w * h].reshape(h, w, 3)
+        np.testing.assert_array_equal(decode_texture(chunk.data), expected)
+    assert len(by_kind[scene.ChunkKind.TEXTURE_MIP]) == int(mips.level_count.sum())
+
+
+def test_progressive_order_and_cache(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+
+    async def fetch():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+        pose = _spawn_pose(manifest)
+        first = await _stream(server.url, "gallery", pose)
+        have = [c.ref.id for c in first[: len(first) // 2]]
+        return manifest, first, await _stream(server.url, "gallery", pose, have), have
+
+    manifest, chunks, rest, have = run(fetch())
+    rooms = [c.ref.name for c in chunks if c.ref.kind == scene.ChunkKind.ROOM]
+    assert chunks[0].ref.kind == scene.ChunkKind.WORLD
+    assert manifest.rooms[manifest.spawns[0].room].name == "hub" == rooms[0]
+    assert set(rooms[:3]) == {"hub", "east", "north"}  # the visible neighbours, by construction
+    assert set(rooms[3:]) == {"bend", "hidden_a", "hidden_b"}
+    # A client holding half the chunks is sent exactly the other half, in the same order.
+    assert [c.ref.id for c in rest] == [c.ref.id for c in chunks if c.ref.id not in set(have)]
+
+
+def test_chunks_are_immutable_http_resources(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+
+    async def fetch():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+            ref = manifest.chunks[0]
+            async with session.get(f"{server.url}/chunks/{ref.id}") as reply:
+                body, headers = await reply.read(), reply.headers
+            conditional = {"If-None-Match": headers["ETag"]}
+            async with session.get(f"{server.url}/chunks/{ref.id}", headers=conditional) as again:
+                status = again.status
+            async with session.get(f"{server.url}/worlds/gallery/world.usdc") as download:
+                usdc = await download.read()
+        return ref, body, headers, status, usdc
+
+    ref, body, headers, status, usdc = run(fetch())
+    assert scene.chunk_id(body) == ref.id and len(body) == ref.size
+    assert "immutable" in headers["Cache-Control"] and headers["ETag"] == f'"{ref.id}"'
+    assert status == 304
+    assert usdc.startswith(b"PXR-USDC")
+
+
+# -- edits -------------------------------------------------------------------------------------
+
+
+def _receiver(group: str, port: int):
+    sock = open_receiver(port)
+    join(sock, group)
+    return sock
+
+
+def _receive_updates(socks, count: int, timeout: float = 10.0) -> list[list[bytes]]:
+    """Reassembled signed updates per socket, until each has `count` or time runs out."""
+    reassemblers = [scene.UpdateReassembler() for _ in socks]
+    got: list[list[bytes]] = [[] for _ in socks]
+    deadline = time.monotonic() + timeout
+    while any(len(g) < count for g in got) and time.monotonic() < deadline:
+        readable, _, _ = select.select(socks, [], [], 0.2)
+        for sock in readable:
+            i = socks.index(sock)
+            update = reassemblers[i].add(sock.recv(65536))
+            if update is not None:
+                got[i].append(update)
+    return got
+
+
+def test_edits_reach_two_multicast_listeners_and_a_dropped_one_is_repaired(
+    gallery_dir, server_process
+):
+    server = server_process(gallery_dir, *_mcast_range())
+    ceilings = [3.5, 3.75, 4.0]
+
+    async def edit():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+            group = manifest.update_group
+            socks = [_receiver(group.group, group.port) for _ in range(2)]
+            replies = [await _post(session, server.url, "gallery", [scene.SetHeights(0, 0.0, c)])
+                       for c in ceilings]  # fmt: skip
+            heard = await asyncio.to_thread(_receive_updates, socks, len(ceilings))
+            for sock in socks:
+                sock.close()
+            # Listener B pretends it lost update 2: it repairs from seq 1 over HTTP.
+            async with session.get(f"{server.url}/worlds/gallery/updates?since=1") as reply:
+                repair = await reply.json()
+            after = await _manifest(session, server.url, "gallery")
+        return manifest, replies, heard, repair, after
+
+    manifest, replies, heard, repair, after = run(edit())
+    assert [r for r in replies] == [(200, {"seq": s, "version": s}) for s in (1, 2, 3)]
+    key = scene.public_key_from_hex(manifest.server_key)
+    for updates in heard:
+        decoded = [scene.decode_update(u, key) for u in updates]
+        assert [u.seq for u in decoded] == [1, 2, 3]
+        assert [u.ops[0].ceiling for u in decoded] == ceilings
+    repaired = [scene.decode_update(bytes.fromhex(u), key) for u in repair["updates"]]
+    assert [u.seq for u in repaired] == [2, 3]
+    assert repaired[0].ops == (scene.SetHeights(0, 0.0, 3.75),)
+    assert after.version == 3
+
+
+def test_unauthorised_and_invalid_edits_are_refused_whole(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+    good = [scene.SetHeights(0, 0.0, 3.5)]
+    # Valid first op, then one that puts the floor above the ceiling: all of it is refused.
+    bad = [scene.SetHeights(1, 0.0, 3.5), scene.SetHeights(0, 5.0, 2.0)]
+
+    async def edit():
+        async with aiohttp.ClientSession() as session:
+            results = {
+                "none": await _post(session, server.url, "gallery", good, token=None),
+                "unknown": await _post(session, server.url, "gallery", good, token="nope"),
+                "visitor": await _post(session, server.url, "gallery", good, token=VISITOR),
+                "invalid": await _post(session, server.url, "gallery", bad),
+                "missing": await _post(session, server.url, "gallery", [scene.DeleteWall(999)]),
+                "json": await _post(session, server.url, "gallery", None, raw=b"{not json"),
+                "shape": await _post(session, server.url, "gallery", None, raw=b'{"ops": 3}'),
+            }
+            return results, await _manifest(session, server.url, "gallery")
+
+    results, manifest = run(edit())
+    assert results["none"][0] == 401 and results["unknown"][0] == 401
+    assert results["visitor"][0] == 403
+    status, body = results["invalid"]
+    assert status == 422
+    assert any(f["code"] == "room-height" and f["rooms"] == [0] for f in body["findings"])
+    assert results["missing"][0] == 422 and "wall 999" in results["missing"][1]["error"]
+    assert results["json"][0] == 400 and results["shape"][0] == 400
+    assert manifest.version == 0
+    source = load_world(gallery_dir / "gallery.usda")
+    room = next(c for c in manifest.chunks if c.kind == scene.ChunkKind.ROOM and c.name == "east")
+    assert room.id in {r.chunks[0] for r in manifest.rooms}  # east untouched by the refused op
+    assert float(source.rooms["ceiling"][1]) == 3.0
+
+
+@pytest.mark.slow
+def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_process, tmp_path):
+    state = tmp_path / "state.sqlite"
+    server = server_process(gallery_dir, *_mcast_range(), state=state)
+    acknowledged: dict[int, float] = {}
+
+    async def burst():
+        async with aiohttp.ClientSession() as session:
+
+            async def one(i: int) -> None:
+                ceiling = 3.0 + i / 64
+                try:
+                    status, body = await _post(session, server.url, "gallery",
+                                               [scene.SetHeights(0, 0.0, ceiling)])  # fmt: skip
+                except (aiohttp.ClientError, json.JSONDecodeError):
+                    return
+                if status == 200:
+                    acknowledged[body["seq"]] = ceiling
+
+            tasks = [asyncio.create_task(one(i)) for i in range(200)]
+            while len(acknowledged) < 20:
+                await asyncio.sleep(0.005)
+            server.kill(signal.SIGKILL)
+            await asyncio.gather(*tasks)
+
+    run(burst())
+    assert len(acknowledged) >= 20
+    restarted = server_process(gallery_dir, *_mcast_range(), state=state)
+
+    async def check():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, restarted.url, "gallery")
+            async with session.get(f"{restarted.url}/worlds/gallery/updates?since=0") as reply:
+                journal = await reply.json()
+            hub = manifest.rooms[0].chunks[0]
+            async with session.get(f"{restarted.url}/chunks/{hub}") as reply:
+                hub_chunk = await reply.read()
+        return manifest, journal, hub_chunk
+
+    manifest, journal, hub_chunk = run(check())
+    key = scene.public_key_from_hex(manifest.server_key)
+    updates = [scene.decode_update(bytes.fromhex(h), key) for h in journal["updates"]]
+    journaled = {u.seq: u.ops[0].ceiling for u in updates}
+    for seq, ceiling in acknowledged.items():
+        assert journaled[seq] == ceiling
+    assert sorted(journaled) == list(range(1, len(journaled) + 1))  # ordered, no gaps
+    assert manifest.version == max(journaled)
+    _, tables = decode_container(hub_chunk)
+    assert float(tables["room"]["ceiling"][0]) == np.float32(journaled[max(journaled)])
+
+
+# -- allocation ----------------------------------------------------------------------------------
+
+
+def test_allocations_are_unique_and_stable_across_restarts(gallery_dir, server_process, tmp_path):
+    # A second world requesting the very same groups as the first.
+    copy = load_world(gallery_dir / "gallery.usda").with_changes(name="copy")
+    save_world(copy, gallery_dir / "copy.usda")
+    state = tmp_path / "state.sqlite"
+    network = ["--mcast-range", "239.255.1.0/24"]  # the gallery's requests lie inside it
+
+    async def channels(url):
+        async with aiohttp.ClientSession() as session:
+            found = {}
+            for world in ("copy", "gallery"):
+                manifest = await _manifest(session, url, world)
+                found[world] = [r.channel for r in manifest.rooms] + [manifest.update_group]
+            async with session.get(f"{url}/worlds/gallery/rooms/2.sdp") as reply:
+                sdp = room_from_sdp(await reply.read())
+        return found, sdp
+
+    server = server_process(gallery_dir, *network, state=state)
+    before, sdp = run(channels(server.url))
+    server.kill(signal.SIGTERM)
+    after, _ = run(channels(server_process(gallery_dir, *network, state=state).url))
+    assert before == after
+    groups = [c.group for world in before.values() for c in world]
+    assert len(groups) == len(set(groups))
+    # Worlds are hosted in name order: "copy" got its requests, "gallery" was moved.
+    assert [c.group for c in before["copy"][:-1]] == [c.group for c in copy.channels]
+    assert (sdp.group, sdp.port) == (before["gallery"][2].group, before["gallery"][2].port)
+
+
+# -- hostile input and lifecycle ------------------------------------------------------------------
+
+
+def test_hostile_requests_get_4xx_and_the_server_stays_up(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+
+    async def attack():
+        statuses = {}
+        async with aiohttp.ClientSession() as session:
+            for name, path in (
+                ("short id", "/chunks/abc"), ("upper id", "/chunks/" + "A" * 64),
+                ("traversal", "/chunks/..%2F..%2Fetc%2Fpasswd"), ("unknown", "/chunks/" + "0" * 64),
+                ("no world", "/worlds/nowhere"), ("bad since", "/worlds/gallery/updates?since=x"),
+                ("no room", "/worlds/gallery/rooms/99.sdp"),
+            ):  # fmt: skip
+                async with session.get(server.url + path) as reply:
+                    statuses[name] = reply.status
+            huge = b'{"ops": [' + b" " * (2 * 1024 * 1024) + b"]}"
+            statuses["huge"] = (await _post(session, server.url, "gallery", None, raw=huge))[0]
+            async with session.ws_connect(f"{server.url}/worlds/gallery/stream") as ws:
+                await ws.send_str('{"type": "pose", "x": "NaN"}')
+                frame = scene.decode_server_frame((await ws.receive()).data)
+            async with session.get(f"{server.url}/healthz") as reply:
+                healthy = reply.status
+            async with session.get(f"{server.url}/metrics") as reply:
+                metrics = await reply.text()
+        return statuses, frame, healthy, metrics
+
+    statuses, frame, healthy, metrics = run(attack())
+    assert all(400 <= s < 500 for s in statuses.values()), statuses
+    assert statuses["huge"] == 413 and statuses["unknown"] == 404
+    assert isinstance(frame, scene.Error)
+    assert healthy == 200 and server.alive()
+    assert 'cuvr_rejections_total{reason="413"} 1' in metrics
+    assert 'cuvr_world_version{world="gallery"} 0' in metrics
+
+
+def test_sigterm_shuts_down_gracefully(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+    assert server.kill(signal.SIGTERM) == 0
+    events = [json.loads(line)["event"] for line in server.log.read_text().splitlines()]
+    assert events[-1] == "stopped" and "listening" in events
