@@ -229,44 +229,40 @@ def _check_coordinates(c: _Context) -> list[Finding]:
 def _check_wall_references(c: _Context) -> list[Finding]:
     world, walls = c.world, c.world.walls
     rooms, vertices = len(world.rooms), len(world.vertices)
+    v0, v1, front, back = (walls[k] for k in ("v0", "v1", "front", "back"))
     findings = []
-    for w in range(len(walls)):
-        v0, v1 = int(walls["v0"][w]), int(walls["v1"][w])
-        front, back = int(walls["front"][w]), int(walls["back"][w])
-        if not (0 <= v0 < vertices and 0 <= v1 < vertices):
+    for w in np.flatnonzero(~(_in_range(v0, vertices) & _in_range(v1, vertices))):
+        findings.append(_error(
+            "wall-vertex-missing",
+            f"wall {w} runs from vertex {v0[w]} to vertex {v1[w]}, but the world has "
+            f"{vertices} vertices",
+            walls=(int(w),),
+        ))  # fmt: skip
+    for w in np.flatnonzero(front == NO_INDEX):
+        has_back = back[w] != NO_INDEX
+        problem = f"has a back side (room {back[w]}) but no front" if has_back else (
+            "belongs to no room")  # fmt: skip
+        findings.append(_error(
+            "wall-no-front",
+            f"wall {w} {problem}: every wall needs a front room (swap v0 and v1 to turn the "
+            "back into the front)",
+            walls=(int(w),), rooms=(int(back[w]),) if has_back else (),
+        ))  # fmt: skip
+    for side, room in (("front", front), ("back", back)):
+        for w in np.flatnonzero((room != NO_INDEX) & ~_in_range(room, rooms)):
             findings.append(_error(
-                "wall-vertex-missing",
-                f"wall {w} runs from vertex {v0} to vertex {v1}, but the world has "
-                f"{vertices} vertices",
-                walls=(w,),
+                "wall-room-missing",
+                f"wall {w}'s {side} side refers to room {room[w]}, but the world has {rooms} "
+                "rooms",
+                walls=(int(w),), rooms=(int(room[w]),),
             ))  # fmt: skip
-        if front == NO_INDEX:
-            problem = (
-                f"has a back side (room {back}) but no front"
-                if back != NO_INDEX
-                else ("belongs to no room")
-            )
-            findings.append(_error(
-                "wall-no-front",
-                f"wall {w} {problem}: every wall needs a front room (swap v0 and v1 to turn "
-                "the back into the front)",
-                walls=(w,), rooms=(back,) if back != NO_INDEX else (),
-            ))  # fmt: skip
-        for side, room in (("front", front), ("back", back)):
-            if room != NO_INDEX and not 0 <= room < rooms:
-                findings.append(_error(
-                    "wall-room-missing",
-                    f"wall {w}'s {side} side refers to room {room}, but the world has "
-                    f"{rooms} rooms",
-                    walls=(w,), rooms=(room,),
-                ))  # fmt: skip
-        if front != NO_INDEX and back == front:
-            findings.append(_error(
-                "portal-self",
-                f"wall {w} is a portal from {_room(world, front)} into itself (set its back "
-                "to the neighbouring room, or to -1 for a solid wall)",
-                walls=(w,), rooms=(front,), location=_wall_middle(c, w),
-            ))  # fmt: skip
+    for w in np.flatnonzero((front != NO_INDEX) & (back == front)):
+        findings.append(_error(
+            "portal-self",
+            f"wall {w} is a portal from {_room(world, front[w])} into itself (set its back to "
+            "the neighbouring room, or to -1 for a solid wall)",
+            walls=(int(w),), rooms=(int(front[w]),), location=_wall_middle(c, w),
+        ))  # fmt: skip
     return findings
 
 
@@ -859,8 +855,9 @@ def _overlap(world, rooms: tuple[int, int], walls, where) -> Finding:
 @njit(cache=True, nogil=True)
 def _rooms_containing(px, py, x0, y0, x1, y1, front, back, counted,
                       ox, oy, cell, nx, ny, start, cell_walls):  # fmt: skip
-    """For each point, every counted room containing it (CSR): a ray towards +x crosses the
-    walls of a room an odd number of times exactly when the point is inside it."""
+    """For each point, every counted room containing it (CSR): a horizontal ray crosses the
+    walls of a room an odd number of times exactly when the point is inside it. Each ray
+    runs towards the nearer side of the grid."""
     stamp = np.full(len(x0), -1, np.int64)
     parity = np.zeros(len(counted), np.bool_)
     touched = np.empty(2 * len(counted) + 4, np.int64)
@@ -872,7 +869,9 @@ def _rooms_containing(px, py, x0, y0, x1, y1, front, back, counted,
         cy = int((y - oy) // cell)
         n_touched = 0
         if 0 <= cy < ny:
-            for cx in range(max(int((x - ox) // cell), 0), nx):
+            first = min(max(int((x - ox) // cell), 0), nx - 1)
+            step = 1 if 2 * first >= nx else -1
+            for cx in range(first, nx if step > 0 else -1, step):
                 c = cy * nx + cx
                 for q in range(start[c], start[c + 1]):
                     w = cell_walls[q]
@@ -882,7 +881,7 @@ def _rooms_containing(px, py, x0, y0, x1, y1, front, back, counted,
                     if (y0[w] <= y) == (y1[w] <= y):
                         continue  # half-open rule: a vertex on the ray counts once
                     xi = x0[w] + (y - y0[w]) * (x1[w] - x0[w]) / (y1[w] - y0[w])
-                    if xi <= x:
+                    if (xi - x) * step <= 0.0:
                         continue
                     if n_touched + 2 > len(touched):
                         n_touched = _compact(touched, n_touched)
@@ -960,6 +959,7 @@ def _check_things(c: _Context) -> list[Finding]:
     sound = np.flatnonzero(c.sound)
     compiled = compile_world(world.with_changes(walls=world.walls[sound], textures=()))
     blocking = _blocking_walls(c)[c.geometric_ids]
+    columns = c.geometric_columns()
     findings = []
     for t in range(len(things)):
         x, y = float(things["x"][t]), float(things["y"][t])
@@ -976,9 +976,7 @@ def _check_things(c: _Context) -> list[Finding]:
             ))  # fmt: skip
             continue
         a, b, radius = _thing_extent(things[t])
-        g = _nearest_blocking_wall(
-            *a, *b, radius, *c.geometric_columns(), blocking, *c.blockmap_args()
-        )
+        g = _nearest_blocking_wall(*a, *b, radius, *columns, blocking, *c.blockmap_args())
         if g >= 0:
             w = int(c.geometric_ids[g])
             findings.append(_error(

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from worlds.builder import RoomSpec, build_world, exhibit, spawn
@@ -152,6 +152,7 @@ def test_a_moved_vertex_reports_exactly_the_crossings_shapely_sees(layout, data)
         assume(gaps.min() > 1e-5)  # nearer, it is a vertex-on-wall finding instead
         if lines[i].crosses(lines[j]):
             expected.add((i, j))
+    event(f"crossings: {min(len(expected), 3)}")
     found = {f.walls for f in with_code(validate(moved), "wall-crossing")}
     assert found == expected
 
@@ -282,10 +283,13 @@ def test_a_link_without_url_is_found(layout, data):
 @PROPERTY
 @given(
     layouts(),
-    st.tuples(*[st.floats(-3, 25) for _ in range(2)]),
-    st.tuples(*[st.floats(0.3, 12) for _ in range(2)]),
+    st.tuples(*[st.floats(-0.2, 0.9) for _ in range(2)]),
+    st.tuples(*[st.floats(0.05, 1.2) for _ in range(2)]),
 )
-def test_an_added_room_overlaps_exactly_the_rooms_shapely_says(layout, corner, size):
+def test_an_added_room_overlaps_exactly_the_rooms_shapely_says(layout, place, scale):
+    x0, y0, x1, y1 = shapely.unary_union(layout.areas).bounds
+    corner = (x0 + place[0] * (x1 - x0), y0 + place[1] * (y1 - y0))
+    size = (scale[0] * (x1 - x0), scale[1] * (y1 - y0))
     new = shapely.box(corner[0], corner[1], corner[0] + size[0], corner[1] + size[1])
     coordinates = shapely.get_coordinates(shapely.GeometryCollection(list(layout.areas)))
     for axis in (0, 1):  # keep clear of the grid's lines, where the builder would split walls
@@ -297,6 +301,7 @@ def test_an_added_room_overlaps_exactly_the_rooms_shapely_says(layout, corner, s
     expected = {
         (r, intruder) for r, area in enumerate(layout.areas) if area.intersection(new).area > 1e-6
     }
+    event(f"overlapped rooms: {min(len(expected), 3)}")
     found = {f.rooms for f in with_code(validate(world), "room-overlap")}
     assert found == expected
 
