@@ -15,36 +15,51 @@ Mapping:
   and x/y offsets come from the sidedefs (offsets in metres, Doom's sign conventions); "-"
   means none. One-sided lines keep only their middle texture, the only one Doom draws there.
   Flags: a two-sided line with ML_BLOCKING gets `IMPASSABLE` (one-sided walls are solid
-  anyway). `DOOR` marks the manually used door specials in `DOOR_SPECIALS`: 1 (DR open-wait-
-  close), 26/27/28 (DR blue/yellow/red key), 31 (D1 open-stay), 32/33/34 (D1 blue/red/yellow
-  key), 46 (GR open-stay, shot), 117 (DR blazing), 118 (D1 blazing). Remote (switch and walk-
-  over) door triggers move a tagged sector, not the line, so they are not door walls.
-  Unpegging flags, other specials and tags are not modelled.
+  anyway). `DOOR` marks the lines that open the door behind them when used, `DOOR_SPECIALS`:
+  1 (DR open-wait-close), 26/27/28 (DR blue/yellow/red key), 31 (D1 open-stay), 32/33/34 (D1
+  blue/red/yellow key), 117 (DR blazing), 118 (D1 blazing). Switch, walk-over and shot
+  triggers (`REMOTE_DOOR_SPECIALS`, 46 "GR open" among them) open a tagged sector elsewhere,
+  so their lines are not doors. Unpegging flags, other specials and tags are not modelled.
+- **Doors open.** A closed Doom door is a sector whose ceiling rests on its floor, and our
+  rooms need height (the validator's rule). Every door sector (behind a `DOOR_SPECIALS` line,
+  or tagged by a `REMOTE_DOOR_SPECIALS` line) that starts closed is imported open, at
+  `DOOR_GAP` below its lowest neighbouring ceiling, where Doom's door stops.
+- **Sectors with no height are solid.** Any other sector whose ceiling is at or below its
+  floor (lifts at the top, crushers, closets opened by floor or ceiling specials, sky-line
+  tricks) is solid in the map's initial state, so it is sealed: it becomes no room, its lines
+  to a room become one-sided walls of that room showing the part that faced it (the lower
+  texture if more of the lower part showed, else the upper, else the middle), and lines with
+  no room on either side are dropped.
+- **Sky.** The sky flat keeps its name, `SKY_FLAT` = "F_SKY1" (with the flat's own pixels), as
+  a ceiling texture: renderers that draw skies recognise it by name. Doom does not draw the
+  upper part of a line between two sky-ceilinged sectors, and mappers leave it untextured; we
+  put F_SKY1 there (and on sealed faces between two sky sectors), meaning "sky here".
 - **Things.** Player starts (types 1-4) and deathmatch starts (11) become spawn points with
   their facing; z is the floor of the room they stand in. Monsters and items are not imported.
 - **Textures.** Wall textures are composited from PNAMES/TEXTURE1/TEXTURE2 patches and flats
   read from F_START..F_END, both through PLAYPAL palette 0, as RGB arrays; texels no patch
-  covers are black. Only textures the map uses are produced. The sky flat keeps its name,
-  `F_SKY1` (with the flat's own pixels): renderers that draw skies recognise it by `SKY_FLAT`.
-  A flat whose name is also a wall texture's (Freedoom's STEP1, STEP2) is named `NAME_FLAT`;
-  Doom keeps the two in separate namespaces, ours is one. Images are written as
-  `textures/NAME.png` beside the world.
+  covers are black. Only textures the map uses are produced. A flat whose name is also a wall
+  texture's (Freedoom's STEP1, STEP2) is named `NAME_FLAT`: Doom keeps the two in separate
+  namespaces, ours is one. Images are written as `textures/NAME.png` beside the world.
 
 Repairs, as node builders (glBSP, ZDBSP) make them, each reported as a `Repair` record:
 
 - vertices at the same point are merged: VERTEXES holds integers, so `VERTEX_MERGE_DISTANCE`
   (half a unit) merges exactly the coincident ones and never two distinct points;
-- zero-length linedefs (after merging) and exact duplicates of another linedef are dropped;
+- zero-length linedefs (after merging) are dropped, and so are exact duplicates of another
+  linedef; when the two were a sector's only sides (a sliver sector with no area), the sector
+  is dropped and the kept line joins the sectors on either side of the pair;
 - a linedef with only a left sidedef is flipped, one with no sidedef at all is dropped;
 - a two-sided linedef with the same sector on both sides (a self-referencing line: walk-over
   triggers, or a grate's mid-texture inside one sector) is dropped. Our model allows no portal
   from a room to itself, and as a one-sided wall it would leave its room unclosed; its
   mid-texture and trigger are lost, and the record says which it carried;
-- sectors no remaining linedef touches are dropped.
+- sectors no remaining linedef touches are dropped; door opening and sealing are reported too.
 
-Defects that cannot be repaired are reported but left as they are: an unclosed sector (a
-vertex where the sector's boundary does not continue), a texture the WAD lacks, and a player
-start outside every sector. See `worlds/DOOM_NOTES.md` for what Freedoom's maps contain.
+Defects that cannot be repaired are reported but left as they are (`RepairKind.is_defect`):
+an unclosed sector (a vertex where the sector's boundary does not continue), a texture the WAD
+lacks, and a player start outside every sector. `worlds/DOOM_NOTES.md` lists what Freedoom's
+maps contain.
 """
 
 from __future__ import annotations
