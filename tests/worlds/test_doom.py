@@ -87,15 +87,15 @@ def wad():
     return read_wad(FREEDOOM2)
 
 
-_imported: dict = {}
-
-
-@pytest.fixture
+@pytest.fixture(scope="module")
 def imported(wad):
+    """Each map imported once for the whole module."""
+    cache = {}
+
     def get(map_name: str):
-        if map_name not in _imported:
-            _imported[map_name] = import_map(wad, map_name)
-        return _imported[map_name]
+        if map_name not in cache:
+            cache[map_name] = import_map(wad, map_name)
+        return cache[map_name]
 
     return get
 
@@ -212,6 +212,27 @@ def test_sealed_sectors_leave_one_sided_walls_facing_rooms(raw, imported):
         if sides & solid:
             assert world.walls["back"][wall] == NO_INDEX
             assert doom_map.sector_of_room[world.walls["front"][wall]] in sides - solid
+
+
+def test_untextured_uppers_between_sky_sectors_show_sky(raw, imported):
+    doom_map = imported("MAP06")
+    linedefs = raw.records("MAP06", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP06", "SIDEDEFS", SIDEDEF)
+    sectors = raw.records("MAP06", "SECTORS", SECTOR)
+    wall_of = {line: w for w, line in enumerate(doom_map.linedef_of_wall.tolist())}
+    world = doom_map.world
+    checked = 0
+    for line, (*_, right, left) in enumerate(linedefs):
+        if left == 0xFFFF or line not in wall_of:
+            continue
+        front, back = (sectors[sidedefs[s][5]] for s in (right, left))
+        open_rooms = front[0] < front[1] and back[0] < back[1]
+        both_sky = front[3].rstrip(b"\0") == back[3].rstrip(b"\0") == b"F_SKY1"
+        if open_rooms and both_sky and sidedefs[right][2].rstrip(b"\0") == b"-":
+            upper = world.walls["front_upper"][wall_of[line]]
+            assert world.textures[upper].name == "F_SKY1"
+            checked += 1
+    assert checked
 
 
 def _texture_directory(raw: RawWad) -> dict[str, tuple[int, int, list[tuple]]]:
