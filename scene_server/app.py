@@ -7,6 +7,7 @@ the world is a 422 with the validator's findings.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import time
@@ -15,7 +16,6 @@ from collections.abc import Awaitable, Callable
 from aiohttp import web
 
 from protocol import scene
-from protocol.sdp import RoomSession, room_sdp
 from scene_server.edits import EditError
 from scene_server.hosting import HostedWorld
 from scene_server.manifest import federation_links, manifest
@@ -24,6 +24,7 @@ from scene_server.stream import StreamSession, Throttle
 from scene_server.telemetry import log
 
 SERVER_KEY = web.AppKey("server", SceneServer)
+SAP_TASK = web.AppKey("sap", asyncio.Task)
 CHUNK_ID = re.compile(r"[0-9a-f]{64}")
 EDITING_ROLES = ("editor", "owner")
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
@@ -36,6 +37,7 @@ def create_app(server: SceneServer) -> web.Application:
         middlewares=[_errors, _RateLimiter(limits.requests_per_second, limits.request_burst)],
     )
     app[SERVER_KEY] = server
+    app.on_startup.append(_start_announcing)
     app.on_shutdown.append(_close_streams)
     app.on_cleanup.append(_stop_server)
     app.add_routes(
@@ -56,7 +58,16 @@ def create_app(server: SceneServer) -> web.Application:
     return app
 
 
+async def _start_announcing(app: web.Application) -> None:
+    server = app[SERVER_KEY]
+    if server.config.sap:
+        app[SAP_TASK] = asyncio.create_task(server.announce_rooms())
+
+
 async def _close_streams(app: web.Application) -> None:
+    if SAP_TASK in app:
+        app[SAP_TASK].cancel()
+        await asyncio.gather(app[SAP_TASK], return_exceptions=True)
     for ws in list(app[SERVER_KEY].sockets):
         await ws.close(code=1001, message=b"server shutting down")
 
@@ -181,18 +192,13 @@ async def download_world(request: web.Request) -> web.StreamResponse:
 
 async def room_description(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
-    world = hosted.state.world
     try:
         room = int(request.match_info["room"])
-        name = world.room_names[room]
-    except (ValueError, IndexError):
+        if not 0 <= room < len(hosted.state.world.rooms):
+            raise ValueError(room)
+    except ValueError:
         raise _problem(web.HTTPNotFound, f"no room {request.match_info['room']!r}") from None
-    channel = server.allocator.room_channel(hosted.id, world, room)
-    session = RoomSession(
-        name or f"room{room}", channel.group, channel.port, ttl=server.config.mcast_ttl,
-        origin=server.config.host, session_id=room + 1, session_version=hosted.state.version + 1,
-    )  # fmt: skip
-    return web.Response(body=room_sdp(session), content_type="application/sdp")
+    return web.Response(body=server.room_sdp(hosted, room), content_type="application/sdp")
 
 
 async def updates_since(request: web.Request) -> web.Response:

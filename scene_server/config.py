@@ -63,6 +63,7 @@ class ServerConfig:
     public_url: str = ""  # how other servers and clients reach us; defaults to http://host:port
     compact_every: int = 200  # edits between USD snapshots
     sap: bool = False
+    sap_interval: float = 30.0  # seconds between announcements of every room
     tokens: tuple[TokenGrant, ...] = ()
     limits: Limits = field(default_factory=Limits)
 

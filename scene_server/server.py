@@ -10,10 +10,11 @@ import time
 from aiohttp import web
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from protocol import scene
+from protocol import sap, scene
 from protocol.edit_batch import decode_batch
 from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
+from protocol.sdp import RoomSession, room_sdp
 from scene_server.allocation import AllocationPolicy, Allocator
 from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
@@ -195,6 +196,47 @@ class SceneServer:
                 self.sender.sendto(datagram, (channel.group, channel.port))
             except OSError as error:
                 log("update multicast failed", world=world_id, seq=seq, error=str(error))
+                return
+
+    # -- room descriptions --
+
+    def room_sdp(self, hosted: HostedWorld, room: int) -> bytes:
+        """The SDP of a room's channel in force; its version follows the world's."""
+        world = hosted.state.world
+        channel = self.allocator.room_channel(hosted.id, world, room)
+        session = RoomSession(
+            world.room_names[room] or f"room{room}", channel.group, channel.port,
+            ttl=self.config.mcast_ttl, origin=self.config.host, session_id=room + 1,
+            session_version=hosted.state.version + 1,
+        )  # fmt: skip
+        return room_sdp(session)
+
+    def _sap_packets(self, delete: bool = False) -> list[tuple[bytes, str]]:
+        packets = []
+        for hosted in self.worlds.values():
+            for room in range(len(hosted.state.world.rooms)):
+                sdp = self.room_sdp(hosted, room)
+                group = self.allocator.room_channel(hosted.id, hosted.state.world, room).group
+                packet = (sap.deletion if delete else sap.announcement)(sdp, self.config.host)
+                packets.append((sap.encode(packet), sap.announcement_group(group)))
+        return packets
+
+    async def announce_rooms(self) -> None:
+        """SAP: announce every room's SDP, every `sap_interval` seconds, until cancelled;
+        then withdraw them."""
+        try:
+            while True:
+                self._send_sap(self._sap_packets())
+                await asyncio.sleep(self.config.sap_interval)
+        finally:
+            self._send_sap(self._sap_packets(delete=True))
+
+    def _send_sap(self, packets: list[tuple[bytes, str]]) -> None:
+        for data, group in packets:
+            try:
+                self.sender.sendto(data, (group, sap.SAP_PORT))
+            except OSError as error:
+                log("SAP announcement failed", group=group, error=str(error))
                 return
 
     def updates_since(self, world_id: str, since: int) -> list[JournalEntry]:

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,14 +52,8 @@ class ServerProcess:
         return self.process.poll() is None
 
 
-def start_server(worlds: Path, state: Path, *extra: str, port: int | None = None) -> ServerProcess:
-    port = port or free_port()
-    log = state.with_suffix(f".{port}.log")
-    command = [
-        sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds), "--state", str(state),
-        "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
-        "--token", f"{EDITOR}:editor", "--token", f"{VISITOR}:visitor", *extra,
-    ]  # fmt: skip
+def launch(command: list[str], port: int, log: Path) -> ServerProcess:
+    """Run a server command and wait until it answers /healthz."""
     with log.open("ab") as out:
         process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
@@ -78,19 +72,44 @@ def start_server(worlds: Path, state: Path, *extra: str, port: int | None = None
     raise RuntimeError(f"server did not come up: {log.read_text()[-2000:]}")
 
 
-@pytest.fixture
-def server_process(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
-    started: list[ServerProcess] = []
+class Launcher:
+    """Starts servers for one test and stops whatever is still running afterwards."""
 
-    def start(worlds: Path, *extra: str, state: Path | None = None, port=None) -> ServerProcess:
-        server = start_server(worlds, state or tmp_path / "state.sqlite", *extra, port=port)
-        started.append(server)
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.started: list[ServerProcess] = []
+
+    def __call__(self, worlds: Path, *extra: str, state: Path | None = None) -> ServerProcess:
+        port = free_port()
+        command = [
+            sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds),
+            "--state", str(state or self.folder / "state.sqlite"),
+            "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
+            "--token", f"{EDITOR}:editor", "--token", f"{VISITOR}:visitor", *extra,
+        ]  # fmt: skip
+        return self.command(command, port)
+
+    def command(self, command: list[str], port: int) -> ServerProcess:
+        server = launch(command, port, self.folder / f"server-{len(self.started)}.log")
+        self.started.append(server)
         return server
 
-    yield start
-    for server in started:
-        if server.alive():
-            server.kill(signal.SIGTERM)
+    def stop_all(self) -> None:
+        for server in self.started:
+            if server.alive():
+                server.kill(signal.SIGTERM)
+
+
+@pytest.fixture
+def server_process(tmp_path: Path) -> Iterator[Launcher]:
+    launcher = Launcher(tmp_path)
+    yield launcher
+    launcher.stop_all()
+
+
+@pytest.fixture
+def free_tcp_port() -> int:
+    return free_port()
 
 
 def gallery_world(name: str = "gallery", base_group: str = "239.255.1.0"):

@@ -8,13 +8,14 @@ import math
 import random
 import select
 import signal
+import sys
 import time
 
 import aiohttp
 import numpy as np
 import pytest
 
-from protocol import scene
+from protocol import sap, scene
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.sdp import room_from_sdp
@@ -376,3 +377,129 @@ def test_sigterm_shuts_down_gracefully(gallery_dir, server_process):
     assert server.kill(signal.SIGTERM) == 0
     events = [json.loads(line)["event"] for line in server.log.read_text().splitlines()]
     assert events[-1] == "stopped" and "listening" in events
+
+
+def test_sap_announces_every_room_and_withdraws_on_shutdown(gallery_dir, server_process):
+    sock = _receiver("239.255.255.255", sap.SAP_PORT)
+    server = server_process(gallery_dir, *_mcast_range(), "--sap")
+
+    async def channels():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+        return {r.name: (r.channel.group, r.channel.port) for r in manifest.rooms}
+
+    expected = run(channels())
+    announced, withdrawn = {}, 0
+    deadline = time.monotonic() + 15
+    stopped = False
+    while time.monotonic() < deadline and withdrawn < len(expected):
+        if len(announced) == len(expected) and not stopped:
+            server.kill(signal.SIGTERM)
+            stopped = True
+        if select.select([sock], [], [], 0.2)[0]:
+            packet = sap.decode(sock.recv(2048))
+            if packet.delete:
+                withdrawn += 1
+                continue
+            room = room_from_sdp(packet.payload)
+            if expected.get(room.name) == (room.group, room.port):
+                announced[room.name] = room
+    sock.close()
+    assert set(announced) == set(expected)
+    assert withdrawn >= len(expected)
+
+
+def test_toml_config_limits_compaction_and_live_updates(
+    gallery_dir, server_process, tmp_path, free_tcp_port
+):
+    port = free_tcp_port
+    config = tmp_path / "server.toml"
+    config.write_text(
+        f"""
+worlds_dir = "{gallery_dir}"
+state_path = "state.sqlite"
+listen = "127.0.0.1:{port}"
+network = "239.255.{16 * random.randint(4, 14)}.0/20"
+compact_every = 2
+tokens = [{{ token = "owner-token", role = "owner", worlds = ["gallery"] }}]
+
+[limits]
+max_repair_gap = 2
+"""
+    )
+    start = [sys.executable, "-m", "tools.server_cli", "--config", str(config)]
+    server = server_process.command(start, port)
+
+    async def session_run():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+            stream = f"{server.url}/worlds/gallery/stream"
+            async with session.ws_connect(stream) as ws:
+                await ws.send_str(scene.encode_text_frame(scene.Hello("gallery", ())))
+                await ws.send_str(scene.encode_text_frame(_spawn_pose(manifest)))
+                frames = []
+                async for message in ws:
+                    frames.append(scene.decode_server_frame(message.data))
+                    if isinstance(frames[-1], scene.Done):
+                        if frames[-1].version == 3:
+                            break
+                        if frames[-1].version == 0:
+                            for ceiling in (3.5, 3.6, 3.7):
+                                reply = await _post(session, server.url, "gallery",
+                                                    [scene.SetHeights(0, 0.0, ceiling)],
+                                                    token="owner-token")  # fmt: skip
+                                assert reply[0] == 200
+            async with session.get(f"{server.url}/worlds/gallery/updates?since=0") as reply:
+                far_behind = await reply.json()
+            async with session.get(f"{server.url}/worlds/gallery/updates?since=2") as reply:
+                near = await reply.json()
+        return manifest, frames, far_behind, near
+
+    manifest, frames, far_behind, near = run(session_run())
+    after_first_done = frames[[type(f) for f in frames].index(scene.Done) + 1 :]
+    updates = [f for f in after_first_done if isinstance(f, scene.UpdateFrame)]
+    key = scene.public_key_from_hex(manifest.server_key)
+    assert [scene.decode_update(u.signed, key).seq for u in updates] == [1, 2, 3]
+    rooms_resent = {f.ref.name for f in after_first_done if isinstance(f, scene.Chunk)}
+    assert rooms_resent == {"hub"}  # only the edited room's chunk is new
+    assert far_behind["resync"] is True and far_behind["manifest"]["version"] == 3
+    assert len(near["updates"]) == 1
+    server.kill(signal.SIGTERM)
+    events = [json.loads(line) for line in server.log.read_text().splitlines()]
+    assert any(e["event"] == "snapshot written" and e["version"] == 2 for e in events)
+
+    restarted = server_process.command(start, port)
+    assert restarted.alive()
+    loaded = [json.loads(line) for line in restarted.log.read_text().splitlines()]
+    world = [e for e in loaded if e["event"] == "world loaded"][-1]
+    assert (world["version"], world["replayed"]) == (3, 1)  # snapshot at 2, one edit replayed
+
+
+def test_rate_limit_answers_429_and_the_server_stays_up(
+    gallery_dir, server_process, tmp_path, free_tcp_port
+):
+    config = tmp_path / "limits.toml"
+    config.write_text(f'worlds_dir = "{gallery_dir}"\n[limits]\nrequests_per_second = 2.0\n'
+                      "request_burst = 5.0\n")  # fmt: skip
+    port = free_tcp_port
+    server = server_process.command(
+        [sys.executable, "-m", "tools.server_cli", "--config", str(config),
+         "--listen", f"127.0.0.1:{port}", "--state", str(tmp_path / "s.sqlite"), *_mcast_range()],
+        port,
+    )  # fmt: skip
+
+    async def hammer():
+        async with aiohttp.ClientSession() as session:
+            statuses = []
+            for _ in range(12):
+                async with session.get(f"{server.url}/worlds") as reply:
+                    statuses.append(reply.status)
+            await asyncio.sleep(1.0)
+            async with session.get(f"{server.url}/worlds") as reply:
+                statuses.append(reply.status)
+        return statuses
+
+    statuses = run(hammer())
+    # The burst of 5 (less the launcher's health checks) is served, then the bucket is dry.
+    assert statuses[0] == 200 and statuses.count(200) <= 5 + 1 and 429 in statuses[:12]
+    assert statuses[-1] == 200 and server.alive()
