@@ -292,15 +292,35 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     """Open a world's stage, every room loaded or (load_rooms=False) none."""
     path = Path(path)
     _check_format(path)
-    for layer_path in (path, rooms_layer_path(path)):
-        if not layer_path.is_file():
-            raise WorldError(str(layer_path), "no such file", "is the path right?")
-        _forget_cached(layer_path)
+    root = _open_layer(path)
+    rooms_path = rooms_layer_path(path)
+    # Parsing the rooms layer here, not inside composition, turns a broken one into a
+    # WorldError instead of a USD warning and a world without rooms.
+    rooms = _open_layer(rooms_path) if load_rooms else _existing(rooms_path)
     load = Usd.Stage.LoadAll if load_rooms else Usd.Stage.LoadNone
     try:
-        return Usd.Stage.Open(str(path), load)
+        stage = Usd.Stage.Open(root, load)
     except Tf.ErrorException as error:
         raise WorldError(str(path), _usd_problem(error), "the file is damaged or not USD") from None
+    del rooms  # the stage holds it now
+    return stage
+
+
+def _existing(path: Path) -> Path:
+    if not path.is_file():
+        raise WorldError(str(path), "no such file", "is the path right?")
+    return path
+
+
+def _open_layer(path: Path) -> Sdf.Layer:
+    _forget_cached(_existing(path))
+    try:
+        layer = Sdf.Layer.FindOrOpen(str(path))
+    except Tf.ErrorException as error:
+        raise WorldError(str(path), _usd_problem(error), "the file is damaged or not USD") from None
+    if layer is None:
+        raise WorldError(str(path), "is not a USD layer", "name it .usda or .usdc")
+    return layer
 
 
 def _usd_problem(error: Exception) -> str:

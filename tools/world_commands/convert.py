@@ -1,0 +1,47 @@
+"""`cuvr-world convert IN OUT`: rewrite a world in another format (.usda <-> .usdc).
+
+The written world is read back and compared column by column, so a conversion that would
+lose anything fails loudly instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tools.progress import progress_bar
+from tools.world_cli import EXIT_OK
+from worlds.compare import world_differences
+from worlds.errors import WorldError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "convert",
+        help="convert a world between .usda (text) and .usdc (binary)",
+        description="Convert a world between .usda (readable, for hand edits) and .usdc "
+        "(compact). Texture paths stay relative, so keep the output beside the textures.",
+    )
+    parser.add_argument("source", type=Path, help="world to read (.usda or .usdc)")
+    parser.add_argument("output", type=Path, help="world to write (.usda or .usdc)")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from worlds.usd_store import load_world, save_world
+
+    if args.source.resolve() == args.output.resolve():
+        raise WorldError(str(args.output), "is the source file", "choose another output name")
+    with progress_bar() as progress:
+        step = progress.add_task(f"reading {args.source.name}", total=3)
+        world = load_world(args.source)
+        progress.update(step, advance=1, description=f"writing {args.output.name}")
+        save_world(world, args.output)
+        progress.update(step, advance=1, description="checking")
+        differences = world_differences(world, load_world(args.output))
+        progress.update(step, advance=1)
+    if differences:
+        raise WorldError(str(args.output), f"does not read back the same: {differences[0]}")
+    size = args.output.stat().st_size
+    print(f"{args.output}: {len(world.rooms)} rooms, {len(world.walls)} walls, {size} bytes")
+    return EXIT_OK

@@ -1,0 +1,46 @@
+"""`cuvr-world map WORLD OUT.png [OUT.svg ...]`: a top-down map of a world."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tools.progress import progress_bar
+from tools.world_cli import EXIT_OK
+from worlds.errors import WorldError
+
+MAP_SUFFIXES = (".png", ".svg")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "map",
+        help="draw a top-down map (PNG and/or SVG)",
+        description="Draw a top-down map: rooms coloured by channel, walls, portals dashed, "
+        "windows blue, doors brown, federation links magenta, things marked.",
+    )
+    parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
+    parser.add_argument("outputs", type=Path, nargs="+", help="map files (.png or .svg)")
+    parser.add_argument("--size", type=int, default=1600, help="PNG size in pixels (longest side)")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from worlds.mapview import map_svg, write_png
+    from worlds.usd_store import load_world
+
+    for output in args.outputs:
+        if output.suffix not in MAP_SUFFIXES:
+            raise WorldError(str(output), "is neither .png nor .svg", "name it map.png or map.svg")
+    with progress_bar() as progress:
+        step = progress.add_task(f"reading {args.world.name}", total=1 + len(args.outputs))
+        world = load_world(args.world)
+        for output in args.outputs:
+            progress.update(step, advance=1, description=f"drawing {output.name}")
+            if output.suffix == ".svg":
+                output.write_text(map_svg(world))
+            else:
+                write_png(world, output, args.size)
+            print(f"{output}: map of {world.name!r}")
+        progress.update(step, advance=1)
+    return EXIT_OK
