@@ -1,16 +1,172 @@
-"""`cuvr-client`: not built yet; says what it will do."""
+"""`cuvr-client`: walk a world, see and hear the others, chat, hop rooms.
 
+    cuvr-client --server http://127.0.0.1:8700 --world museum --name ada --camera 0
+    cuvr-client --server URL --world ID --name bot --synthetic 3 --say "hello" \\
+        --headless --script walk.json --duration 60 --record out.mp4 --audio-out out.wav \\
+        --events out.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
 import sys
+import time
+from pathlib import Path
 
-PLAN = (
-    "cuvr-client will download a world, "
-    "render it, send and receive live video, audio, position and chat, and hop rooms."
-)
+import numpy as np
+
+from client.audio.devices import AudioDeviceError, open_input, open_output, read_wav
+from client.headless import ContactSheet, Recorder, ScriptError, load_script, run_headless
+from client.net.groups import Reach
+from client.net.scene import SceneError
+from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
+from client.session import Session, SessionConfig
+from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
+from client.video.segmentation import SegmentationError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cuvr-client", description="Join a cuvr world: walk, see, hear, chat, hop rooms."
+    )
+    parser.add_argument("--server", required=True, help="scene server URL, http://HOST:PORT")
+    parser.add_argument("--world", required=True, help="world id on that server")
+    parser.add_argument("--name", required=True, help="your display name (RTCP SDES NAME)")
+    video = parser.add_mutually_exclusive_group()
+    video.add_argument("--camera", type=int, metavar="N", help="camera index")
+    video.add_argument("--video", type=Path, metavar="FILE", help="video file, looped")
+    video.add_argument("--synthetic", type=int, metavar="SEED", help="synthetic figure (bots)")
+    video.add_argument("--no-video", action="store_true", help="send no video (a lurker)")
+    audio = parser.add_mutually_exclusive_group()
+    audio.add_argument("--mic", metavar="DEV", help="microphone device (index or name)")
+    audio.add_argument("--wav", type=Path, metavar="FILE", help="speak this WAV, looped")
+    audio.add_argument("--say", metavar="TEXT", help="speak this text (espeak-ng), looped")
+    audio.add_argument("--no-audio", action="store_true", help="send no audio")
+    parser.add_argument(
+        "--segment",
+        action="store_true",
+        help="capture the background at start and send segmented video",
+    )
+    parser.add_argument("--speaker", metavar="DEV", help="speaker device (windowed mode)")
+    parser.add_argument("--headless", action="store_true", help="no window")
+    parser.add_argument("--script", type=Path, help="walk script (JSON) for headless runs")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=0.0,
+        help="seconds to run headless (0: until the script ends)",
+    )
+    parser.add_argument("--record", type=Path, help="record the 3D view to this MP4")
+    parser.add_argument("--audio-out", type=Path, help="write the spatial mix to this WAV")
+    parser.add_argument("--events", type=Path, help="write events (JSON lines) here")
+    parser.add_argument("--contact-sheet", type=Path, help="PNG of views with people, and map")
+    parser.add_argument("--spawn", type=int, default=0, help="which spawn point to start at")
+    parser.add_argument("--radius", type=float, default=12.0, help="visibility radius (m)")
+    parser.add_argument("--size", default="640x480", help="3D view size WxH")
+    parser.add_argument("--mcast-if", default="127.0.0.1", help="multicast interface address")
+    return parser  # fmt: skip
+
+
+def _video(args: argparse.Namespace) -> LocalVideo | None:
+    if args.no_video:
+        return None
+    if args.synthetic is not None:
+        scene = SyntheticScene(seed=args.synthetic, noise_sigma=2.0)
+        video = LocalVideo(SyntheticSource(scene))
+        if args.segment:
+            video.capture_background(scene.clean_frame(-1))
+        return video
+    if args.video is not None:
+        video = LocalVideo(OpenCVSource(args.video, loop=True))
+    else:
+        video = LocalVideo(OpenCVSource(args.camera or 0))
+    if args.segment:
+        video.capture_background()
+    return video
+
+
+def _voice(args: argparse.Namespace):
+    if args.no_audio:
+        return None
+    if args.wav is not None:
+        return WavVoice(read_wav(args.wav))
+    if args.say is not None:
+        return WavVoice(spoken(args.say))
+    device = int(args.mic) if args.mic and args.mic.isdigit() else args.mic
+    return MicVoice(open_input(device))
+
+
+def _config(args: argparse.Namespace) -> SessionConfig:
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size {args.size!r} is not WIDTHxHEIGHT") from None
+    return SessionConfig(args.server, args.world, args.name, width, height,
+                         Reach(args.radius, args.radius * 4 / 3), interface=args.mcast_if,
+                         spawn=args.spawn)  # fmt: skip
+
+
+def _run_headless(args: argparse.Namespace, session: Session) -> None:
+    script = load_script(args.script) if args.script else None
+    recorder = Recorder(session, args.record, args.audio_out, args.events)
+    session.audio_sink = recorder.audio_block
+    sheet = ContactSheet() if args.contact_sheet else None
+    try:
+        session.connect(time.monotonic)
+        run_headless(session, script, args.duration, recorder, sheet)
+    finally:
+        if sheet is not None and session.compiled is not None:
+            map_image = np.zeros((session.config.height, session.config.width, 3), np.uint8)
+            session.draw_map(map_image, time.monotonic())
+            sheet.write(args.contact_sheet, map_image)
+        session.close(time.monotonic())
+        recorder.close(session)
+
+
+def _run_window(args: argparse.Namespace, session: Session) -> None:
+    from client.ui.window import run_window
+
+    speaker = None
+    if os.environ.get("SDL_AUDIODRIVER") != "dummy":
+        with contextlib.suppress(AudioDeviceError):
+            speaker = open_output(args.speaker)
+    if speaker is not None:
+        session.audio_sink = lambda block: speaker.write(block.astype("float32"))
+    try:
+        session.connect(time.monotonic)
+        run_window(session)
+    finally:
+        session.close(time.monotonic())
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends the run as Ctrl-C does: recordings are closed
 
 
 def main(argv: list[str] | None = None) -> int:
-    print(PLAN)
-    return 0
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        session = Session(_config(args), _video(args), _voice(args))
+        if args.headless:
+            _run_headless(args, session)
+        else:
+            _run_window(args, session)
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except (ScriptError, ValueError) as error:
+        print(f"cuvr-client: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except (SceneError, VideoSourceError, AudioDeviceError, SegmentationError, RuntimeError,
+            OSError) as error:  # fmt: skip
+        print(f"cuvr-client: {error}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -1,0 +1,259 @@
+"""Headless runs: follow a script of waypoints, chat lines and pauses; record the 3D view, the
+spatial mix and the events.
+
+A script is JSON: `{"loop": false, "steps": [{"goto": [x, y]}, {"say": "hello"},
+{"wait": 2.0}, {"face": 90}]}` (`face` in degrees, counter-clockwise from +x). Without a
+script the client stands at its spawn. Bots are headless clients with a script and a synthetic
+or file video source and a WAV or espeak-ng voice.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from client.audio.devices import WavWriter
+from client.session import Session
+
+FRAME_FPS = 15.0
+ARRIVED_M = 0.3
+STUCK_S = 3.0  # a waypoint not reached after this long behind a wall is skipped
+
+
+class ScriptError(ValueError):
+    """The walk script is not what the format above describes."""
+
+
+@dataclass(frozen=True)
+class Goto:
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Say:
+    text: str
+
+
+@dataclass(frozen=True)
+class Wait:
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Face:
+    yaw: float  # radians
+
+
+Action = Goto | Say | Wait | Face
+
+
+@dataclass(frozen=True)
+class Script:
+    steps: tuple[Action, ...]
+    loop: bool = False
+
+
+def _action(index: int, raw: object) -> Action:
+    if not isinstance(raw, dict) or len(raw) != 1:
+        raise ScriptError(f"step {index}: expected one of goto/say/wait/face, got {raw!r}")
+    ((key, value),) = raw.items()
+    try:
+        if key == "goto":
+            x, y = value
+            return Goto(float(x), float(y))
+        if key == "say":
+            return Say(str(value))
+        if key == "wait":
+            return Wait(float(value))
+        if key == "face":
+            return Face(math.radians(float(value)))
+    except (TypeError, ValueError) as error:
+        raise ScriptError(f"step {index} ({key}): {error}") from None
+    raise ScriptError(f"step {index}: unknown action {key!r}; use goto, say, wait or face")
+
+
+def parse_script(data: object) -> Script:
+    if not isinstance(data, dict) or not isinstance(data.get("steps"), list):
+        raise ScriptError('a script is {"steps": [...]} with an optional "loop": true')
+    return Script(tuple(_action(i, s) for i, s in enumerate(data["steps"])), bool(data.get("loop")))
+
+
+def load_script(path: Path) -> Script:
+    try:
+        return parse_script(json.loads(path.read_text()))
+    except (OSError, json.JSONDecodeError) as error:
+        raise ScriptError(f"{path}: {error}") from None
+
+
+class ScriptRunner:
+    """Turns the script into motion, one step at a time."""
+
+    def __init__(self, script: Script) -> None:
+        self.script = script
+        self.index = 0
+        self._started: float | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.index >= len(self.script.steps)
+
+    def advance(self, session: Session, now: float) -> None:
+        session.motion.forward = 0.0
+        while not self.done:
+            action = self.script.steps[self.index]
+            if self._started is None:
+                self._started = now
+            if not self._perform(action, session, now):
+                return
+            self.index += 1
+            self._started = None
+            if self.done and self.script.loop:
+                self.index = 0
+
+    def _perform(self, action: Action, session: Session, now: float) -> bool:
+        """True when the action is complete."""
+        match action:
+            case Say(text):
+                session.say(text, now)
+                return True
+            case Face(yaw):
+                session.yaw = yaw
+                return True
+            case Wait(seconds):
+                return now - self._started >= seconds
+            case Goto(x, y):
+                distance = math.hypot(x - session.x, y - session.y)
+                if distance < ARRIVED_M:
+                    return True
+                session.yaw = math.atan2(y - session.y, x - session.x)
+                session.motion.forward = min(1.0, distance / 0.5)
+                budget = distance / session.config.walk_speed + STUCK_S
+                return now - self._started > max(budget, STUCK_S * 4)
+        return True
+
+
+class Recorder:
+    """The 3D view to an MP4 (cv2.VideoWriter), the mix to a WAV, events to JSONL."""
+
+    def __init__(self, session: Session, video: Path | None, audio: Path | None,
+                 events: Path | None) -> None:  # fmt: skip
+        config = session.config
+        self._video = None
+        if video is not None:
+            fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+            self._video = cv2.VideoWriter(str(video), fourcc, FRAME_FPS,
+                                          (config.width, config.height))  # fmt: skip
+            if not self._video.isOpened():
+                raise OSError(f"cannot write video {video}: OpenCV has no mp4v encoder here")
+        self._audio = WavWriter(audio) if audio is not None else None
+        self._events = events.open("w") if events is not None else None
+        self._written = 0
+
+    def audio_block(self, block: np.ndarray) -> None:
+        if self._audio is not None:
+            self._audio.write(block)
+
+    def frame(self, rgb: np.ndarray) -> None:
+        if self._video is not None:
+            self._video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+    def flush_events(self, session: Session) -> None:
+        if self._events is None:
+            return
+        for event in session.events[self._written :]:
+            self._events.write(json.dumps(event.to_json()) + "\n")
+        self._written = len(session.events)
+        self._events.flush()
+
+    def close(self, session: Session) -> None:
+        self.flush_events(session)
+        if self._video is not None:
+            self._video.release()
+        if self._audio is not None:
+            self._audio.close()
+        if self._events is not None:
+            self._events.close()
+
+
+class ContactSheet:
+    """Keeps the frames that show the most people, for a PNG summary with the map."""
+
+    def __init__(self, keep: int = 6) -> None:
+        self.keep = keep
+        self.frames: list[tuple[int, float, np.ndarray]] = []
+
+    def offer(self, rgb: np.ndarray, people_seen: int, now: float) -> None:
+        spaced = all(abs(now - t) > 3.0 for _, t, _ in self.frames)
+        if people_seen and (spaced or len(self.frames) < self.keep):
+            self.frames.append((people_seen, now, rgb.copy()))
+            self.frames.sort(key=lambda f: (-f[0], f[1]))
+            del self.frames[self.keep :]
+
+    def write(self, path: Path, map_image: np.ndarray) -> None:
+        tiles = [f for _, _, f in sorted(self.frames, key=lambda f: f[1])]
+        height, width = map_image.shape[:2]
+        tiles = [cv2.resize(t, (width, height), interpolation=cv2.INTER_AREA) for t in tiles]
+        tiles.append(map_image)
+        while len(tiles) % 3:
+            tiles.append(np.zeros_like(map_image))
+        rows = [np.hstack(tiles[i : i + 3]) for i in range(0, len(tiles), 3)]
+        cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+
+
+def people_in_view(session: Session, depth: np.ndarray, now: float) -> int:
+    """Participants whose plane centre projects inside the view and in front of the walls."""
+    count = 0
+    width = session.config.width
+    focal = (width / 2) / math.tan(math.radians(45))
+    fx, fy = math.cos(session.yaw), math.sin(session.yaw)
+    for who in session.table.participants.values():
+        if who.remote_pose is None:
+            continue
+        x, y, _ = who.position(now)
+        ahead = (x - session.x) * fx + (y - session.y) * fy
+        right = (x - session.x) * fy - (y - session.y) * fx
+        if ahead <= 0.1:
+            continue
+        column = int(width / 2 + focal * right / ahead)
+        if 0 <= column < width and ahead < depth[column]:
+            count += 1
+    return count
+
+
+def run_headless(
+    session: Session,
+    script: Script | None,
+    duration: float,
+    recorder: Recorder,
+    sheet: ContactSheet | None = None,
+) -> None:
+    """Step the session in real time until the duration ends (or the script, if no duration)."""
+    runner = ScriptRunner(script) if script else None
+    frame = np.zeros((session.config.height, session.config.width, 3), np.uint8)
+    start = time.monotonic()
+    next_frame = start
+    while True:
+        now = time.monotonic()
+        elapsed = now - start
+        if duration > 0 and elapsed >= duration:
+            break
+        if duration <= 0 and (runner is None or runner.done):
+            break
+        if runner is not None:
+            runner.advance(session, now)
+        session.step(now, time.monotonic)
+        if now >= next_frame:
+            next_frame = max(next_frame + 1 / FRAME_FPS, now)
+            depth = session.render(frame, now)
+            recorder.frame(frame)
+            if sheet is not None:
+                sheet.offer(frame, people_in_view(session, depth, now), now)
+            recorder.flush_events(session)
+        time.sleep(max(0.0, min(0.01, next_frame - time.monotonic())))

@@ -1,0 +1,304 @@
+"""The client's side of a scene server: manifest, progressive stream, live updates and repair.
+
+A background thread runs an asyncio loop holding the HTTP session and the WebSocket stream.
+Chunks land in `SceneLink.chunks` (content-addressed, so the dict is the cache); the main
+loop asks `assemble()` for a world built from whatever has arrived, so it can render rooms as
+they come. Updates arrive both on the stream and on the world's update multicast group; each
+is verified against the server's key, a gap is repaired from `/updates?since=N`, and the new
+geometry is then fetched as the new manifest's chunks (content addressing means only what the
+edit changed is new).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from urllib.parse import urlsplit
+
+import aiohttp
+import numpy as np
+
+from protocol import scene
+from protocol.errors import ProtocolError
+from protocol.multicast import join, open_receiver
+from worlds.chunks import ChunkError, assemble_world, decode_container, decode_texture
+from worlds.model import NO_INDEX, WallFlag, World
+
+STREAM_FOV = math.radians(90)
+CONNECT_TIMEOUT_S = 10.0
+
+
+class SceneError(RuntimeError):
+    """The scene server could not be reached or sent something unusable."""
+
+
+@dataclass(frozen=True)
+class WorldAddress:
+    server: str  # http://host:port
+    world: str
+
+    @classmethod
+    def parse(cls, url: str) -> WorldAddress:
+        """`http://host:port/worlds/ID` (as LINK walls carry) -> address."""
+        parts = urlsplit(url)
+        path = parts.path.strip("/").split("/")
+        if parts.scheme not in ("http", "https") or len(path) < 2 or path[0] != "worlds":
+            raise SceneError(f"link {url!r} is not http://HOST:PORT/worlds/ID")
+        return cls(f"{parts.scheme}://{parts.netloc}", path[1])
+
+
+@dataclass(frozen=True)
+class Assembled:
+    world: World
+    version: int
+    textures: dict[str, np.ndarray]
+    rooms_present: frozenset[int]
+
+
+@dataclass
+class _Shared:
+    """State the network thread writes and the main loop reads (dict/attr writes are atomic)."""
+
+    manifest: scene.Manifest | None = None
+    chunks: dict[str, bytes] = field(default_factory=dict)
+    version: int = 0
+    updates_seen: list[int] = field(default_factory=list)
+    repairs: int = 0
+    error: str | None = None
+    serial: int = 0  # bumped whenever something new arrived
+
+
+class SceneLink:
+    def __init__(self, address: WorldAddress, interface: str = "127.0.0.1") -> None:
+        self.address = address
+        self.interface = interface
+        self.shared = _Shared()
+        self._pose: scene.PoseUpdate | None = None
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._pose_changed: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._run, name="scene-link", daemon=True)
+        self._thread.start()
+
+    # main-thread API
+
+    def wait_manifest(self, timeout: float = CONNECT_TIMEOUT_S) -> scene.Manifest:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.shared.manifest is not None:
+                return self.shared.manifest
+            if self.shared.error:
+                break
+            time.sleep(0.02)
+        raise SceneError(
+            f"no manifest from {self.address.server}/worlds/{self.address.world}: "
+            f"{self.shared.error or 'timed out'}; is the scene server running?"
+        )
+
+    def send_pose(self, x: float, y: float, z: float, yaw: float, room: int) -> None:
+        self._pose = scene.PoseUpdate(x, y, z, yaw, STREAM_FOV, max(room, -1))
+        if self._ready.is_set():
+            self._loop.call_soon_threadsafe(self._pose_changed.set)
+
+    def close(self) -> None:
+        if self._ready.is_set():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout=5)
+
+    def assemble(self) -> Assembled | None:
+        """The world from the chunks held now; rooms not yet arrived are left empty."""
+        manifest = self.shared.manifest
+        if manifest is None:
+            return None
+        return assemble_partial(manifest, self.shared.chunks)
+
+    # network thread
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self._main())
+        finally:
+            self._loop.close()
+
+    async def _main(self) -> None:
+        self._stop, self._pose_changed = asyncio.Event(), asyncio.Event()
+        self._ready.set()
+        timeout = aiohttp.ClientTimeout(total=None, connect=CONNECT_TIMEOUT_S)
+        async with aiohttp.ClientSession(timeout=timeout) as http:
+            self._http = http
+            try:
+                await self._refresh()
+            except (TimeoutError, aiohttp.ClientError, OSError, ProtocolError) as error:
+                self.shared.error = f"{type(error).__name__}: {error}"
+                return
+            tasks = [asyncio.create_task(self._stream()), asyncio.create_task(self._listen())]
+            await self._stop.wait()
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    def _url(self, path: str) -> str:
+        return f"{self.address.server}{path}"
+
+    async def _refresh(self) -> None:
+        """Fetch the manifest, then any chunk of it the stream has not brought yet."""
+        async with self._http.get(self._url(f"/worlds/{self.address.world}")) as reply:
+            if reply.status != 200:
+                raise SceneError(f"manifest: HTTP {reply.status}: {(await reply.text())[:200]}")
+            manifest = scene.decode_manifest(await reply.read())
+        if self.shared.manifest is not None and manifest.version > self.shared.version:
+            await self._fetch_missing(manifest)  # an edit: swap in complete geometry at once
+        self.shared.manifest = manifest
+        self.shared.version = max(self.shared.version, manifest.version)
+        self.shared.serial += 1
+
+    async def _fetch_missing(self, manifest: scene.Manifest) -> None:
+        needed = [c for c in manifest.chunks if c.kind != scene.ChunkKind.TEXTURE_MIP]
+        for ref in needed:
+            if ref.id not in self.shared.chunks:
+                async with self._http.get(self._url(f"/chunks/{ref.id}")) as reply:
+                    data = await reply.read()
+                if reply.status == 200 and scene.chunk_id(data) == ref.id:
+                    self.shared.chunks[ref.id] = data
+
+    async def _stream(self) -> None:
+        url = self._url(f"/worlds/{self.address.world}/stream")
+        async with self._http.ws_connect(url, max_msg_size=scene.MAX_CHUNK_BYTES + 4096) as ws:
+            hello = scene.Hello(self.address.world, tuple(self.shared.chunks)[: scene.MAX_HAVE])
+            await ws.send_str(scene.encode_text_frame(hello))
+            sender = asyncio.create_task(self._send_poses(ws))
+            try:
+                async for message in ws:
+                    await self._on_frame(message.data)
+            finally:
+                sender.cancel()
+
+    async def _send_poses(self, ws) -> None:
+        while True:
+            await self._pose_changed.wait()
+            self._pose_changed.clear()
+            if self._pose is not None:
+                await ws.send_str(scene.encode_text_frame(self._pose))
+            await asyncio.sleep(0.1)  # at most ten re-prioritisations a second
+
+    async def _on_frame(self, data: str | bytes) -> None:
+        try:
+            frame = scene.decode_server_frame(data)
+        except ProtocolError:
+            return
+        if isinstance(frame, scene.Chunk):
+            self.shared.chunks[frame.ref.id] = frame.data
+            self.shared.serial += 1
+        elif isinstance(frame, scene.UpdateFrame):
+            await self._on_update(frame.signed)
+        elif isinstance(frame, scene.Error):
+            self.shared.error = frame.message
+            await self._refresh()
+
+    async def _listen(self) -> None:
+        """The update multicast group: the path an update takes when the stream is slow."""
+        manifest = self.shared.manifest
+        group = manifest.update_group
+        sock = open_receiver(group.port, self.interface)
+        join(sock, group.group, self.interface)
+        reassembler = scene.UpdateReassembler()
+        try:
+            while True:
+                data = await self._loop.sock_recv(sock, 65536)
+                with contextlib.suppress(ProtocolError):
+                    signed = reassembler.add(data)
+                    if signed is not None:
+                        await self._on_update(signed)
+        finally:
+            sock.close()
+
+    async def _on_update(self, signed: bytes) -> None:
+        manifest = self.shared.manifest
+        try:
+            update = scene.decode_update(signed, scene.public_key_from_hex(manifest.server_key))
+        except ProtocolError:
+            return  # not signed by our server: ignore it
+        if update.version <= self.shared.version:
+            return  # seen already (it comes on the stream and the group)
+        if update.seq > self.shared.version + 1:
+            await self._repair(self.shared.version)
+        self.shared.updates_seen.append(update.seq)
+        await self._refresh()
+
+    async def _repair(self, since: int) -> None:
+        """SRM-style repair of missed updates from the server's journal."""
+        url = self._url(f"/worlds/{self.address.world}/updates?since={since}")
+        async with self._http.get(url) as reply:
+            body = await reply.json()
+        key = scene.public_key_from_hex(self.shared.manifest.server_key)
+        for hex_update in body.get("updates", ()):
+            with contextlib.suppress(ProtocolError, ValueError):
+                update = scene.decode_update(bytes.fromhex(hex_update), key)
+                if update.seq not in self.shared.updates_seen:
+                    self.shared.updates_seen.append(update.seq)
+                    self.shared.repairs += 1
+
+
+def _room_chunk(manifest: scene.Manifest, room: int) -> str | None:
+    kinds = {c.id: c.kind for c in manifest.chunks}
+    return next((c for c in manifest.rooms[room].chunks if kinds[c] == scene.ChunkKind.ROOM), None)
+
+
+def _best_textures(manifest: scene.Manifest, chunks: dict[str, bytes]) -> dict[str, np.ndarray]:
+    """Per texture, the finest mip level that has arrived."""
+    best: dict[str, tuple[int, str]] = {}
+    for ref in manifest.chunks:
+        held = ref.kind == scene.ChunkKind.TEXTURE_MIP and ref.id in chunks
+        if held and (ref.name not in best or ref.level < best[ref.name][0]):
+            best[ref.name] = (ref.level, ref.id)
+    images = {}
+    for name, (_, chunk) in best.items():
+        with contextlib.suppress(ChunkError):
+            images[name] = decode_texture(chunks[chunk])
+    return images
+
+
+def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Assembled | None:
+    """A World from the meta chunk and the room chunks present; absent rooms have no walls."""
+    meta = next((c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD), None)
+    if meta is None or meta not in chunks:
+        return None
+    present, room_data, wall_rows = set(), [], []
+    for room in range(len(manifest.rooms)):
+        chunk = _room_chunk(manifest, room)
+        if chunk is not None and chunk in chunks:
+            present.add(room)
+            room_data.append(chunks[chunk])
+            wall_rows.append(decode_container(chunks[chunk], f"room chunk {room}")[1]["wall_index"])
+    if not present:
+        return None
+    exhibit_kind = scene.ChunkKind.EXHIBIT
+    exhibits = [chunks[c.id] for c in manifest.chunks if c.kind == exhibit_kind and c.id in chunks]
+    try:
+        world = assemble_world(chunks[meta], room_data, exhibits)
+    except ChunkError:
+        return None
+    world = _without_missing_walls(world, np.concatenate(wall_rows))
+    return Assembled(world, manifest.version, _best_textures(manifest, chunks), frozenset(present))
+
+
+def _without_missing_walls(world: World, received: np.ndarray) -> World:
+    """Walls of rooms not yet arrived are zero rows; make them inert, impassable points."""
+    missing = np.ones(len(world.walls), bool)
+    missing[received] = False
+    if not missing.any():
+        return world
+    walls = world.walls.copy()
+    walls["v0"][missing] = walls["v1"][missing] = 0
+    walls["front"][missing] = walls["back"][missing] = NO_INDEX
+    walls["flags"][missing] = WallFlag.IMPASSABLE
+    for side in ("front_upper", "front_middle", "front_lower", "back_upper", "back_middle",
+                 "back_lower", "link", "source"):  # fmt: skip
+        walls[side][missing] = NO_INDEX
+    return world.with_changes(walls=walls)

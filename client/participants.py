@@ -1,0 +1,206 @@
+"""Everyone we hear, keyed by SSRC: pose (dead reckoned), latest video frame, jitter buffer,
+name (RTCP SDES), flags and when we last heard them.
+
+cuvr clients use one SSRC for their audio, video and pose sessions, so one entry gathers a
+participant's streams. A stock tool (ffmpeg, VLC) sends no pose and uses a separate SSRC per
+stream; such entries have no pose and ride the room's cylinder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from client.audio.jitter import JitterBuffer
+from client.net.media import AUDIO, POSE, VIDEO, Datagram
+from client.video.capture import FrameSize, fit_to_size, grey4_from_luma, luma_from_bgr
+from protocol import cuseeme, jpeg, mulaw, pose, rtp
+from protocol.chat import is_chat
+from protocol.errors import ProtocolError
+
+POSELESS_TIMEOUT_S = 5.0  # a stream with no pose is gone after this much silence
+
+
+@dataclass
+class Participant:
+    ssrc: int
+    slot: int  # stable index for the audio mixer while the participant stays
+    first_heard: float
+    last_heard: float
+    group: str = ""  # the group their latest datagram was sent to
+    name: str = ""
+    remote_pose: pose.RemotePose | None = None
+    frame: np.ndarray | None = None  # latest decoded 4-bit frame (0 transparent if segmented)
+    frame_serial: int = 0  # bumped each time `frame` changes
+    jitter: JitterBuffer = field(default_factory=JitterBuffer)
+    heard_audio: float = -1.0
+    _canvas: cuseeme.CuSeeMeCanvas | None = field(default=None, repr=False)
+    _jpeg: jpeg.JpegDepacketizer | None = field(default=None, repr=False)
+    _statistics: dict[int, rtp.SourceStatistics] = field(default_factory=dict, repr=False)
+
+    @property
+    def flags(self) -> int:
+        return self.remote_pose.pose.flags if self.remote_pose else 0
+
+    @property
+    def segmented(self) -> bool:
+        return bool(self.flags & pose.FLAG_SEGMENTED)
+
+    @property
+    def has_pose(self) -> bool:
+        return self.remote_pose is not None
+
+    @property
+    def label(self) -> str:
+        return self.name or f"{self.ssrc:08x}"
+
+    def position(self, now: float) -> tuple[float, float, float]:
+        return self.remote_pose.position_at(now) if self.remote_pose else (0.0, 0.0, 0.0)
+
+    def gone(self, now: float) -> bool:
+        if self.remote_pose is not None:
+            return self.remote_pose.timed_out(now)
+        return now - self.last_heard > POSELESS_TIMEOUT_S
+
+
+@dataclass(frozen=True)
+class Joined:
+    ssrc: int
+
+
+@dataclass(frozen=True)
+class Left:
+    ssrc: int
+    slot: int
+    name: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Renamed:
+    ssrc: int
+    name: str
+
+
+TableEvent = Joined | Left | Renamed
+
+
+def _grey4(bgr: np.ndarray) -> np.ndarray:
+    return grey4_from_luma(luma_from_bgr(fit_to_size(bgr, FrameSize.SMALL)))
+
+
+class ParticipantTable:
+    """Feeds datagrams into participant state; `decode_video` limits whose video is decoded."""
+
+    def __init__(self, own_ssrc: int) -> None:
+        self.own_ssrc = own_ssrc
+        self.participants: dict[int, Participant] = {}
+        self.decode_video: set[int] | None = None  # None: decode everyone
+        self.malformed = 0
+        self._free_slots: list[int] = []
+        self._next_slot = 0
+        self._events: list[TableEvent] = []
+
+    def take_events(self) -> list[TableEvent]:
+        events, self._events = self._events, []
+        return events
+
+    def handle(self, datagram: Datagram, now: float) -> bytes | None:
+        """Absorb one datagram; returns it back when it is chat (for the chat session)."""
+        data = datagram.data
+        if datagram.offset == POSE and is_chat(data):
+            return data
+        try:
+            if datagram.offset % 2:
+                self._on_rtcp(data, datagram, now)
+            else:
+                self._on_rtp(rtp.decode_rtp(data), datagram, now)
+        except ProtocolError:
+            self.malformed += 1
+        return None
+
+    def expire(self, now: float) -> None:
+        for ssrc in [s for s, p in self.participants.items() if p.gone(now)]:
+            self._remove(ssrc, "timed out")
+
+    def _participant(self, ssrc: int, datagram: Datagram, now: float) -> Participant:
+        found = self.participants.get(ssrc)
+        if found is None:
+            slot = self._free_slots.pop() if self._free_slots else self._allocate_slot()
+            found = self.participants[ssrc] = Participant(ssrc, slot, now, now)
+            self._events.append(Joined(ssrc))
+        found.last_heard = now
+        found.group = datagram.group
+        return found
+
+    def _allocate_slot(self) -> int:
+        self._next_slot += 1
+        return self._next_slot - 1
+
+    def _remove(self, ssrc: int, reason: str) -> None:
+        gone = self.participants.pop(ssrc, None)
+        if gone is not None:
+            self._free_slots.append(gone.slot)
+            self._events.append(Left(ssrc, gone.slot, gone.label, reason))
+
+    def _on_rtp(self, packet: rtp.RtpPacket, datagram: Datagram, now: float) -> None:
+        if packet.ssrc == self.own_ssrc:
+            return
+        who = self._participant(packet.ssrc, datagram, now)
+        statistics = who._statistics.setdefault(datagram.offset, rtp.SourceStatistics())
+        statistics.update(packet.sequence, packet.timestamp, int(now * 1000))
+        if datagram.offset == AUDIO and packet.payload_type == mulaw.PAYLOAD_TYPE:
+            samples = mulaw.decode(packet.payload).astype(np.float32) / 32768
+            who.jitter.push(packet.sequence, packet.timestamp, samples, now)
+            who.heard_audio = now
+        elif datagram.offset == VIDEO:
+            self._on_video(who, packet)
+        elif datagram.offset == POSE and packet.payload_type == pose.PAYLOAD_TYPE:
+            heard = pose.decode_pose(packet.payload)
+            known = who.remote_pose
+            who.remote_pose = known.heard(heard, now) if known else pose.RemotePose(heard, now)
+
+    def _on_video(self, who: Participant, packet: rtp.RtpPacket) -> None:
+        wanted = self.decode_video is None or who.ssrc in self.decode_video
+        if packet.payload_type == cuseeme.PAYLOAD_TYPE:
+            if not wanted:
+                return  # replenishment refreshes every square, so a later start catches up
+            if who._canvas is None:
+                who._canvas = cuseeme.CuSeeMeCanvas()
+            who._canvas.apply(packet.payload)
+            if packet.marker:
+                self._show(who, who._canvas.image)
+        elif packet.payload_type == jpeg.PAYLOAD_TYPE:
+            if who._jpeg is None:
+                who._jpeg = jpeg.JpegDepacketizer()
+            whole = who._jpeg.push(packet)
+            if whole is not None and wanted:
+                self._show(who, _grey4(jpeg.decode_pixels(whole)))
+
+    def _show(self, who: Participant, frame: np.ndarray) -> None:
+        if frame.shape != (120, 160):
+            frame = cv2.resize(frame, (160, 120), interpolation=cv2.INTER_AREA)
+        who.frame = frame.copy()
+        who.frame_serial += 1
+
+    def _on_rtcp(self, data: bytes, datagram: Datagram, now: float) -> None:
+        for packet in rtp.decode_rtcp(data):
+            if isinstance(packet, rtp.SourceDescription):
+                for chunk in packet.chunks:
+                    self._on_sdes(chunk, datagram, now)
+            elif isinstance(packet, rtp.Goodbye):
+                for ssrc in packet.ssrcs:
+                    self._remove(ssrc, "said goodbye")
+
+    def _on_sdes(self, chunk: rtp.SdesChunk, datagram: Datagram, now: float) -> None:
+        if chunk.ssrc == self.own_ssrc:
+            return
+        for item in chunk.items:
+            if item.kind == rtp.SDES_NAME:
+                who = self._participant(chunk.ssrc, datagram, now)
+                name = item.value.decode("utf-8", "replace")
+                if name != who.name:
+                    who.name = name
+                    self._events.append(Renamed(chunk.ssrc, name))

@@ -1,0 +1,522 @@
+"""The session: one loop shared by the window and headless modes.
+
+`Session.step(now)` does one round: read the network, follow the world's chunks and edits,
+walk, hop room groups, send our pose, video, audio and chat, and mix what is heard; `render`
+draws the 3D view. Frames are drawn by the caller as often as it likes; audio runs on its own
+20 ms clock inside `step`, so the spatial mix never depends on the frame rate.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import MISSING, asdict, dataclass, field, fields
+
+import numpy as np
+
+from client import movement
+from client.audio.mixer import Sources, SpatialMixer
+from client.audio.spatial import Listener
+from client.mapview import MapMarker, draw_map
+from client.net.budget import Candidates, choose_decoded
+from client.net.groups import Reach, wanted_rooms
+from client.net.media import AUDIO, POSE, VIDEO, MediaNet
+from client.net.scene import Assembled, SceneLink, WorldAddress
+from client.outgoing import VIDEO_FPS, LocalVideo, Outgoing
+from client.participants import Joined, Left, Participant, ParticipantTable, Renamed
+from client.render.renderer import Camera, Renderer
+from client.render.sprites import Sprite, cylinder_sprites, exhibit_sprites
+from protocol import chat, mulaw, pose
+from protocol.errors import ProtocolError
+from worlds.chunks import thing_rooms
+from worlds.compiled import CompiledWorld, compile_world
+from worlds.model import NO_INDEX, Channel, ThingKind
+
+BLOCK_S = mulaw.PACKET_MS / 1000
+PLANE_WIDTH = 1.2  # metres: a head-and-shoulders video plane
+PLANE_HEIGHT = 0.9
+PLANE_BELOW_EYE = 0.55
+REBUILD_INTERVAL_S = 0.5  # progressive loading: re-assemble at most this often
+WORLD_WAIT_S = 15.0
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    server: str
+    world: str
+    name: str
+    width: int = 640
+    height: int = 480
+    reach: Reach = field(default_factory=Reach)
+    decode_budget: int | None = 32
+    interface: str = "127.0.0.1"
+    ttl: int = 1
+    spawn: int = 0
+    walk_speed: float = 2.0  # metres per second
+    turn_speed: float = math.radians(90)
+
+
+@dataclass(frozen=True)
+class Event:
+    """One line of the events log: what happened, when, and the details."""
+
+    time: float
+    kind: str  # joined-group, left-group, entered-room, participant-seen, participant-left,
+    # participant-named, chat, chat-sent, world-updated, hopped
+    room: int = NO_INDEX
+    group: str = ""
+    ssrc: int = 0
+    name: str = ""
+    text: str = ""
+    version: int = 0
+
+    def to_json(self) -> dict:
+        """The fields that say something: those not at their defaults."""
+        defaults = {f.name: f.default for f in fields(self)}
+        return {k: v for k, v in asdict(self).items() if defaults[k] is MISSING or v != defaults[k]}
+
+
+@dataclass
+class Motion:
+    """What the user is asking for this instant: -1..1 on each axis."""
+
+    forward: float = 0.0
+    strafe: float = 0.0  # positive to the right
+    turn: float = 0.0  # positive counter-clockwise (left)
+
+
+@dataclass
+class AudioControl:
+    mic_volume: float = 1.0
+    speaker_volume: float = 1.0
+    muted: bool = False
+    mic_level: float = 0.0
+    speaker_level: float = 0.0
+
+
+class Session:
+    def __init__(
+        self,
+        config: SessionConfig,
+        video: LocalVideo | None = None,
+        voice=None,
+        audio_sink: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.video, self.voice, self.audio_sink = video, voice, audio_sink
+        self.outgoing = Outgoing(config.name)
+        self.table = ParticipantTable(self.outgoing.ssrc)
+        self.chat = chat.ChatSession(self.outgoing.ssrc, random.Random(self.outgoing.ssrc))
+        self.net = MediaNet(config.interface, config.ttl)
+        self.renderer = Renderer(config.width, config.height)
+        self.mixer = SpatialMixer()
+        self.events: list[Event] = []
+        self.chat_log: list[tuple[str, str]] = []
+        self.motion = Motion()
+        self.audio = AudioControl()
+        self.address = WorldAddress(config.server.rstrip("/"), config.world)
+        self.link: SceneLink | None = None
+        self.compiled: CompiledWorld | None = None
+        self.assembled: Assembled | None = None
+        self.x = self.y = self.z = self.yaw = 0.0
+        self.room = NO_INDEX
+        self.rooms_in_reach: frozenset[int] = frozenset()
+        self.moving = False
+        self._seen_serial = -1
+        self._rebuilt_at = -math.inf
+        self._audio_clock: float | None = None
+        self._video_due = 0.0
+        self._last_step: float | None = None
+        self._exhibits: list[Sprite] = []
+
+    # -- arrival and federation --------------------------------------------------------
+
+    def connect(self, now_fn: Callable[[], float], address: WorldAddress | None = None) -> None:
+        """Fetch the manifest, open the stream and wait for the spawn room to arrive."""
+        self.address = address or self.address
+        self.link = SceneLink(self.address, self.config.interface)
+        manifest = self.link.wait_manifest()
+        spawns = manifest.spawns
+        spawn = spawns[self.config.spawn % len(spawns)] if spawns else None
+        self.x, self.y = (spawn.x, spawn.y) if spawn else _bbox_centre(manifest.rooms[0].bbox)
+        self.yaw = spawn.yaw if spawn else 0.0
+        start_room = spawn.room if spawn else 0
+        self.link.send_pose(self.x, self.y, 1.6, self.yaw, start_room)
+        deadline = now_fn() + WORLD_WAIT_S
+        while now_fn() < deadline:
+            self._follow_world(now_fn(), force=True)
+            if self.assembled and start_room in self.assembled.rooms_present:
+                break
+            time.sleep(0.02)
+        if self.compiled is None:
+            raise RuntimeError(
+                f"{self.address.server}: the world {self.address.world!r} did not arrive within "
+                f"{WORLD_WAIT_S:.0f} s; check the scene server's log"
+            )
+        self.room = self.compiled.room_at(self.x, self.y)
+        self.z = movement.eye_z(self.compiled, self.room)
+
+    def hop(self, url: str, now: float, now_fn: Callable[[], float]) -> None:
+        """Walked through a LINK wall: leave everything here, arrive in the other world."""
+        address = WorldAddress.parse(url)
+        self._leave_all(now)
+        self.link.close()
+        self.compiled = self.assembled = None
+        self._seen_serial = -1
+        self.connect(now_fn, address)
+        self._log(now, "hopped", text=url)
+
+    def close(self, now: float) -> None:
+        self._leave_all(now)
+        if self.link is not None:
+            self.link.close()
+        self.net.close()
+
+    def _leave_all(self, now: float) -> None:
+        channel = self._current_channel()
+        if channel is not None:
+            self.net.send(channel, AUDIO + 1, self.outgoing.goodbye())
+        self._set_rooms(frozenset(), now)
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def step(self, now: float, now_fn: Callable[[], float] | None = None) -> None:
+        dt = 0.0 if self._last_step is None else min(now - self._last_step, 0.25)
+        self._last_step = now
+        self._receive(now)
+        self._follow_world(now)
+        link = self._walk(dt, now)
+        if link is not None and now_fn is not None:
+            self.hop(link, now, now_fn)
+            return
+        self._update_groups(now)
+        self._send_pose(now)
+        self._send_video(now)
+        self._run_audio(now)
+        self._send_chat_timers(now)
+        rtcp = self.outgoing.rtcp_packet(now)
+        channel = self._current_channel()
+        if rtcp is not None and channel is not None:
+            for offset in (AUDIO + 1, POSE + 1):
+                self.net.send(channel, offset, rtcp)
+        self.table.expire(now)
+        self._table_events(now)
+        self._choose_decoded(now)
+
+    def say(self, text: str, now: float) -> None:
+        channel = self._current_channel()
+        datagrams = self.chat.send_text(text, now)
+        if channel is not None:
+            for datagram in datagrams:
+                self.net.send(channel, POSE, datagram)
+        self.chat_log.append((self.config.name, text))
+        self._log(now, "chat-sent", name=self.config.name, text=text)
+
+    # -- world -------------------------------------------------------------------------
+
+    def _follow_world(self, now: float, force: bool = False) -> None:
+        shared = self.link.shared
+        if shared.serial == self._seen_serial:
+            return
+        version_changed = self.assembled is None or shared.version != self.assembled.version
+        if not (force or version_changed) and now - self._rebuilt_at < REBUILD_INTERVAL_S:
+            return
+        self._seen_serial = shared.serial
+        self._rebuilt_at = now
+        assembled = self.link.assemble()
+        if assembled is None:
+            return
+        if self.assembled is not None and assembled.version != self.assembled.version:
+            self._log(now, "world-updated", version=assembled.version)
+        self.assembled = assembled
+        self.compiled = compile_world(assembled.world, assembled.textures)
+        self.mixer.set_world(self.compiled)
+        self._exhibits = self._exhibit_sprites()
+
+    def _exhibit_sprites(self) -> list[Sprite]:
+        compiled = self.compiled
+        rooms = thing_rooms(compiled)
+        floors = np.where(rooms >= 0, compiled.world.rooms["floor"][np.maximum(rooms, 0)], 0.0)
+        return exhibit_sprites(compiled.world, floors)
+
+    def _walk(self, dt: float, now: float) -> str | None:
+        motion, config = self.motion, self.config
+        self.yaw = (self.yaw + motion.turn * config.turn_speed * dt) % (2 * math.pi)
+        fx, fy = math.cos(self.yaw), math.sin(self.yaw)
+        distance = config.walk_speed * dt
+        dx = (motion.forward * fx + motion.strafe * fy) * distance
+        dy = (motion.forward * fy - motion.strafe * fx) * distance
+        self.moving = bool(dx or dy or motion.turn)
+        if not (dx or dy):
+            return None
+        step = movement.walk(self.compiled, self.x, self.y, dx, dy)
+        if step.link is not None:
+            return step.link
+        self.x, self.y = step.x, step.y
+        if step.room != self.room:
+            name = self.compiled.world.room_names[step.room]
+            self._log(now, "entered-room", room=step.room, name=name)
+        self.room = step.room
+        self.z = movement.eye_z(self.compiled, self.room)
+        return None
+
+    def teleport(self, x: float, y: float, yaw: float | None = None) -> None:
+        self.x, self.y = x, y
+        self.yaw = self.yaw if yaw is None else yaw
+        self.room = self.compiled.room_at(x, y)
+        self.z = movement.eye_z(self.compiled, self.room)
+
+    # -- groups ------------------------------------------------------------------------
+
+    def room_channel(self, room: int) -> Channel | None:
+        """The channel in force for `room` (the server's allocation, from the manifest)."""
+        manifest = self.link.shared.manifest
+        if manifest is None or not 0 <= room < len(manifest.rooms):
+            return None
+        ref = manifest.rooms[room].channel
+        return Channel(ref.group, ref.port)
+
+    def _current_channel(self) -> Channel | None:
+        return self.room_channel(self.room) if self.link is not None else None
+
+    def _update_groups(self, now: float) -> None:
+        if self.compiled is None or self.room == NO_INDEX:
+            return
+        rooms = wanted_rooms(self.compiled, self.x, self.y, self.rooms_in_reach, self.config.reach)
+        if self.room not in rooms:
+            rooms = rooms | {self.room}
+        self._set_rooms(rooms, now)
+
+    def _set_rooms(self, rooms: frozenset[int], now: float) -> None:
+        before = self.rooms_in_reach
+        self.rooms_in_reach = rooms
+        channels = frozenset(c for c in map(self.room_channel, rooms) if c is not None)
+        self.net.set_channels(channels)
+        for room in sorted(rooms - before):
+            self._log(now, "joined-group", room=room, group=_group(self.room_channel(room)))
+        for room in sorted(before - rooms):
+            self._log(now, "left-group", room=room, group=_group(self.room_channel(room)))
+
+    # -- sending -----------------------------------------------------------------------
+
+    def own_flags(self) -> int:
+        if self.video is None:
+            return pose.FLAG_LURKER
+        flags = pose.FLAG_HAS_VIDEO
+        return flags | pose.FLAG_SEGMENTED if self.video.segmented else flags
+
+    def own_pose(self) -> pose.Pose:
+        fx, fy = math.cos(self.yaw), math.sin(self.yaw)
+        m = self.motion
+        speed = self.config.walk_speed if self.moving else 0.0
+        vx = (m.forward * fx + m.strafe * fy) * speed
+        vy = (m.forward * fy - m.strafe * fx) * speed
+        version = self.assembled.version if self.assembled else 0
+        return pose.Pose((self.x, self.y, self.z), (fx, fy, 0.0), (vx, vy, 0.0),
+                         max(self.room, 0), version, self.own_flags())  # fmt: skip
+
+    def _send_pose(self, now: float) -> None:
+        channel = self._current_channel()
+        if channel is None:
+            return
+        packet = self.outgoing.pose_packet(self.own_pose(), now)
+        if packet is not None:
+            self.net.send(channel, POSE, packet)
+            self.link.send_pose(self.x, self.y, self.z, self.yaw, self.room)
+
+    def _send_video(self, now: float) -> None:
+        channel = self._current_channel()
+        if self.video is None or channel is None or now < self._video_due:
+            return
+        self._video_due = max(self._video_due + 1 / VIDEO_FPS, now)
+        for packet in self.outgoing.video_packets(self.video.next_payloads(), now):
+            self.net.send(channel, VIDEO, packet)
+
+    def _run_audio(self, now: float) -> None:
+        """Every 20 ms block due since the last step: capture and send, mix and play."""
+        if self._audio_clock is None:
+            self._audio_clock = now
+        channel = self._current_channel()
+        while self._audio_clock + BLOCK_S <= now:
+            self._audio_clock += BLOCK_S
+            if self.voice is not None and channel is not None:
+                samples = self.voice.block() * self.audio.mic_volume
+                self.audio.mic_level = float(np.max(np.abs(samples), initial=0.0))
+                packet = self.outgoing.audio_packet(samples, self.audio.muted)
+                if packet is not None:
+                    self.net.send(channel, AUDIO, packet)
+            block = self.mix_block(self._audio_clock) * self.audio.speaker_volume
+            self.audio.speaker_level = float(np.max(np.abs(block), initial=0.0))
+            if self.audio_sink is not None:
+                self.audio_sink(block)
+
+    def mix_block(self, now: float) -> np.ndarray:
+        """One stereo 20 ms block of everyone heard, placed where they stand."""
+        people = [p for p in self.table.participants.values() if p.heard_audio >= 0]
+        if not people:
+            return np.zeros((mulaw.SAMPLES_PER_PACKET, 2), np.float32)
+        frames = np.stack([p.jitter.pop(now) for p in people])
+        places = [self._audio_place(p, now) for p in people]
+        sources = Sources(
+            np.array([p.slot for p in people]),
+            np.array([q[0] for q in places]), np.array([q[1] for q in places]),
+            np.array([q[2] for q in places]), np.array([q[3] for q in places]),
+        )  # fmt: skip
+        return self.mixer.mix(Listener(self.x, self.y, self.yaw), sources, frames)
+
+    def _audio_place(self, who: Participant, now: float) -> tuple[float, float, float, float]:
+        if who.remote_pose is not None:
+            x, y, _ = who.position(now)
+            nx, ny, _ = who.remote_pose.pose.facing
+            return x, y, nx, ny
+        anchor = self._cylinder_for(who)
+        if anchor is None:
+            return self.x, self.y, -math.cos(self.yaw), -math.sin(self.yaw)
+        thing = self.compiled.world.things[anchor]
+        return float(thing["x"]), float(thing["y"]), 0.0, 0.0
+
+    def _send_chat_timers(self, now: float) -> None:
+        channel = self._current_channel()
+        if channel is None:
+            return
+        if now >= self.chat.next_deadline():
+            for datagram in self.chat.poll(now):
+                self.net.send(channel, POSE, datagram)
+
+    # -- receiving ---------------------------------------------------------------------
+
+    def _receive(self, now: float) -> None:
+        for datagram in self.net.receive():
+            chat_bytes = self.table.handle(datagram, now)
+            if chat_bytes is None:
+                continue
+            try:
+                events = self.chat.receive(chat_bytes, now)
+            except ProtocolError:
+                continue
+            for event in events:
+                if isinstance(event, chat.ChatMessage):
+                    who = self.table.participants.get(event.source)
+                    name = who.label if who else f"{event.source:08x}"
+                    self.chat_log.append((name, event.text))
+                    self._log(now, "chat", ssrc=event.source, name=name, text=event.text)
+
+    def _table_events(self, now: float) -> None:
+        for event in self.table.take_events():
+            who = self.table.participants.get(event.ssrc)
+            room = self._room_of(who, now) if who else NO_INDEX
+            if isinstance(event, Joined):
+                self._log(now, "participant-seen", room=room, ssrc=event.ssrc,
+                          group=who.group if who else "")  # fmt: skip
+            elif isinstance(event, Renamed):
+                self._log(now, "participant-named", room=room, ssrc=event.ssrc, name=event.name)
+            elif isinstance(event, Left):
+                self.mixer.forget(event.slot)
+                self._log(now, "participant-left", ssrc=event.ssrc, name=event.name,
+                          text=event.reason)  # fmt: skip
+
+    def _room_of(self, who: Participant, now: float) -> int:
+        if who.remote_pose is not None and self.compiled is not None:
+            x, y, _ = who.position(now)
+            return self.compiled.room_at(x, y)
+        return self._room_of_group(who.group)
+
+    def _room_of_group(self, group: str) -> int:
+        for room in sorted(self.rooms_in_reach):
+            channel = self.room_channel(room)
+            if channel is not None and channel.group == group:
+                return room
+        return NO_INDEX
+
+    def _choose_decoded(self, now: float) -> None:
+        posed = [p for p in self.table.participants.values() if p.remote_pose is not None]
+        chosen: set[int] = {p.ssrc for p in self.table.participants.values() if not p.has_pose}
+        if posed:
+            xy = np.array([p.position(now)[:2] for p in posed])
+            facing = np.array([p.remote_pose.pose.facing[:2] for p in posed])
+            candidates = Candidates(
+                np.array([p.ssrc for p in posed]), xy[:, 0], xy[:, 1], facing[:, 0],
+                facing[:, 1], np.array([p.first_heard for p in posed]),
+                np.full(len(posed), PLANE_WIDTH / 2),
+            )  # fmt: skip
+            radius = self.config.reach.outer
+            chosen |= set(choose_decoded(candidates, self.x, self.y, radius,
+                                         self.config.decode_budget).tolist())  # fmt: skip
+        self.table.decode_video = chosen
+
+    # -- drawing -----------------------------------------------------------------------
+
+    def camera(self) -> Camera:
+        return Camera(self.x, self.y, self.z, self.yaw)
+
+    def sprites(self, now: float) -> list[Sprite]:
+        out = list(self._exhibits)
+        decoded = self.table.decode_video
+        riders: dict[int, list[Participant]] = {}
+        for who in self.table.participants.values():
+            if who.remote_pose is None:
+                anchor = self._cylinder_for(who)
+                if anchor is not None and who.frame is not None:
+                    riders.setdefault(anchor, []).append(who)
+                continue
+            if decoded is not None and who.ssrc not in decoded:
+                continue
+            x, y, z = who.position(now)
+            nx, ny, _ = who.remote_pose.pose.facing
+            frame = who.frame if who.remote_pose.pose.has_video else None
+            out.append(Sprite(x, y, z - PLANE_BELOW_EYE, PLANE_WIDTH, PLANE_HEIGHT,
+                              math.atan2(ny, nx), frame, who.segmented))  # fmt: skip
+        for anchor, people in riders.items():
+            floor = self._floor_under(anchor)
+            frames = [p.frame for p in sorted(people, key=lambda p: p.first_heard)]
+            out += cylinder_sprites(self.compiled.world, anchor, now, frames, floor)
+        return out
+
+    def _cylinder_for(self, who: Participant) -> int | None:
+        """The cylinder of the room a pose-less stream is heard in (else the nearest one)."""
+        if self.compiled is None:
+            return None
+        things = self.compiled.world.things
+        cylinders = np.flatnonzero(things["kind"] == ThingKind.CYLINDER)
+        if not len(cylinders):
+            return None
+        room = self._room_of_group(who.group)
+        for thing in cylinders.tolist():
+            if self.compiled.room_at(float(things["x"][thing]), float(things["y"][thing])) == room:
+                return thing
+        distance = np.hypot(things["x"][cylinders] - self.x, things["y"][cylinders] - self.y)
+        return int(cylinders[int(np.argmin(distance))])
+
+    def _floor_under(self, thing: int) -> float:
+        things = self.compiled.world.things
+        room = self.compiled.room_at(float(things["x"][thing]), float(things["y"][thing]))
+        return float(self.compiled.world.rooms["floor"][room]) if room != NO_INDEX else 0.0
+
+    def draw_map(self, image: np.ndarray, now: float) -> None:
+        others = []
+        for who in self.table.participants.values():
+            if who.remote_pose is not None:
+                x, y, _ = who.position(now)
+                nx, ny, _ = who.remote_pose.pose.facing
+                others.append(MapMarker(x, y, math.atan2(ny, nx), who.label))
+        viewer = MapMarker(self.x, self.y, self.yaw, self.config.name)
+        draw_map(image, self.compiled, viewer, others, self.rooms_in_reach, self.config.reach.inner)
+
+    def render(self, out: np.ndarray, now: float, interlace_phase: int = -1) -> np.ndarray:
+        return self.renderer.render(self.compiled, self.camera(), self.sprites(now), out=out,
+                                    interlace_phase=interlace_phase)  # fmt: skip
+
+    # -- events ------------------------------------------------------------------------
+
+    def _log(self, now: float, kind: str, **details) -> None:
+        self.events.append(Event(round(now, 3), kind, **details))
+
+
+def _group(channel: Channel | None) -> str:
+    return channel.group if channel else ""
+
+
+def _bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
+    return (bbox[0] + bbox[2]) / 2, (bbox[1] + bbox[3]) / 2
