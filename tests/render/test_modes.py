@@ -1,0 +1,127 @@
+"""Render modes and features: painter's reference vs front to back, interlacing, window
+video, distance shading, mip selection, and no allocation per frame."""
+
+from __future__ import annotations
+
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from client.render.renderer import Camera, Renderer
+from client.render.sprites import Sprite
+from worlds.builder import RoomSpec, build_world, spawn
+from worlds.compiled import compile_world
+
+W, H = 200, 150
+
+
+def frames(compiled, camera, sprites=(), **options) -> np.ndarray:
+    out = np.zeros((H, W, 3), np.uint8)
+    Renderer(W, H).render(compiled, camera, sprites, out=out, **options)
+    return out
+
+
+def some_sprites(camera: Camera) -> list[Sprite]:
+    """Planes ahead of the camera, facing it, some segmented."""
+    frame = (np.arange(120 * 160).reshape(120, 160) % 16).astype(np.uint8)
+    sprites = []
+    for i, distance in enumerate((1.5, 3.0, 6.0)):
+        yaw = camera.yaw + 0.3 * (i - 1)
+        x, y = camera.x + distance * math.cos(yaw), camera.y + distance * math.sin(yaw)
+        sprites.append(Sprite(x, y, camera.z - 1.6, 1.0, 1.5, yaw + math.pi, frame, i % 2 == 0))
+    return sprites
+
+
+@pytest.mark.parametrize("name", ["stepped", "star", "lattice"])
+def test_painter_reference_draws_the_same_image(builder_worlds, cameras, name):
+    compiled = builder_worlds[name]
+    for camera in cameras(compiled, 15, seed=7):
+        sprites = some_sprites(camera)
+        front_to_back = frames(compiled, camera, sprites)
+        painter = frames(compiled, camera, sprites, painter=True)
+        assert np.array_equal(front_to_back, painter), camera
+
+
+def test_painter_reference_agrees_on_freedoom(freedoom, cameras):
+    compiled = freedoom("MAP01")
+    for camera in cameras(compiled, 15, seed=3, eye_height=41 / 32):
+        front_to_back = frames(compiled, camera)
+        painter = frames(compiled, camera, painter=True)
+        assert np.array_equal(front_to_back, painter), camera
+
+
+def test_interlaced_fields_make_the_full_frame(builder_worlds):
+    compiled = builder_worlds["stepped"]
+    camera = Camera(2.0, 2.0, 1.6, 0.7)
+    renderer = Renderer(W, H)
+    out = np.zeros((H, W, 3), np.uint8)
+    renderer.render(compiled, camera, out=out, interlace_phase=0)
+    full = frames(compiled, camera)
+    assert np.array_equal(out[0::2], full[0::2])
+    assert not out[1::2].any()  # odd rows untouched by the even field
+    renderer.render(compiled, camera, out=out, interlace_phase=1)
+    assert np.array_equal(out, full)
+
+
+def test_window_wall_shows_its_live_source(window_world):
+    camera = Camera(1.0, 3.0, 1.6, 0.0)  # facing the window wall at x = 6
+    plain = frames(window_world, camera)
+    live = np.full((120, 160), 15, np.uint8)  # black video
+    shown = frames(window_world, camera, sources={"camera:lobby": live})
+    centre = shown[H // 2, W // 2]
+    assert (centre == 0).all() and not (plain[H // 2, W // 2] == 0).all()
+    gradient = np.tile(np.arange(16, dtype=np.uint8).repeat(10), (120, 1))  # 0..15, left to right
+    striped = frames(window_world, camera, sources={"camera:lobby": gradient})
+    row = striped[H // 2, :, 0].astype(int)
+    # Column 0 of the source is at the wall's left as seen from the room: luma falls rightwards.
+    assert row[W // 4] > row[W // 2] > row[3 * W // 4]
+
+
+def test_farther_walls_are_darker_and_use_coarser_mips():
+    room = RoomSpec("long", [(0, 0), (60, 0), (60, 4), (0, 4)], light=1.0, ceiling=3.0)
+    compiled = compile_world(build_world([room], [spawn(1, 2)]))
+    near = frames(compiled, Camera(58.0, 2.0, 1.6, 0.0))
+    far = frames(compiled, Camera(2.0, 2.0, 1.6, 0.0))
+    centre = (slice(H // 2 - 2, H // 2 + 2), slice(W // 2 - 2, W // 2 + 2))
+    assert far[centre].mean() < 0.6 * near[centre].mean()
+    # At 58 m the 64-texel checker (8-texel squares) is far below a pixel: the coarse mip
+    # is a flat average, where level 0 would alias into stripes.
+    far_wall = far[H // 2 - 1 : H // 2 + 1, W // 2 - 3 : W // 2 + 3].astype(int)
+    assert np.ptp(far_wall, axis=(0, 1)).max() <= 2
+
+
+def test_rendering_allocates_nothing_per_frame(builder_worlds):
+    compiled = builder_worlds["stepped"]
+    camera = Camera(2.0, 2.0, 1.6, 0.7)
+    renderer = Renderer(W, H)
+    out = np.zeros((H, W, 3), np.uint8)
+    sprites = some_sprites(camera)
+    renderer.render(compiled, camera, sprites, out=out)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.take_snapshot()
+        for _ in range(5):
+            renderer.render(compiled, camera, sprites, out=out)
+        grown = tracemalloc.take_snapshot().compare_to(before, "filename")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert sum(stat.size_diff for stat in grown) < 4096
+    assert peak < W * H  # nothing frame-sized, not even transiently
+
+
+def test_bad_output_buffer_is_refused(builder_worlds):
+    renderer = Renderer(W, H)
+    with pytest.raises(ValueError, match="uint8"):
+        renderer.render(builder_worlds["stepped"], Camera(2, 2, 1.6, 0), out=np.zeros((H, W, 3)))
+    with pytest.raises(ValueError, match="video frames"):
+        renderer.render(builder_worlds["stepped"], Camera(2, 2, 1.6, 0),
+                        [Sprite(4, 2, 0, 1, 1, 0, np.zeros((4, 4, 3), np.uint8))],
+                        out=np.zeros((H, W, 3), np.uint8))  # fmt: skip
+
+
+def test_outside_the_world_draws_black(builder_worlds):
+    out = frames(builder_worlds["stepped"], Camera(-5.0, -5.0, 1.6, 0.0))
+    assert not out.any()
