@@ -4,9 +4,12 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 SYSTEM_PACKAGES := freedoom ffmpeg tshark libportaudio2 xvfb chocolate-doom nginx-light \
-	opencv-doc espeak-ng sox alsa-utils nftables iproute2 nodejs npm
+	opencv-doc espeak-ng sox alsa-utils nftables iproute2 nodejs
 
-.PHONY: demo test lint system-packages
+# The Khronos glTF-Validator (npm) that the export tests run, kept outside the repository.
+NODE_TOOLS := $(HOME)/.cache/cuvr-node
+
+.PHONY: demo test lint system-packages node-tools
 
 $(VENV)/.installed: pyproject.toml
 	python3.11 -m venv $(VENV)
@@ -21,10 +24,16 @@ system-packages:
 		apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
 	fi
 
+# npm comes with NodeSource's nodejs (this machine's), whose package conflicts with Debian's npm.
+node-tools: system-packages
+	@command -v npm >/dev/null || DEBIAN_FRONTEND=noninteractive apt-get install -y -q npm
+	@test -d $(NODE_TOOLS)/node_modules/gltf-validator || \
+		npm install --prefix $(NODE_TOOLS) --no-audit --no-fund -q gltf-validator
+
 demo: system-packages $(VENV)/.installed
 	$(PY) -m tools.demo
 
-test: system-packages $(VENV)/.installed
+test: system-packages node-tools $(VENV)/.installed
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -n 2 -q

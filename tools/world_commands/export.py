@@ -1,0 +1,43 @@
+"""`cuvr-world export world.usda -o world.glb`: the world as watertight solids (GLB, OBJ, STL,
+3MF), doors and windows cut, floors and ceilings included, textures as PBR materials."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from worlds import export
+from worlds.usd_store import load_textures, load_world
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "export",
+        help="export a world as solid geometry (.glb, .obj, .stl, .3mf)",
+        description="Export every wall part as a solid of the given thickness behind its face, "
+        "with door and window openings cut, plus floor and ceiling slabs; one node per room.",
+    )
+    parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="model file")
+    parser.add_argument(
+        "--wall-thickness",
+        type=float,
+        default=export.WALL_THICKNESS,
+        help=f"metres (default {export.WALL_THICKNESS:g})",
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    export.check_format(args.output)
+    world = load_world(args.world)
+    result = export.world_solids(world, args.wall_thickness)
+    scene = export.export_scene(world, load_textures(world, args.world), result)
+    export.write_scene(scene, args.output)
+    print(
+        f"{args.output}: {len(world.rooms)} rooms, {len(result.solids)} solids, "
+        f"{result.openings} openings cut, {len(result.skipped)} not cut"
+    )
+    for skipped in result.skipped:
+        print(f"  {skipped}")
+    return 0

@@ -1,0 +1,260 @@
+"""Export a world as watertight solids: GLB (with PBR materials and textures), OBJ, STL, 3MF.
+
+Every visible wall part of `worlds.geometry.wall_parts` (a solid wall's middle, a portal's
+upper and lower parts) becomes one box: its room-facing side is the part's quad exactly, and
+it extends `thickness` away from the room it faces. That side is always solid in the 2.5D
+world (behind a wall, under a neighbour's higher floor, above its lower ceiling), so the
+rooms' inner surfaces are exact and a slice through the export gives back the plan.
+A solid wall flagged DOOR gets a door opening (DOOR_WIDTH x DOOR_HEIGHT, centred, from the
+floor) and one flagged WINDOW a window opening (WINDOW_SILL to WINDOW_HEAD), both cut by
+manifold3d's boolean difference; portals need none, they are open already. Each room's floor
+is a slab of `thickness` below its floor and its ceiling one above its ceiling, whose inner
+face is the room's earcut triangulation, the same triangles the USD geometry layer holds.
+
+Scene layout: one node per room, named as the room's USD prim, holding `wall<W>_<part>`,
+`floor` and `ceiling` meshes; one PBR material per texture, its image in the GLB. Texture
+coordinates are box-mapped in metres at TEXELS_PER_METRE (the renderer's density).
+
+What the USD geometry layer and the export share, per room: one solid per wall quad of the
+layer (the solid's room-facing side is that quad, with an opening if cut), and the floor
+(ceiling) slab's up (down) facing triangles at the room's floor (ceiling) height are the
+layer's Floor (Ceiling) triangles.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import manifold3d
+import numpy as np
+import trimesh
+from PIL import Image
+
+from worlds.errors import WorldError
+from worlds.geometry import PARTS, room_meshes, wall_parts
+from worlds.model import WallFlag, World
+from worlds.usd_store import room_prim_names
+
+FORMATS = (".glb", ".obj", ".stl", ".3mf")
+WALL_THICKNESS = 0.1  # metres
+TEXELS_PER_METRE = 32.0  # as client.render.renderer
+DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
+WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD = 1.2, 0.9, 2.0
+OPENING_MARGIN = 0.1  # metres of wall kept on every side of an opening
+# A texture frame (origin, then the axes texture u and v run along; the third is the normal
+# of the faces mapped by the first two): floors and ceilings map x and y.
+FLAT = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+
+
+@dataclass(frozen=True)
+class Opening:
+    """A door or window hole: metres along the wall from its start, and above its bottom."""
+
+    kind: WallFlag
+    start: float
+    end: float
+    bottom: float
+    top: float
+
+
+@dataclass(frozen=True, eq=False)
+class Solid:
+    room: int
+    name: str
+    texture: int  # index into World.textures, or NO_INDEX
+    mesh: trimesh.Trimesh  # watertight, vertices shared (no texture coordinates yet)
+    frame: np.ndarray  # (4, 3): origin, along, away from the room, up (for texture mapping)
+
+
+@dataclass(frozen=True)
+class SkippedOpening:
+    wall: int
+    kind: WallFlag
+    reason: str
+
+    def __str__(self) -> str:
+        return f"wall {self.wall}: {self.kind.name.lower()} opening not cut ({self.reason})"
+
+
+@dataclass(frozen=True, eq=False)
+class ExportResult:
+    solids: tuple[Solid, ...]
+    openings: int
+    skipped: tuple[SkippedOpening, ...]
+
+
+def opening_for(flags: int, length: float, height: float) -> Opening | str | None:
+    """The hole a solid wall of this size carries, why it cannot have one, or None."""
+    if flags & WallFlag.DOOR:
+        kind, width, bottom, top = WallFlag.DOOR, DOOR_WIDTH, 0.0, DOOR_HEIGHT
+    elif flags & WallFlag.WINDOW:
+        kind, width, bottom, top = WallFlag.WINDOW, WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD
+    else:
+        return None
+    width = min(width, length - 2 * OPENING_MARGIN)
+    top = min(top, height - OPENING_MARGIN)
+    if width < 2 * OPENING_MARGIN or top - bottom < 2 * OPENING_MARGIN:
+        return f"the wall is {length:.2f} m long and {height:.2f} m high"
+    return Opening(kind, (length - width) / 2, (length + width) / 2, bottom, top)
+
+
+def wall_solid(quad: np.ndarray, thickness: float, opening: Opening | None) -> tuple:
+    """A box behind a room-facing quad (corners a_lo, b_lo, b_hi, a_hi), minus `opening`;
+    returns the mesh and its frame."""
+    a, b = quad[0], quad[1]
+    along = (b - a) / np.linalg.norm(b - a)
+    away = np.cross([0.0, 0.0, 1.0], along)  # the room is on the right of a -> b
+    length, height = float(np.linalg.norm(b - a)), float(quad[2, 2] - quad[1, 2])
+    box = manifold3d.Manifold.cube((length, thickness, height))
+    if opening is not None:
+        hole = manifold3d.Manifold.cube(
+            (opening.end - opening.start, thickness + 2, opening.top - opening.bottom)
+        ).translate((opening.start, -1.0, opening.bottom))
+        box = box - hole
+    frame = np.array([a, along, away, [0.0, 0.0, 1.0]])
+    matrix = np.column_stack([along, away, frame[3], a])
+    mesh = box.transform(matrix).to_mesh64()
+    return trimesh.Trimesh(mesh.vert_properties[:, :3], mesh.tri_verts, process=False), frame
+
+
+def slab(triangles: np.ndarray, thickness: float) -> trimesh.Trimesh:
+    """A prism of the (t, 3, 3) flat triangles (one z) extended `thickness` to the side away
+    from their normals; the triangles stay its faces as given."""
+    normal_z = np.sign(
+        np.cross(triangles[0, 1] - triangles[0, 0], triangles[0, 2] - triangles[0, 0])[2]
+    )
+    points, index = np.unique(triangles.reshape(-1, 3), axis=0, return_inverse=True)
+    faces = index.reshape(-1, 3)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(edges, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    rim = edges[counts[inverse.ravel()] == 1]
+    n = len(points)
+    offset = points - [0.0, 0.0, normal_z * thickness]
+    a, b = rim[:, 0], rim[:, 1]
+    sides = np.concatenate([np.column_stack([b, a, a + n]), np.column_stack([b, a + n, b + n])])
+    all_faces = np.concatenate([faces, faces[:, ::-1] + n, sides])
+    return trimesh.Trimesh(np.concatenate([points, offset]), all_faces, process=False)
+
+
+def world_solids(world: World, thickness: float = WALL_THICKNESS) -> ExportResult:
+    """Every solid of the export, rooms in order: each room's wall parts in the USD layer's
+    order, then its floor and its ceiling slab."""
+    if not thickness > 0:
+        raise WorldError("export", f"wall thickness {thickness} is not positive", "use e.g. 0.1")
+    parts = wall_parts(world)
+    solids: list[list[Solid]] = [[] for _ in world.rooms]
+    skipped, openings = [], 0
+    for i in np.argsort(parts.owner, kind="stable"):
+        wall, quad, part = int(parts.wall[i]), parts.quads[i], int(parts.part[i])
+        opening = None
+        if part == 0:  # a solid wall's middle
+            length, height = float(np.linalg.norm(quad[1] - quad[0])), quad[2, 2] - quad[1, 2]
+            opening = opening_for(int(world.walls["flags"][wall]), length, float(height))
+            if isinstance(opening, str):
+                skipped.append(SkippedOpening(wall, _opening_kind(world, wall), opening))
+                opening = None
+        openings += opening is not None
+        mesh, frame = wall_solid(quad, thickness, opening)
+        room = int(parts.owner[i])
+        name = f"wall{wall}_{PARTS[part]}"
+        solids[room].append(Solid(room, name, int(parts.texture[i]), mesh, frame))
+    for room, mesh in enumerate(room_meshes(world)):
+        for name, triangles, column in (("floor", mesh.floor, "floor_tex"),
+                                        ("ceiling", mesh.ceiling, "ceiling_tex")):  # fmt: skip
+            if len(triangles):
+                texture = int(world.rooms[column][room])
+                solids[room].append(Solid(room, name, texture, slab(triangles, thickness), FLAT))
+    flat = tuple(solid for room in solids for solid in room)
+    return ExportResult(flat, openings, tuple(skipped))
+
+
+def _opening_kind(world: World, wall: int) -> WallFlag:
+    return WallFlag.DOOR if world.walls["flags"][wall] & WallFlag.DOOR else WallFlag.WINDOW
+
+
+def texture_coordinates(mesh: trimesh.Trimesh, frame: np.ndarray, size: tuple[int, int]):
+    """Per-corner (3 per face) box-mapped texture coordinates and the unshared corners."""
+    corners = mesh.vertices[mesh.faces]  # (f, 3, 3)
+    local = (corners - frame[0]) @ frame[1:].T
+    normal = np.cross(local[:, 1] - local[:, 0], local[:, 2] - local[:, 0])
+    facing = np.argmax(np.abs(normal), axis=1)
+    # Map the two axes other than the face's normal axis; walls run u along and v up.
+    u_axis = np.where(facing == 0, 1, 0)
+    v_axis = np.where(facing == 2, 1, 2)
+    faces = np.arange(len(corners))[:, None]
+    uv = np.stack([local[faces, :, u_axis[:, None]], local[faces, :, v_axis[:, None]]], axis=-1)
+    uv = uv.reshape(-1, 2) * TEXELS_PER_METRE / np.asarray(size, dtype=float)
+    return corners.reshape(-1, 3), uv
+
+
+def _material(name: str, image: np.ndarray | None) -> trimesh.visual.material.PBRMaterial:
+    if image is None:
+        return trimesh.visual.material.PBRMaterial(
+            name=name, baseColorFactor=[128, 128, 128, 255], metallicFactor=0.0, roughnessFactor=1.0
+        )
+    return trimesh.visual.material.PBRMaterial(
+        name=name, baseColorTexture=Image.fromarray(image), metallicFactor=0.0, roughnessFactor=1.0
+    )
+
+
+def export_scene(
+    world: World, images: Mapping[str, np.ndarray], result: ExportResult
+) -> trimesh.Scene:
+    """The solids as a scene: a node per room (its USD prim name) over its solids' nodes."""
+    names = room_prim_names(world.room_names)
+    materials = [_material(t.name, images.get(t.name)) for t in world.textures]
+    sizes = [images[t.name].shape[1::-1] if t.name in images else (64, 64) for t in world.textures]
+    untextured = _material("untextured", None)
+    scene = trimesh.Scene()
+    for name in names:
+        scene.graph.update(frame_from=scene.graph.base_frame, frame_to=name)
+    for solid in result.solids:
+        known = 0 <= solid.texture < len(materials)
+        size = sizes[solid.texture] if known else (64, 64)
+        corners, uv = texture_coordinates(solid.mesh, solid.frame, size)
+        material = materials[solid.texture] if known else untextured
+        mesh = trimesh.Trimesh(
+            corners,
+            np.arange(len(corners)).reshape(-1, 3),
+            visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+            process=False,
+        )
+        node = f"{names[solid.room]}/{solid.name}"
+        scene.add_geometry(mesh, node_name=node, geom_name=node, parent_node_name=names[solid.room])
+    return scene
+
+
+def check_format(output: Path) -> str:
+    """The export format `output` names (its lower-case suffix), if we write it."""
+    suffix = output.suffix.lower()
+    if suffix not in FORMATS:
+        raise WorldError(
+            str(output), f"unknown export format {suffix!r}", f"use {', '.join(FORMATS)}"
+        )
+    return suffix
+
+
+def write_scene(scene: trimesh.Scene, output: Path) -> None:
+    """Write `scene` in the format of `output`'s suffix; OBJ also writes its .mtl and images."""
+    suffix = check_format(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".obj":
+        text, files = trimesh.exchange.obj.export_obj(
+            scene, include_texture=True, return_texture=True, mtl_name=f"{output.stem}.mtl"
+        )
+        output.write_text(text)
+        for name, data in files.items():
+            (output.parent / name).write_bytes(data)
+    elif suffix == ".stl":
+        output.write_bytes(trimesh.exchange.stl.export_stl(scene.to_mesh()))
+    else:
+        output.write_bytes(scene.export(file_type=suffix[1:]))
+
+
+def load_export(data: bytes, file_type: str) -> trimesh.Scene:
+    """A written export read back (for checks): a scene of the solids' meshes."""
+    return trimesh.load(io.BytesIO(data), file_type=file_type, force="scene")
