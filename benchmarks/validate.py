@@ -1,9 +1,9 @@
 """Validator speed on a 100k-wall world, beside shapely 2's STRtree on the same segments.
 
-The world is a jittered grid of quadrilateral rooms (every inner wall a portal, random
-heights), built directly in numpy. The crossing check (blockmap plus pair tests) is timed
-against `STRtree(lines).query(lines, predicate="intersects")`, the usual way to find
-intersecting segments with shapely; then the whole validation is timed.
+The world is `worlds.synthetic.lattice_world` (every inner wall a portal, stepped floors)
+with its inner corners jittered, so walls leave the axes. The crossing check (blockmap
+plus pair tests) is timed against `STRtree(lines).query(lines, predicate="intersects")`,
+the usual way to find intersecting segments with shapely; then the whole validation.
 
     .venv/bin/python benchmarks/validate.py [--cells 224]
 """
@@ -16,74 +16,24 @@ import time
 import numpy as np
 import shapely
 
-from worlds.model import (
-    NO_INDEX,
-    ROOM_DTYPE,
-    THING_DTYPE,
-    VERTEX_DTYPE,
-    WALL_DTYPE,
-    Channel,
-    Texture,
-    ThingKind,
-    World,
-    empty,
-)  # fmt: skip
+from worlds.model import World
+from worlds.synthetic import lattice_world
 from worlds.validate import _conflicting_pairs, _Context, has_errors, validate
 
-JITTER = 0.2  # of a cell: the quads stay simple and the walls leave the axes
+JITTER = 0.2  # of a cell: the rooms stay simple and the walls leave the axes
 
 
-def grid_world(cells: int, seed: int = 1) -> World:
-    """cells x cells rooms of about 1 m, 2 * cells * (cells + 1) walls."""
+def jittered_lattice(cells: int, seed: int = 1) -> World:
+    """cells x cells rooms, 2 * cells * (cells + 1) walls; inner corners moved at random."""
+    size = 1.0
+    world = lattice_world(cells, cells, size=size)
+    vertices = world.vertices.copy()
+    x, y = vertices["x"], vertices["y"]
+    inner = (x > 0) & (x < cells * size) & (y > 0) & (y < cells * size)
     rng = np.random.default_rng(seed)
-    n = cells
-    gx, gy = np.meshgrid(np.arange(n + 1, dtype=float), np.arange(n + 1, dtype=float))
-    inner = (gx > 0) & (gx < n) & (gy > 0) & (gy < n)
-    gx[inner] += rng.uniform(-JITTER, JITTER, inner.sum())
-    gy[inner] += rng.uniform(-JITTER, JITTER, inner.sum())
-    vertices = np.zeros((n + 1) ** 2, VERTEX_DTYPE)
-    vertices["x"], vertices["y"] = gx.ravel(), gy.ravel()
-
-    def vertex(i, j):
-        return j * (n + 1) + i
-
-    def room(i, j):
-        return np.where((i >= 0) & (i < n) & (j >= 0) & (j < n), j * n + i, NO_INDEX)
-
-    # Horizontal walls run +x with the room below on their right; vertical walls run +y
-    # with the room to their right (east) in front.
-    hi, hj = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n + 1)))
-    vi, vj = (a.ravel() for a in np.meshgrid(np.arange(n + 1), np.arange(n)))
-    v0 = np.concatenate([vertex(hi, hj), vertex(vi, vj)])
-    v1 = np.concatenate([vertex(hi + 1, hj), vertex(vi, vj + 1)])
-    front = np.concatenate([room(hi, hj - 1), room(vi, vj)])
-    back = np.concatenate([room(hi, hj), room(vi - 1, vj)])
-    flip = front == NO_INDEX  # boundary walls turn round to face their one room
-    v0[flip], v1[flip] = v1[flip], v0[flip].copy()
-    front[flip], back[flip] = back[flip], NO_INDEX
-
-    walls = empty(WALL_DTYPE, len(v0))
-    walls["v0"], walls["v1"], walls["front"], walls["back"] = v0, v1, front, back
-    solid = back == NO_INDEX
-    walls["front_middle"][solid] = 0
-    for column in ("front_upper", "front_lower", "back_upper", "back_lower"):
-        walls[column][~solid] = 0
-    rooms = empty(ROOM_DTYPE, n * n)
-    rooms["floor"] = rng.uniform(0.0, 0.5, n * n)
-    rooms["ceiling"] = rooms["floor"] + rng.uniform(2.0, 3.0, n * n)
-    rooms["floor_tex"] = rooms["ceiling_tex"] = rooms["channel"] = 0
-    rooms["light"], rooms["absorption"] = 0.8, 0.6
-    spawns = rng.choice(n * n, size=min(1000, n * n), replace=False)
-    things = empty(THING_DTYPE, len(spawns))
-    things["kind"] = ThingKind.SPAWN
-    things["x"] = gx[spawns // n, spawns % n] * 0.5 + gx[spawns // n + 1, spawns % n + 1] * 0.5
-    things["y"] = gy[spawns // n, spawns % n] * 0.5 + gy[spawns // n + 1, spawns % n + 1] * 0.5
-    return World(
-        vertices=vertices, walls=walls, rooms=rooms, things=things,
-        room_names=tuple(f"cell {r}" for r in range(n * n)),
-        textures=(Texture("plaster", "textures/plaster.png"),),
-        channels=(Channel("239.255.1.1", 50000),),
-    )  # fmt: skip
+    x[inner] += rng.uniform(-JITTER, JITTER, inner.sum()) * size
+    y[inner] += rng.uniform(-JITTER, JITTER, inner.sum()) * size
+    return world.with_changes(vertices=vertices)
 
 
 def best_of(repeats: int, run) -> tuple[float, object]:
@@ -109,8 +59,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
 
-    validate(grid_world(4))  # load the numba kernels before timing
-    world = grid_world(args.cells)
+    validate(jittered_lattice(4))  # load the numba kernels before timing
+    world = jittered_lattice(args.cells)
     walls = len(world.walls)
     a, b = world.wall_points()
     lines = shapely.linestrings(np.stack([a, b], axis=1))

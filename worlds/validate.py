@@ -21,7 +21,7 @@ Broad-phase geometry runs over the blockmap of `worlds.compiled` in numba kernel
 from __future__ import annotations
 
 import enum
-import ipaddress
+import socket
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from urllib.parse import urlsplit
@@ -308,9 +308,11 @@ def _check_channels(c: _Context) -> list[Finding]:
             f"{len(world.channels)}): give it a multicast group and port",
             rooms=(int(r),),
         ))  # fmt: skip
+    by_channel = np.argsort(channel, kind="stable")
+    bounds = np.searchsorted(channel[by_channel], np.arange(len(world.channels) + 1))
     for index, chan in enumerate(world.channels):
-        users = tuple(int(r) for r in np.flatnonzero(channel == index))
         problem = _channel_problem(chan)
+        users = tuple(int(r) for r in by_channel[bounds[index] : bounds[index + 1]])
         if users and problem:
             named = ", ".join(_room(world, r) for r in users)
             findings.append(_error(
@@ -322,12 +324,13 @@ def _check_channels(c: _Context) -> list[Finding]:
 
 
 def _channel_problem(channel: Channel) -> str:
+    # inet_pton takes strict dotted quads only, like ipaddress, at a tenth of its cost.
     try:
-        address = ipaddress.IPv4Address(channel.group)
-    except ValueError:
+        first_octet = socket.inet_pton(socket.AF_INET, channel.group)[0]
+    except (OSError, TypeError):
         return f"{channel.group!r} is not an IPv4 address"
-    if not address.is_multicast:
-        return f"{address} is not a multicast group (use 239.255.0.0/16)"
+    if not 224 <= first_octet <= 239:
+        return f"{channel.group} is not a multicast group (use 239.255.0.0/16)"
     if not (1024 <= channel.port <= 65530 and channel.port % 2 == 0):
         return "the port must be even and within 1024..65530 (RTP uses port pairs)"
     return ""
