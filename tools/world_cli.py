@@ -15,7 +15,17 @@ from worlds.errors import WorldError
 # Exit codes, shared by every subcommand.
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
 
-COMMAND_MODULES: tuple[str, ...] = ("import_doom", "validate", "new", "info", "convert", "map", "export")
+COMMAND_MODULES: tuple[str, ...] = (
+    "import_doom",
+    "validate",
+    "new",
+    "info",
+    "convert",
+    "map",
+    "export",
+    "render",
+    "flythrough",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

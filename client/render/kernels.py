@@ -35,12 +35,13 @@ SQRT2 = 1.4142135623730951
 WALK_EPSILON = 1e-7  # metres: walls this far behind the entry point still count (vertex hits)
 U_EPSILON = 1e-9
 NEAR_SPRITE = 0.05  # metres: sprite planes nearer than this are not drawn
+MIN_DEPTH = 1e-6  # metres: a wall the eye touches is drawn at this depth
 MISSING_TEXEL = 150  # grey for a surface without a texture
 TEXEL_BIAS = float(1 << 24)  # a multiple of every texture size, larger than any world
 WINDOW = 2  # WallFlag.WINDOW
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def screen_row(h, inv_t, eye, focal, horizon):
     """The first row whose centre lies below height h seen at depth 1/inv_t."""
     v = (h - eye) * focal * inv_t
@@ -54,7 +55,7 @@ def screen_row(h, inv_t, eye, focal, horizon):
     return math.ceil(y)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def shade_index(light, distance, falloff_inv):
     """Room light dimmed linearly with distance (down to MIN_BRIGHTNESS), as a LUT row."""
     brightness = 1.0 - distance * falloff_inv
@@ -64,7 +65,7 @@ def shade_index(light, distance, falloff_inv):
     return min(max(index, 0), SHADE_LEVELS - 1)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def mip_level(first, count, footprint):
     """The mip level (index into the levels table) nearest `footprint` level-0 texels/pixel."""
     level = 0
@@ -74,19 +75,19 @@ def mip_level(first, count, footprint):
     return first + level
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def first_row(y0, phase):
     if phase < 0 or (y0 & 1) == phase:
         return y0
     return y0 + 1
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def clipped(top, bottom, clip_top, clip_bottom):
     return max(top, clip_top), min(bottom, clip_bottom)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint, shade,
                    atlas, lut, tpm):  # fmt: skip
     """Rows y0..y1 of column c from texture `tex`: u = s metres, v = v_at_row0 + y*dv metres."""
@@ -118,7 +119,7 @@ def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint
         v += dv_texels
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, dv, shade,
                     video, grey, lut):  # fmt: skip
     """A 4-bit video frame stretched over a span: u = s_fraction of its width, v in frame
@@ -136,7 +137,7 @@ def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, d
         out[c, yy, 2] = value
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy, row_distance,
                    atlas, lut, tpm, falloff_inv):  # fmt: skip
     """A floor or ceiling: row y lies at distance (eye - h) * row_distance[y], the frame's
@@ -191,7 +192,7 @@ def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy
         out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, video, atlas,
                      grey, lut, cam, falloff_inv):  # fmt: skip
     """One column of sprite j's plane: a 4-bit frame (value 0 transparent when segmented) or
@@ -234,7 +235,7 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
         out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def classify_hit(w, denom, u, room_guess, geo, video):
     """(near room, far room or -1 when the wall stops the ray, seen from the front, metres
     along the seen side) for a ray crossing wall w; `denom` < 0: the ray comes from the front
@@ -252,7 +253,7 @@ def classify_hit(w, denom, u, room_guess, geo, video):
     return near, far, from_front, s
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def record(c, n, w, t, s, near, far, from_front, seg):
     seg_wall, seg_t, seg_s, seg_near, seg_far, seg_front = (
         seg[0],
@@ -270,7 +271,7 @@ def record(c, n, w, t, s, near, far, from_front, seg):
     seg_front[c, n] = from_front
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def move(c, source, target, seg):
     for array in (seg[0], seg[3], seg[4]):
         array[c, target] = array[c, source]
@@ -279,7 +280,7 @@ def move(c, source, target, seg):
     seg[5][c, target] = seg[5][c, source]
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def escape(c, n, room, seg):
     """Close a trace that left the world (or ran out of room) with an endless segment."""
     if n == seg[1].shape[1]:
@@ -288,7 +289,7 @@ def escape(c, n, room, seg):
     return n + 1
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     """The wall of `room` the ray leaves it through: (wall, t, u, denom); wall -1 if none."""
     x0, y0, ex, ey, room_start, room_walls = geo[0], geo[1], geo[2], geo[3], geo[11], geo[12]
@@ -315,7 +316,7 @@ def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     return best_w, best_t, best_u, best_denom
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     """Painter's trace: every wall the ray crosses, nearest first, up to the first solid one,
     from a grid DDA over the blockmap. Returns the number of segments written."""
@@ -374,7 +375,7 @@ def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     return escape(c, n, room, seg)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx, dy, geo,
                  rooms, atlas, video, grey, lut, row_distance, params, seg):  # fmt: skip
     """Draw segment i of column c (its room's ceiling and floor from t_prev to the wall, then
@@ -437,7 +438,7 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
                    clip_bottom)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut, row_distance,
                 params, seg, clips, out_height, step, phase, out):  # fmt: skip
     """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
@@ -456,7 +457,7 @@ def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
             n = escape(c, n, room, seg)
         else:
             _, far, from_front, s = classify_hit(w, denom, u, room, geo, video)
-            record(c, n, w, t, s, room, far, from_front, seg)
+            record(c, n, w, max(t, MIN_DEPTH), s, room, far, from_front, seg)
             n += 1
         i = n - 1
         t_prev = seg[1][c, i - 1] if i > 0 else 0.0
@@ -470,7 +471,7 @@ def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
         previous, t_enter, room = w, t, seg[4][c, i]
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     """Sprites whose plane column c's ray meets, farthest first: returns their count."""
     ax, ay, bx, by = sprites[0], sprites[1], sprites[2], sprites[3]
@@ -501,7 +502,7 @@ def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     return m
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hits, video,
                 atlas, grey, lut, falloff_inv):  # fmt: skip
     _, _, eye, _, _, _, _, focal, horizon = cam
@@ -515,7 +516,7 @@ def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hit
                      atlas, grey, lut, cam, falloff_inv)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def eye_depth(c, n, eye, rooms, seg):
     """Depth of the first wall part the horizontal ray at eye height meets."""
     floor_h, ceiling_h = rooms[0], rooms[1]
@@ -529,7 +530,7 @@ def eye_depth(c, n, eye, rooms, seg):
     return seg[1][c, n - 1]
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
                   row_distance, params, seg, clips, hits):  # fmt: skip
     cx, cy, eye, fx, fy, lx, ly, focal, _ = cam
@@ -565,7 +566,7 @@ def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprite
     depth[c] = eye_depth(c, n, eye, rooms, seg)
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
                  row_distance, params, seg, hits, step, phase):  # fmt: skip
     """Back to front, unclipped: segments farthest first, each followed by the sprites that
@@ -585,7 +586,7 @@ def paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, g
             p += 1
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def fill_row_distances(row_distance, focal, horizon):
     """Per row, the distance at which a plane 1 m below the eye shows on that row: the
     frame's only divide per row."""
@@ -594,7 +595,7 @@ def fill_row_distances(row_distance, focal, horizon):
         row_distance[y] = focal / offset if offset != 0.0 else 0.0
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def render_frame(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
                  row_distance, params, seg, clips, hits):  # fmt: skip
     """Every column on the calling thread."""
@@ -604,7 +605,7 @@ def render_frame(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, g
                       lut, row_distance, params, seg, clips, hits)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, parallel=True, _nrt=False)
+@njit(cache=True, nogil=True, parallel=True, _nrt=False, error_model="numpy")
 def render_frame_parallel(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
                           lut, row_distance, params, seg, clips, hits):  # fmt: skip
     """Columns spread over numba's threads; each column owns its scratch rows."""

@@ -124,6 +124,7 @@ class Renderer:
         if not out.flags.c_contiguous:
             raise ValueError("out must be C-contiguous")
         tables = self.tables_for(compiled)
+        sprites = [s for s in sprites if s.width > 0 and s.height > 0]
         video, refs = self._pack_video(compiled, sprites, sources or {})
         sprite_table = self._pack_sprites(compiled, tables, camera, sprites, refs)
         self._hits = tuple(_capacity(h, 1, len(sprites)) for h in self._hits)

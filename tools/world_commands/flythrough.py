@@ -1,0 +1,108 @@
+"""`cuvr-world flythrough WORLD --path path.json -o walk.mp4`: a walk through a world as video.
+
+path.json holds keyframes, each [x, y, yaw_degrees, seconds] with increasing seconds:
+
+    {"fps": 30, "keyframes": [[2, 4, 0, 0], [10, 4, 0, 4], [10, 4, 90, 6]]}
+
+Position and yaw (the short way round) are interpolated linearly between keyframes.
+`--interlace` draws alternate rows while the camera moves, as the paper's engine did.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from client.render.renderer import Renderer
+from tools.world_cli import EXIT_OK
+from tools.world_commands.render import (
+    add_view_options,
+    load_compiled,
+    parse_size,
+    placed_camera,
+    world_exhibits,
+)
+from worlds.errors import WorldError
+
+DEFAULT_FPS = 30.0
+
+
+@dataclass(frozen=True)
+class FlightPath:
+    fps: float
+    keyframes: np.ndarray  # (n, 4): x, y, yaw (deg), seconds
+
+    def poses(self) -> np.ndarray:
+        """(frames, 3): x, y, yaw (deg) at every frame time."""
+        x, y, yaw, seconds = self.keyframes.T
+        times = np.arange(seconds[0], seconds[-1] + 1e-9, 1.0 / self.fps)
+        # Unwrap yaw so that interpolation turns the short way.
+        turns = np.degrees(np.unwrap(np.radians(yaw)))
+        return np.column_stack([np.interp(times, seconds, v) for v in (x, y, turns)])
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "flythrough",
+        help="render a walk along keyframes to a video file",
+        description="Render a camera path through a world to video (OpenCV VideoWriter).",
+    )
+    parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
+    parser.add_argument("--path", type=Path, required=True, help="keyframes (JSON)")
+    add_view_options(parser)
+    parser.add_argument("--interlace", action="store_true", help="alternate rows while moving")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="video file (.mp4)")
+    parser.set_defaults(run=run)
+
+
+def read_path(path: Path) -> FlightPath:
+    hint = 'write {"fps": 30, "keyframes": [[x, y, yaw_deg, seconds], ...]}'
+    try:
+        document = json.loads(path.read_text())
+        fps = float(document.get("fps", DEFAULT_FPS))
+        keyframes = np.array(document["keyframes"], dtype=float)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as error:
+        raise WorldError(str(path), f"is not a flight path ({error})", hint) from None
+    if keyframes.ndim != 2 or keyframes.shape[1] != 4 or len(keyframes) < 2:
+        raise WorldError(str(path), "needs at least two [x, y, yaw, seconds] keyframes", hint)
+    if not np.all(np.isfinite(keyframes)) or np.any(np.diff(keyframes[:, 3]) <= 0):
+        raise WorldError(str(path), "keyframe times must be finite and increasing", hint)
+    if not 0 < fps <= 240:
+        raise WorldError(str(path), f"fps {fps:g} is out of range", "use 1..240")
+    return FlightPath(fps, keyframes)
+
+
+def run(args: argparse.Namespace) -> int:
+    width, height = parse_size(args.size)
+    flight = read_path(args.path)
+    compiled = load_compiled(args.world)
+    exhibits = world_exhibits(compiled)
+    poses = flight.poses()
+    cameras = [placed_camera(compiled, x, y, yaw, args) for x, y, yaw in poses]
+    writer = cv2.VideoWriter(str(args.output), cv2.VideoWriter_fourcc(*"mp4v"), flight.fps,
+                             (width, height))  # fmt: skip
+    if not writer.isOpened():
+        raise WorldError(str(args.output), "cannot be opened for video",
+                         "use an .mp4 or .avi name in a writable directory")  # fmt: skip
+    renderer = Renderer(width, height)
+    frame = np.zeros((height, width, 3), np.uint8)
+    bgr = np.zeros_like(frame)
+    try:
+        for i, camera in enumerate(cameras):
+            moving = i > 0 and cameras[i - 1] != camera
+            phase = i % 2 if args.interlace and moving else -1
+            renderer.render(compiled, camera, exhibits, out=frame, painter=args.painter,
+                            interlace_phase=phase)  # fmt: skip
+            cv2.cvtColor(frame, cv2.COLOR_RGB2BGR, dst=bgr)
+            writer.write(bgr)
+    finally:
+        writer.release()
+    seconds = len(cameras) / flight.fps
+    print(f"{args.output}: {len(cameras)} frames, {seconds:.1f} s at {flight.fps:g} fps, "
+          f"{width}x{height}")  # fmt: skip
+    return EXIT_OK
