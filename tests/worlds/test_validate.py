@@ -4,6 +4,7 @@ validator itself."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import subprocess
@@ -488,11 +489,56 @@ def test_segments_cross_is_exact_where_naive_float_is_wrong():
     assert all(segments_cross(p, b, c, d) == exact_cross(p) for p in ULP_GRID)
 
 
+# --- a real map -------------------------------------------------------------------------
+
+FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
+
+
+@functools.cache
+def freedoom_map01() -> World:
+    from worlds.doom import import_map
+    from worlds.wad import read_wad
+
+    return import_map(read_wad(FREEDOOM2), "MAP01").world
+
+
+@pytest.mark.skipif(not FREEDOOM2.exists(), reason="needs Debian's freedoom")
+@settings(max_examples=15, deadline=None)
+@given(st.data())
+def test_a_vertex_moved_in_a_real_map_reports_the_crossings_shapely_sees(data):
+    world = freedoom_map01()
+    v = data.draw(st.integers(0, len(world.vertices) - 1))
+    others = np.flatnonzero(np.arange(len(world.vertices)) != v)
+    target = data.draw(st.sampled_from(others))  # towards another vertex: across the map
+    t = data.draw(st.floats(0.1, 0.9))
+    vertices = world.vertices.copy()
+    for axis in ("x", "y"):
+        vertices[axis][v] += t * (vertices[axis][target] - vertices[axis][v])
+    moved = world.with_changes(vertices=vertices)
+    lines = segments(moved)
+    walls = moved.walls
+    touched = np.flatnonzero((walls["v0"] == v) | (walls["v1"] == v))
+    # Keep clear of near-misses (those are vertex-on-wall findings): every endpoint of a moved
+    # wall, and every vertex, stays 1e-5 m from the walls it does not belong to.
+    ends = shapely.points(np.column_stack([vertices["x"], vertices["y"]]))
+    for w in touched:
+        gaps = shapely.distance(ends, lines[w])
+        gaps[[walls["v0"][w], walls["v1"][w]]] = np.inf
+        assume(gaps.min() > 1e-5)
+    assume(shapely.distance(ends[v], np.delete(lines, touched)).min() > 1e-5)
+    left, right = shapely.STRtree(lines).query(lines[touched], predicate="crosses")
+    expected = {tuple(sorted((int(touched[i]), int(j)))) for i, j in zip(left, right, strict=True)}
+    event(f"crossings: {min(len(expected), 3)}")
+    found = {f.walls for f in with_code(validate(moved), "wall-crossing")}
+    assert found == expected
+
+
 # --- the sample worlds and the command line ----------------------------------------------
 
 
 def sample_paths() -> list[Path]:
-    return sorted(p for p in SAMPLES.glob("*.usd*") if p.is_file())
+    """Each sample's world file, worlds/samples/NAME/NAME.usda (its rooms layer beside it)."""
+    return sorted(p for p in SAMPLES.glob("*/*.usd*") if p.stem == p.parent.name)
 
 
 @pytest.mark.skipif(not sample_paths(), reason="no sample worlds in worlds/samples yet")
