@@ -240,25 +240,14 @@ def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomM
     lines, slivers = _repaired_lines(lumps, report)
     ceiling, solid = _sector_heights(lumps, lines, report)
     lines = _seal_solid_sectors(lines, lumps, ceiling, solid, report)
-    two_sided = lines.left != NO_SIDEDEF
     sector_of_room, room_of_sector = _kept_sectors(lumps, lines, solid | slivers, report)
     vertex_ids, inverse = np.unique(np.concatenate([lines.v0, lines.v1]), return_inverse=True)
-    v0, v1 = np.split(inverse, 2)
     vertices = np.zeros(len(vertex_ids), VERTEX_DTYPE)
     vertices["x"] = lumps.vertexes["x"][vertex_ids] / scale
     vertices["y"] = lumps.vertexes["y"][vertex_ids] / scale
     side_names = _side_names(lumps, lines)
     names = _TextureNames.of(wad, lumps, side_names, sector_of_room, report)
-
-    walls = empty(WALL_DTYPE, len(lines.ids))
-    walls["v0"], walls["v1"] = v0, v1
-    walls["front"] = room_of_sector[lines.front]
-    walls["back"] = np.where(two_sided, room_of_sector[np.maximum(lines.back, 0)], NO_INDEX)
-    walls["flags"] = _wall_flags(lumps.linedefs[lines.ids], two_sided)
-    for column in SIDE_NAME_DTYPE.names:
-        walls[column] = names.wall_indices(side_names[column])
-    _side_offsets(walls, "front", lumps.sidedefs[lines.right], scale, np.ones_like(two_sided))
-    _side_offsets(walls, "back", lumps.sidedefs[_present(lines.left)], scale, two_sided)
+    walls = _wall_table(lumps, lines, inverse, room_of_sector, side_names, names, scale)
     sectors = lumps.sectors[sector_of_room]
     rooms, channels = _rooms(sectors, ceiling[sector_of_room], names, scale, where)
     _report_unclosed(walls, vertex_ids, sector_of_room, report)
@@ -276,6 +265,28 @@ def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomM
     return DoomMap(
         world, tuple(report.repairs), lines.ids, sector_of_room, names.walls, names.flats
     )
+
+
+def _wall_table(
+    lumps: MapLumps,
+    lines: _Lines,
+    vertex_of_end: np.ndarray,  # compact vertex index of every v0, then every v1
+    room_of_sector: np.ndarray,
+    side_names: np.ndarray,
+    names: _TextureNames,
+    scale: float,
+) -> np.ndarray:
+    two_sided = lines.left != NO_SIDEDEF
+    walls = empty(WALL_DTYPE, len(lines.ids))
+    walls["v0"], walls["v1"] = np.split(vertex_of_end, 2)
+    walls["front"] = room_of_sector[lines.front]
+    walls["back"] = np.where(two_sided, room_of_sector[np.maximum(lines.back, 0)], NO_INDEX)
+    walls["flags"] = _wall_flags(lumps.linedefs[lines.ids], two_sided)
+    for column in SIDE_NAME_DTYPE.names:
+        walls[column] = names.wall_indices(side_names[column])
+    _side_offsets(walls, "front", lumps.sidedefs[lines.right], scale, np.ones_like(two_sided))
+    _side_offsets(walls, "back", lumps.sidedefs[_present(lines.left)], scale, two_sided)
+    return walls
 
 
 def _check_references(lumps: MapLumps, where: str) -> None:
@@ -306,7 +317,9 @@ def _present(sidedefs: np.ndarray) -> np.ndarray:
 def _merged_vertices(lumps: MapLumps, report: _Report) -> np.ndarray:
     """Each Doom vertex's merge group, named by its lowest vertex id. Coordinates are
     integers, so within VERTEX_MERGE_DISTANCE means identical."""
-    xy = lumps.vertexes["x"].astype(np.int64) * 65536 + lumps.vertexes["y"]
+    cell = 2 * VERTEX_MERGE_DISTANCE
+    grid_x, grid_y = (np.round(lumps.vertexes[c] / cell).astype(np.int64) for c in "xy")
+    xy = grid_x * (1 << 32) + grid_y
     _, first, group = np.unique(xy, return_index=True, return_inverse=True)
     canonical = first[group]
     used = np.zeros(len(xy), bool)
