@@ -2,7 +2,8 @@
 spatial mix and the events.
 
 A script is JSON: `{"loop": false, "steps": [{"goto": [x, y]}, {"say": "hello"},
-{"wait": 2.0}, {"face": 90}]}` (`face` in degrees, counter-clockwise from +x). Without a
+{"wait": 2.0}, {"face": 90}, {"look": "nearest"}]}` (`face` in degrees, counter-clockwise
+from +x; `look` turns to the nearest participant). Without a
 script the client stands at its spawn. Bots are headless clients with a script and a synthetic
 or file video source and a WAV or espeak-ng voice.
 """
@@ -51,7 +52,12 @@ class Face:
     yaw: float  # radians
 
 
-Action = Goto | Say | Wait | Face
+@dataclass(frozen=True)
+class LookAtNearest:
+    """Turn to the nearest participant heard (who sends a pose)."""
+
+
+Action = Goto | Say | Wait | Face | LookAtNearest
 
 
 @dataclass(frozen=True)
@@ -62,7 +68,7 @@ class Script:
 
 def _action(index: int, raw: object) -> Action:
     if not isinstance(raw, dict) or len(raw) != 1:
-        raise ScriptError(f"step {index}: expected one of goto/say/wait/face, got {raw!r}")
+        raise ScriptError(f"step {index}: expected one of goto/say/wait/face/look, got {raw!r}")
     ((key, value),) = raw.items()
     try:
         if key == "goto":
@@ -74,9 +80,11 @@ def _action(index: int, raw: object) -> Action:
             return Wait(float(value))
         if key == "face":
             return Face(math.radians(float(value)))
+        if key == "look" and value == "nearest":
+            return LookAtNearest()
     except (TypeError, ValueError) as error:
         raise ScriptError(f"step {index} ({key}): {error}") from None
-    raise ScriptError(f"step {index}: unknown action {key!r}; use goto, say, wait or face")
+    raise ScriptError(f"step {index}: unknown action {key!r}; use goto, say, wait, face or look")
 
 
 def parse_script(data: object) -> Script:
@@ -126,6 +134,11 @@ class ScriptRunner:
             case Face(yaw):
                 session.yaw = yaw
                 return True
+            case LookAtNearest():
+                nearest = _nearest(session, now)
+                if nearest is not None:
+                    session.yaw = math.atan2(nearest[1] - session.y, nearest[0] - session.x)
+                return True
             case Wait(seconds):
                 return now - self._started >= seconds
             case Goto(x, y):
@@ -137,6 +150,13 @@ class ScriptRunner:
                 budget = distance / session.config.walk_speed + STUCK_S
                 return now - self._started > max(budget, STUCK_S * 4)
         return True
+
+
+def _nearest(session: Session, now: float) -> tuple[float, float] | None:
+    places = [p.position(now)[:2] for p in session.table.participants.values() if p.has_pose]
+    if not places:
+        return None
+    return min(places, key=lambda q: math.hypot(q[0] - session.x, q[1] - session.y))
 
 
 class Recorder:
@@ -213,8 +233,9 @@ def people_in_view(session: Session, depth: np.ndarray, now: float) -> int:
     width = session.config.width
     focal = (width / 2) / math.tan(math.radians(45))
     fx, fy = math.cos(session.yaw), math.sin(session.yaw)
+    decoded = session.table.decode_video
     for who in session.table.participants.values():
-        if who.remote_pose is None:
+        if who.remote_pose is None or (decoded is not None and who.ssrc not in decoded):
             continue
         x, y, _ = who.position(now)
         ahead = (x - session.x) * fx + (y - session.y) * fy
@@ -225,6 +246,21 @@ def people_in_view(session: Session, depth: np.ndarray, now: float) -> int:
         if 0 <= column < width and ahead < depth[column]:
             count += 1
     return count
+
+
+def whereabouts(session: Session, now: float) -> list[str]:
+    """One line per participant heard: name, room and position (the demo prints these)."""
+    lines = []
+    names = session.compiled.world.room_names if session.compiled else ()
+    for who in sorted(session.table.participants.values(), key=lambda p: p.label):
+        if who.remote_pose is None:
+            lines.append(f"{who.label}: on the cylinder (sends no pose), group {who.group}")
+            continue
+        x, y, _ = who.position(now)
+        room = session.compiled.room_at(x, y) if session.compiled else -1
+        place = names[room] if 0 <= room < len(names) else "outside the rooms"
+        lines.append(f"{who.label}: {place} at ({x:.1f}, {y:.1f})")
+    return lines
 
 
 def run_headless(

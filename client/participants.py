@@ -121,6 +121,11 @@ class ParticipantTable:
             self.malformed += 1
         return None
 
+    def forget_groups(self, groups: set[str]) -> None:
+        """We left these groups: whoever was last heard on them is out of earshot now."""
+        for ssrc in [s for s, p in self.participants.items() if p.group in groups]:
+            self._remove(ssrc, "out of range")
+
     def expire(self, now: float) -> None:
         for ssrc in [s for s, p in self.participants.items() if p.gone(now)]:
             self._remove(ssrc, "timed out")

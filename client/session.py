@@ -293,11 +293,13 @@ class Session:
         before = self.rooms_in_reach
         self.rooms_in_reach = rooms
         channels = frozenset(c for c in map(self.room_channel, rooms) if c is not None)
+        left = self.net.joined - channels
         self.net.set_channels(channels)
         for room in sorted(rooms - before):
             self._log(now, "joined-group", room=room, group=_group(self.room_channel(room)))
         for room in sorted(before - rooms):
             self._log(now, "left-group", room=room, group=_group(self.room_channel(room)))
+        self.table.forget_groups({c.group for c in left} - {c.group for c in channels})
 
     # -- sending -----------------------------------------------------------------------
 

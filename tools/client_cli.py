@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from client.audio.devices import AudioDeviceError, open_input, open_output, read_wav
-from client.headless import ContactSheet, Recorder, ScriptError, load_script, run_headless
+from client.headless import (
+    ContactSheet,
+    Recorder,
+    ScriptError,
+    load_script,
+    run_headless,
+    whereabouts,
+)
 from client.net.groups import Reach
 from client.net.scene import SceneError
 from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
@@ -119,6 +126,10 @@ def _run_headless(args: argparse.Namespace, session: Session) -> None:
     try:
         session.connect(time.monotonic)
         run_headless(session, script, args.duration, recorder, sheet)
+        here = session.compiled.world.room_names[session.room] if session.room >= 0 else "?"
+        print(f"{session.config.name} (you): {here} at ({session.x:.1f}, {session.y:.1f})")
+        for line in whereabouts(session, time.monotonic()):
+            print(line)
     finally:
         if sheet is not None and session.compiled is not None:
             map_image = np.zeros((session.config.height, session.config.width, 3), np.uint8)
