@@ -13,7 +13,7 @@ counts without a bound.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -266,6 +266,21 @@ def parse_wad(data: bytes, where: str) -> Wad:
             "the file is truncated or corrupt",
         )
     return Wad(where, data, kind, directory, names)
+
+
+def combine_wads(wads: Sequence[Wad]) -> Wad:
+    """Load order as Doom's `-file`: later WADs' lumps override earlier ones of the same name,
+    so a PWAD's maps and textures take the IWAD's palette, patches and flats."""
+    if not wads:
+        raise ValueError("combine_wads needs at least one WAD")
+    where = " + ".join(w.where for w in wads)
+    starts = np.cumsum([0] + [len(w.data) for w in wads[:-1]])
+    if starts[-1] + len(wads[-1].data) > np.iinfo(np.int32).max:
+        raise WorldError(where, "together exceed 2 GiB")
+    directory = np.concatenate([w.directory for w in wads])
+    directory["offset"] += np.repeat(starts, [len(w.directory) for w in wads]).astype(np.int32)
+    names = tuple(name for w in wads for name in w.names)
+    return Wad(where, b"".join(w.data for w in wads), wads[-1].kind, directory, names)
 
 
 def records_of(lump: bytes, dtype: np.dtype, where: str, skip: int = 0) -> np.ndarray:

@@ -26,7 +26,7 @@ from worlds.doom import (
 )
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX, ThingKind, WallFlag
-from worlds.wad import decode_picture, parse_wad, read_wad
+from worlds.wad import combine_wads, decode_picture, parse_wad, read_wad
 
 DOOM_DIR = Path("/usr/share/games/doom")
 FREEDOOM2 = DOOM_DIR / "freedoom2.wad"
@@ -368,6 +368,35 @@ def test_every_freedoom1_map_validates():
     for map_name in wad.map_names():
         findings = validate(import_map(wad, map_name).world)
         assert not [f for f in findings if f.severity.value == "error"], map_name
+
+
+def _pwad(lumps: list[tuple[str, bytes]]) -> bytes:
+    """A PWAD holding `lumps`, built here from the format's description."""
+    body = b"".join(data for _, data in lumps)
+    directory, offset = b"", 12
+    for name, data in lumps:
+        directory += struct.pack("<ii8s", offset, len(data), name.encode())
+        offset += len(data)
+    return struct.pack("<4sii", b"PWAD", len(lumps), 12 + len(body)) + body + directory
+
+
+def test_pwad_map_over_the_iwad_imports_like_the_original(raw, imported, tmp_path):
+    marker = raw.find("MAP30").index
+    map_lumps = [("MAP01", b"")] + [
+        (lump.name, raw.bytes_of(lump)) for lump in raw.lumps[marker + 1 : marker + 11]
+    ]
+    pwad = tmp_path / "map30-as-map01.wad"
+    pwad.write_bytes(_pwad(map_lumps))
+    combined = combine_wads([read_wad(FREEDOOM2), read_wad(pwad)])
+    doom_map = import_map(combined, "MAP01")
+    original = imported("MAP30")
+    assert (doom_map.world.walls == original.world.walls).all()
+    assert dict(texture_images(combined, doom_map)).keys() == set(original.world.texture_names)
+    if importlib.util.find_spec("worlds.usd_store") is not None:  # the CLI can save
+        out = tmp_path / "o.usda"
+        result = _cli(str(pwad), "MAP01", "--iwad", str(FREEDOOM2), "-o", str(out))
+        assert result.returncode == 0, result.stderr
+        assert f"{len(original.world.walls)} walls" in result.stdout
 
 
 def test_freedoom1_episode_names_import():

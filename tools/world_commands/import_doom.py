@@ -13,7 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from worlds import doom
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
-from worlds.wad import read_wad
+from worlds.wad import combine_wads, read_wad
 
 WORLD_SUFFIXES = (".usda", ".usdc", ".usd")
 
@@ -26,6 +26,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "starts spawn points; textures are written as PNGs in textures/ beside the world.",
     )
     parser.add_argument("wad", type=Path, help="IWAD or PWAD file")
+    parser.add_argument(
+        "--iwad",
+        type=Path,
+        help="IWAD to load first, for a PWAD that uses its palette, patches and flats",
+    )
     parser.add_argument("map", help="map marker, e.g. MAP01 or E1M1")
     parser.add_argument("-o", "--output", type=Path, required=True, help="world file (.usda)")
     parser.add_argument(
@@ -53,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     ) as progress:
         step = progress.add_task(f"reading {args.wad.name}", total=None)
         wad = read_wad(args.wad)
+        if args.iwad is not None:
+            wad = combine_wads([read_wad(args.iwad), wad])
         progress.update(step, description=f"importing {args.map}")
         doom_map = doom.import_map(wad, args.map, args.scale)
         progress.update(step, total=1, completed=1)
