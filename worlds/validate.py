@@ -21,6 +21,7 @@ Broad-phase geometry runs over the blockmap of `worlds.compiled` in numba kernel
 from __future__ import annotations
 
 import enum
+import functools
 import socket
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -135,6 +136,20 @@ class _Context:
             blockmap, g,
         )  # fmt: skip
 
+    @functools.cached_property
+    def room_wall(self) -> np.ndarray:
+        """One measurable wall of each room, to point at (NO_INDEX for a room without)."""
+        walls, rooms = self.world.walls, len(self.world.rooms)
+        chosen = np.full(rooms, NO_INDEX, np.int64)
+        for side in ("back", "front"):  # front walls, assigned last, win
+            ids = np.flatnonzero(self.measurable & _in_range(walls[side], rooms))
+            chosen[walls[side][ids]] = ids
+        return chosen
+
+    def room_place(self, room: int) -> tuple[float, float] | None:
+        wall = int(self.room_wall[room])
+        return _wall_middle(self, wall) if wall != NO_INDEX else None
+
     def blockmap_args(self) -> tuple:
         b = self.blockmap
         return (b.origin_x, b.origin_y, b.cell, b.nx, b.ny, b.cell_start, b.cell_walls)
@@ -226,6 +241,29 @@ def _check_coordinates(c: _Context) -> list[Finding]:
     return findings
 
 
+# Numbers checked elsewhere: positions (coordinate-range) and heights (room-height).
+_FLOAT_COLUMNS = (
+    ("walls", "wall", ("front_xoff", "front_yoff", "back_xoff", "back_yoff")),
+    ("rooms", "room", ("light", "absorption")),
+    ("things", "thing", ("z", "angle", "width", "height", "radius", "speed")),
+)
+
+
+def _check_finite(c: _Context) -> list[Finding]:
+    """NaN or infinite offsets, lights or thing sizes poison every sum they enter."""
+    findings = []
+    for table, kind, columns in _FLOAT_COLUMNS:
+        rows = getattr(c.world, table)
+        for column in columns:
+            for i in np.flatnonzero(~np.isfinite(rows[column])):
+                findings.append(_error(
+                    "value-not-finite",
+                    f"{kind} {i} has {column} = {rows[column][i]} (give it a finite number)",
+                    **{f"{kind}s": (int(i),)},
+                ))  # fmt: skip
+    return findings
+
+
 def _check_wall_references(c: _Context) -> list[Finding]:
     world, walls = c.world, c.world.walls
     rooms, vertices = len(world.rooms), len(world.vertices)
@@ -292,6 +330,7 @@ def _check_heights(c: _Context) -> list[Finding]:
             f"{_room(c.world, r)} has its floor at {floor[r]:g} m, not below its ceiling at "
             f"{ceiling[r]:g} m",
             rooms=(int(r),),
+            location=c.room_place(r),
         )
         for r in np.flatnonzero(bad)
     ]
@@ -306,7 +345,7 @@ def _check_channels(c: _Context) -> list[Finding]:
             "channel-missing",
             f"{_room(world, r)} has no channel (index {channel[r]}; the world has "
             f"{len(world.channels)}): give it a multicast group and port",
-            rooms=(int(r),),
+            rooms=(int(r),), location=c.room_place(r),
         ))  # fmt: skip
     by_channel = np.argsort(channel, kind="stable")
     bounds = np.searchsorted(channel[by_channel], np.arange(len(world.channels) + 1))
@@ -318,7 +357,7 @@ def _check_channels(c: _Context) -> list[Finding]:
             findings.append(_error(
                 "channel-invalid",
                 f"channel {index} ({chan.group} port {chan.port}) used by {named}: {problem}",
-                rooms=users,
+                rooms=users, location=c.room_place(users[0]),
             ))  # fmt: skip
     return findings
 
@@ -643,6 +682,7 @@ def _check_rooms(c: _Context, pairs: list[tuple[int, int, int]]) -> list[Finding
             f"{_room(world, r)} has {wall_count[r]} wall{'s' * int(wall_count[r] != 1)}; a room "
             "needs at least 3",
             rooms=(int(r),), walls=tuple(int(w) for w in wall[room == r]),
+            location=c.room_place(r),
         ))  # fmt: skip
     closed_edges = ~np.isin(room, unclosed)
     loops = _trace_loops(c, *(a[closed_edges] for a in (room, wall, src, dst)))
@@ -776,14 +816,14 @@ def _check_areas(c: _Context, loops: _Loops, skip: set[int]) -> list[Finding]:
                 "room-inside-out",
                 f"{_room(c.world, r)} lies outside its own walls: every wall faces away from "
                 "it (swap v0 and v1 of its walls, or front and back of its portals)",
-                rooms=(int(r),), walls=walls,
+                rooms=(int(r),), walls=walls, location=c.room_place(r),
             ))  # fmt: skip
         else:
             findings.append(_error(
                 "room-zero-area",
                 f"{_room(c.world, r)} encloses {max(enclosed[r], 0.0):.3g} m^2: its walls "
                 "cancel out",
-                rooms=(int(r),), walls=walls,
+                rooms=(int(r),), walls=walls, location=c.room_place(r),
             ))  # fmt: skip
     return findings
 
@@ -978,6 +1018,8 @@ def _check_things(c: _Context) -> list[Finding]:
                 things=(t,), location=(x, y),
             ))  # fmt: skip
             continue
+        if not np.isfinite([things[k][t] for k in ("angle", "width", "radius")]).all():
+            continue  # reported as value-not-finite
         a, b, radius = _thing_extent(things[t])
         g = _nearest_blocking_wall(*a, *b, radius, *columns, blocking, *c.blockmap_args())
         if g >= 0:
@@ -1069,7 +1111,7 @@ def _check_textures(c: _Context) -> list[Finding]:
             findings.append(_warning(
                 "texture-missing",
                 f"{_room(world, r)} has no {column.split('_')[0]} texture",
-                rooms=(int(r),),
+                rooms=(int(r),), location=c.room_place(r),
             ))  # fmt: skip
     return findings
 
@@ -1121,6 +1163,7 @@ def _check_geometry(c: _Context) -> list[Finding]:
 
 _CHECKS = (
     _check_coordinates,
+    _check_finite,
     _check_wall_references,
     _check_short_walls,
     _check_vertices,

@@ -392,6 +392,42 @@ def test_an_exhibit_plane_through_a_wall_is_stuck():
     assert [(f.things, f.walls) for f in found] == [((0,), (west,))]
 
 
+def test_non_finite_numbers_are_found():
+    world = square_room()
+    things = world.things.copy()
+    things["angle"][0] = np.nan
+    walls = world.walls.copy()
+    walls["front_xoff"][1] = np.inf
+    findings = with_code(
+        validate(world.with_changes(things=things, walls=walls)), "value-not-finite"
+    )
+    assert sorted((f.walls, f.things) for f in findings) == [((), (0,)), ((1,), ())]
+
+
+@PROPERTY
+@given(layouts(), st.data())
+def test_corrupted_tables_never_crash_the_validator(layout, data):
+    """A hostile world (an upload, a broken file) gets findings, never an exception."""
+    world = layout.world
+    tables = {
+        name: getattr(world, name).copy() for name in ("vertices", "walls", "rooms", "things")
+    }
+    for _ in range(data.draw(st.integers(1, 4))):
+        table = tables[data.draw(st.sampled_from(sorted(tables)))]
+        column = data.draw(st.sampled_from(table.dtype.names))
+        row = data.draw(st.integers(0, len(table) - 1))
+        if table.dtype[column].kind == "f":
+            value = data.draw(st.sampled_from([np.nan, np.inf, -np.inf, -1e9, 0.0, 1e5]))
+        else:
+            limits = np.iinfo(table.dtype[column])
+            value = data.draw(st.integers(-2, 12) | st.sampled_from([limits.min, limits.max]))
+        table[column][row] = value
+    findings = validate(world.with_changes(**tables))
+    for finding in findings:
+        assert isinstance(finding.severity, Severity) and finding.message
+        assert all(isinstance(i, int) for i in finding.walls + finding.rooms + finding.things)
+
+
 # --- warnings ---------------------------------------------------------------------------
 
 
