@@ -169,6 +169,7 @@ async def get_chunk(request: web.Request) -> web.Response:
     headers = {"ETag": f'"{chunk_id}"', "Cache-Control": "public, max-age=31536000, immutable"}
     if request.headers.get("If-None-Match", "") in (f'"{chunk_id}"', chunk_id, "*"):
         return web.Response(status=304, headers=headers)
+    await Throttle(server.config.throttle_bytes_per_second).spend(chunk.size)
     server.metrics.chunks_served += 1
     server.metrics.bytes_sent += chunk.size
     return web.Response(body=chunk.data, headers=headers, content_type="application/octet-stream")

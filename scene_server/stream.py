@@ -10,6 +10,7 @@ scheduler for whatever chunks the edit created.
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -18,12 +19,14 @@ from aiohttp import WSMsgType, web
 
 from protocol import scene
 from protocol.errors import ProtocolError
-from scene_server.hosting import HostedWorld
+from scene_server.hosting import HostedWorld, WorldState
 from scene_server.manifest import chunk_ref
 from scene_server.schedule import ViewPose, schedule
 from scene_server.telemetry import Metrics
 
 UPDATE_QUEUE_DEPTH = 256
+POSE_STEP = 0.25
+YAW_STEPS = 64
 RESYNC = "resync: you fell behind the world's updates; fetch the manifest again"
 
 
@@ -47,7 +50,18 @@ class Throttle:
 
 
 def view_pose(pose: scene.PoseUpdate) -> ViewPose:
-    return ViewPose(pose.x, pose.y, math.cos(pose.yaw), math.sin(pose.yaw), pose.fov / 2)
+    """The scheduler's pose, quantised (POSE_STEP metres, YAW_STEPS per turn) so viewers
+    standing close together share one cached order."""
+    yaw = round(pose.yaw / (2 * math.pi) * YAW_STEPS) * 2 * math.pi / YAW_STEPS
+    x, y = (round(v / POSE_STEP) * POSE_STEP for v in (pose.x, pose.y))
+    return ViewPose(x, y, math.cos(yaw), math.sin(yaw), pose.fov / 2)
+
+
+@functools.lru_cache(maxsize=4096)
+def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
+    """Every chunk of `state` in the order `pose` wants them; a client's own order is this
+    less what it holds (the scheduler's contract), so thousands of clients share the work."""
+    return tuple(schedule(pose, state.compiled, state.packed))
 
 
 class StreamSession:
@@ -98,8 +112,11 @@ class StreamSession:
                 await self._wait(reader)
                 continue
             self.moved.clear()
+            await asyncio.sleep(0)  # let every other stream send its pending update first
             state = self.hosted.state
-            for chunk_id in schedule(self.pose, state.compiled, state.packed, self.have):
+            for chunk_id in full_order(state, self.pose):
+                if chunk_id in self.have:
+                    continue
                 await self._send_chunk(state, chunk_id)
                 await self._flush_updates()
                 if self.moved.is_set() or reader.done():
@@ -129,7 +146,7 @@ class StreamSession:
             return
         await self._send(scene.encode_binary_frame(scene.UpdateFrame(update)))
 
-    async def _send_chunk(self, state, chunk_id: str) -> None:
+    async def _send_chunk(self, state: WorldState, chunk_id: str) -> None:
         chunk = state.packed.chunks[chunk_id]
         frame = scene.Chunk(chunk_ref(state.world, chunk), chunk.data)
         await self._send(scene.encode_binary_frame(frame))

@@ -1,0 +1,362 @@
+"""Scene server: progressive vs plain download, edit fan-out to 1,000 streams, chunk GETs vs nginx.
+
+    .venv/bin/python benchmarks/scene_server.py [--throttle BYTES_PER_S] [--clients N]
+
+1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
+   in-app throttled link (`--throttle` paces every stream frame and HTTP body):
+   - progressive: the WebSocket stream, until every chunk of the rooms visible from the spawn
+     (geometry, exhibits and every mip level of their textures) has arrived;
+   - plain: the manifest, then `world.usdc` and every texture's full-size level, one by one.
+   The floor is the visible set's bytes over the link rate.
+2. N stream clients on loopback (a small world, every client fully loaded): time from an
+   edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
+   and edits; the server's resident memory per connected client.
+3. Chunk GET throughput over loopback with 32 concurrent keep-alive connections: our server
+   against Debian's nginx serving the same chunk files statically (one worker each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import random
+import resource
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import aiohttp
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from protocol import scene  # noqa: E402
+from protocol.edit_batch import encode_batch  # noqa: E402
+from scene_server.schedule import visible_rooms  # noqa: E402
+from worlds.builder import RoomSpec, build_world, spawn  # noqa: E402
+from worlds.compiled import compile_world  # noqa: E402
+from worlds.usd_store import load_world, save_world  # noqa: E402
+
+FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
+TOKEN = "bench-token"
+GET_CONCURRENCY = 32
+GET_SECONDS = 5.0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_server(folder: Path, worlds: Path, *flags: str) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    config = folder / f"server-{port}.toml"
+    config.write_text(
+        f'worlds_dir = "{worlds}"\nstate_path = "state-{port}.sqlite"\n'
+        f'listen = "127.0.0.1:{port}"\nnetwork = "239.255.160.0/20"\n'
+        f'tokens = [{{ token = "{TOKEN}", role = "editor" }}]\n'
+        "[limits]\nmax_connections = 4096\nrequests_per_second = 1e9\nrequest_burst = 1e9\n"
+    )
+    log = (folder / f"server-{port}.log").open("wb")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tools.server_cli", "--config", str(config), *flags],
+        cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    wait_until_up(f"{url}/healthz", process)
+    return process, url
+
+
+def wait_until_up(url: str, process: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit(f"server exited with {process.returncode}")
+        try:
+            with urllib.request.urlopen(url, timeout=1):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise SystemExit(f"{url} did not come up")
+
+
+def stop(process: subprocess.Popen) -> None:
+    process.send_signal(signal.SIGTERM)
+    process.wait(timeout=30)
+
+
+def rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmRSS")
+
+
+# -- 1. time to first complete view ----------------------------------------------------------
+
+
+def import_map12(folder: Path) -> Path:
+    worlds = folder / "doom"
+    subprocess.run(
+        [sys.executable, "-m", "tools.world_cli", "import-doom", str(FREEDOOM2), "MAP12",
+         "-o", str(worlds / "map12.usdc")],
+        cwd=REPO, check=True, capture_output=True,
+    )  # fmt: skip
+    return worlds
+
+
+def visible_set(manifest: scene.Manifest, world_path: Path) -> tuple[set[str], int]:
+    """Chunk ids (and bytes) of the rooms visible from the first spawn: the complete view."""
+    spawn_point = manifest.spawns[0]
+    compiled = compile_world(load_world(world_path))
+    rooms = visible_rooms(compiled, spawn_point.x, spawn_point.y)
+    ids = {c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD}
+    for room in rooms:
+        ids.update(manifest.rooms[room].chunks)
+    sizes = {c.id: c.size for c in manifest.chunks}
+    return ids, sum(sizes[i] for i in ids)
+
+
+async def progressive_view(url: str, world: str, pose: scene.PoseUpdate, wanted: set[str]):
+    start = time.perf_counter()
+    missing = set(wanted)
+    received = 0
+    stream = f"{url}/worlds/{world}/stream"
+    async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
+        await ws.send_str(scene.encode_text_frame(scene.Hello(world)))
+        await ws.send_str(scene.encode_text_frame(pose))
+        async for message in ws:
+            frame = scene.decode_server_frame(message.data)
+            if isinstance(frame, scene.Chunk):
+                received += frame.ref.size
+                missing.discard(frame.ref.id)
+                if not missing:
+                    return time.perf_counter() - start, received
+    raise RuntimeError("stream ended before the view was complete")
+
+
+async def plain_view(url: str, world: str) -> tuple[float, int]:
+    start = time.perf_counter()
+    async with aiohttp.ClientSession() as session:
+        async with session.get(f"{url}/worlds/{world}") as reply:
+            manifest = scene.decode_manifest(await reply.read())
+        async with session.get(f"{url}/worlds/{world}/world.usdc") as reply:
+            received = len(await reply.read())
+        for chunk in manifest.chunks:
+            if chunk.kind == scene.ChunkKind.TEXTURE_MIP and chunk.level == 0:
+                async with session.get(f"{url}/chunks/{chunk.id}") as reply:
+                    received += len(await reply.read())
+    return time.perf_counter() - start, received
+
+
+def first_view(folder: Path, worlds: Path, rate: float) -> dict[str, float]:
+    process, url = start_server(folder, worlds, "--throttle", str(rate))
+    try:
+        with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
+            manifest = scene.decode_manifest(reply.read())
+        urllib.request.urlopen(f"{url}/worlds/map12/world.usdc").read()  # build the file once
+        wanted, floor_bytes = visible_set(manifest, worlds / "map12.usdc")
+        s = manifest.spawns[0]
+        pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(90), s.room)
+        progressive, progressive_bytes = asyncio.run(progressive_view(url, "map12", pose, wanted))
+        plain, plain_bytes = asyncio.run(plain_view(url, "map12"))
+    finally:
+        stop(process)
+    floor = floor_bytes / rate
+    print(f"MAP12 at {rate / 1e6:.2f} MB/s: visible set {len(wanted)} chunks, "
+          f"{floor_bytes / 1e6:.2f} MB; floor {floor:.2f} s")  # fmt: skip
+    print(
+        f"  progressive first complete view {progressive:.2f} s ({progressive_bytes / 1e6:.2f} MB)"
+    )
+    print(
+        f"  plain download (usdc + full-size textures) {plain:.2f} s ({plain_bytes / 1e6:.2f} MB)"
+    )
+    return {"progressive": progressive, "plain": plain, "floor": floor}
+
+
+# -- 2. edit fan-out -------------------------------------------------------------------------
+
+
+def fan_out_world(folder: Path) -> Path:
+    rooms = [
+        RoomSpec(f"r{i}_{j}", [(4 * i, 4 * j), (4 * i + 4, 4 * j), (4 * i + 4, 4 * j + 4),
+                               (4 * i, 4 * j + 4)])
+        for i in range(4) for j in range(4)
+    ]  # fmt: skip
+    worlds = folder / "grid"
+    save_world(build_world(rooms, [spawn(2.0, 2.0)], name="grid"), worlds / "grid.usda")
+    return worlds
+
+
+class Listener:
+    def __init__(self) -> None:
+        self.loaded = asyncio.Event()
+        self.arrivals: dict[int, float] = {}
+
+
+async def listen(session, url: str, listener: Listener, key) -> None:
+    async with session.ws_connect(f"{url}/worlds/grid/stream", max_msg_size=0) as ws:
+        await ws.send_str(scene.encode_text_frame(scene.Hello("grid")))
+        await ws.send_str(scene.encode_text_frame(scene.PoseUpdate(2.0, 2.0, 0.0, 0.0, 1.5)))
+        async for message in ws:
+            if message.type != aiohttp.WSMsgType.BINARY:
+                listener.loaded.set()
+                continue
+            if message.data[0] == 2:  # an update frame: verify it as a client would
+                update = scene.decode_update(message.data[1:], key)
+                listener.arrivals[update.seq] = time.perf_counter()
+
+
+async def fan_out(url: str, clients: int, edits: int, pid: int) -> dict[str, float]:
+    connector = aiohttp.TCPConnector(limit=0)
+    async with aiohttp.ClientSession(connector=connector) as session:
+        async with session.get(f"{url}/worlds/grid") as reply:
+            manifest = scene.decode_manifest(await reply.read())
+        key = scene.public_key_from_hex(manifest.server_key)
+        before = rss_bytes(pid)
+        listeners = [Listener() for _ in range(clients)]
+        tasks = []
+        for listener in listeners:
+            tasks.append(asyncio.create_task(listen(session, url, listener, key)))
+            await asyncio.sleep(0.002)
+        await asyncio.wait_for(asyncio.gather(*(w.loaded.wait() for w in listeners)), 300)
+        per_client = (rss_bytes(pid) - before) / clients
+        latencies = []
+        for seq in range(1, edits + 1):
+            sent = time.perf_counter()
+            body = encode_batch([scene.SetHeights(0, 0.0, 3.0 + seq / 100)])
+            headers = {"Authorization": f"Bearer {TOKEN}"}
+            async with session.post(
+                f"{url}/worlds/grid/edits", data=body, headers=headers
+            ) as reply:
+                assert reply.status == 200, await reply.text()
+            deadline = time.perf_counter() + 30
+            while any(seq not in w.arrivals for w in listeners) and time.perf_counter() < deadline:
+                await asyncio.sleep(0.005)
+            latencies += [w.arrivals[seq] - sent for w in listeners if seq in w.arrivals]
+            await asyncio.sleep(0.2)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    lost = clients * edits - len(latencies)
+    p50, p99 = np.percentile(latencies, [50, 99]) * 1000
+    print(f"{clients} streams, {edits} edits: fan-out p50 {p50:.1f} ms, p99 {p99:.1f} ms, "
+          f"{lost} missed; server memory {per_client / 1024:.1f} KiB per client")  # fmt: skip
+    return {"p50": p50, "p99": p99, "per_client": per_client}
+
+
+# -- 3. chunk GETs vs nginx ------------------------------------------------------------------
+
+
+NGINX_CONF = """
+worker_processes 1;
+daemon off;
+pid {folder}/nginx.pid;
+error_log {folder}/nginx-error.log;
+events {{ worker_connections 1024; }}
+http {{
+    access_log off;
+    sendfile on;
+    keepalive_requests 1000000;
+    server {{
+        listen 127.0.0.1:{port};
+        location /chunks/ {{
+            alias {chunks}/;
+            default_type application/octet-stream;
+            add_header Cache-Control "public, max-age=31536000, immutable";
+        }}
+    }}
+}}
+"""
+
+
+async def hammer(base: str, ids: list[str], seconds: float) -> tuple[float, float]:
+    done = 0
+    received = 0
+    stop_at = time.perf_counter() + seconds
+    rng = random.Random(12)
+
+    async def worker(session):
+        nonlocal done, received
+        while time.perf_counter() < stop_at:
+            async with session.get(f"{base}/chunks/{rng.choice(ids)}") as reply:
+                received += len(await reply.read())
+                done += 1
+
+    connector = aiohttp.TCPConnector(limit=GET_CONCURRENCY)
+    async with aiohttp.ClientSession(connector=connector) as session:
+        start = time.perf_counter()
+        await asyncio.gather(*(worker(session) for _ in range(GET_CONCURRENCY)))
+        elapsed = time.perf_counter() - start
+    return done / elapsed, received / elapsed
+
+
+def chunk_gets(folder: Path, worlds: Path) -> dict[str, float]:
+    process, url = start_server(folder, worlds)
+    try:
+        with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
+            manifest = scene.decode_manifest(reply.read())
+        chunks = folder / "chunks"
+        chunks.mkdir()
+        for ref in manifest.chunks:
+            with urllib.request.urlopen(f"{url}/chunks/{ref.id}") as reply:
+                (chunks / ref.id).write_bytes(reply.read())
+        ids = [ref.id for ref in manifest.chunks]
+        ours = asyncio.run(hammer(url, ids, GET_SECONDS))
+    finally:
+        stop(process)
+    port = free_port()
+    conf = folder / "nginx.conf"
+    conf.write_text(NGINX_CONF.format(folder=folder, port=port, chunks=chunks))
+    nginx = subprocess.Popen([shutil.which("nginx") or "/usr/sbin/nginx", "-c", str(conf)])
+    try:
+        wait_until_up(f"http://127.0.0.1:{port}/chunks/{ids[0]}", nginx)
+        theirs = asyncio.run(hammer(f"http://127.0.0.1:{port}", ids, GET_SECONDS))
+    finally:
+        stop(nginx)
+    print(
+        f"chunk GETs, {GET_CONCURRENCY} connections: ours {ours[0]:.0f} req/s "
+        f"({ours[1] / 1e6:.1f} MB/s), nginx {theirs[0]:.0f} req/s ({theirs[1] / 1e6:.1f} MB/s)"
+    )
+    return {"ours": ours[0], "nginx": theirs[0]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--throttle", type=float, default=1_000_000.0, help="link bytes/s")
+    parser.add_argument("--clients", type=int, default=1000)
+    parser.add_argument("--edits", type=int, default=20)
+    args = parser.parse_args()
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    with tempfile.TemporaryDirectory(prefix="cuvr-bench-") as name:
+        folder = Path(name)
+        folder.chmod(0o755)  # nginx workers run as www-data
+        doom = import_map12(folder)
+        view = first_view(folder, doom, args.throttle)
+        process, url = start_server(folder, fan_out_world(folder))
+        try:
+            fan = asyncio.run(fan_out(url, args.clients, args.edits, process.pid))
+        finally:
+            stop(process)
+        gets = chunk_gets(folder, doom)
+    print(
+        f"summary: first view progressive/plain {view['progressive'] / view['plain']:.3f} "
+        f"(target <= 0.2), progressive/floor {view['progressive'] / view['floor']:.2f}; "
+        f"{args.clients} streams fan-out p50 {fan['p50']:.1f} ms p99 {fan['p99']:.1f} ms, "
+        f"{fan['per_client'] / 1024:.0f} KiB/client; chunk GETs ours/nginx "
+        f"{gets['ours'] / gets['nginx']:.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
