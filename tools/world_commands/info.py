@@ -63,7 +63,8 @@ def _bounding_box(world: World) -> list[float]:
     x, y, rooms = world.vertices["x"], world.vertices["y"], world.rooms
     low = float(rooms["floor"].min()) if len(rooms) else 0.0
     high = float(rooms["ceiling"].max()) if len(rooms) else 0.0
-    return [float(x.min()), float(y.min()), low, float(x.max()), float(y.max()), high]
+    corners = [x.min(), y.min(), low, x.max(), y.max(), high]
+    return [round(float(v), 6) for v in corners]  # heights are float32: 2.8 not 2.79999995
 
 
 def world_info(world: World, path: Path) -> WorldInfo:

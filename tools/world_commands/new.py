@@ -43,9 +43,11 @@ def template_world(template: str, name: str) -> tuple[World, Path]:
     from worlds.usd_store import load_world
 
     if template == EMPTY:
-        return empty_world(name), samples.SAMPLES_DIR / "textures" / "_"
+        world = empty_world(name)
+        textures = tuple(Texture(t.name, f"{t.name}.png") for t in world.textures)
+        return world.with_changes(textures=textures), samples.SAMPLES_DIR / "textures"
     source = samples.path(template)
-    return load_world(source).with_changes(name=name), source
+    return load_world(source).with_changes(name=name), source.parent
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if args.output.exists() and not args.force:
         raise WorldError(str(args.output), "already exists", "pass --force to overwrite it")
     world, source = template_world(args.template, args.name or args.output.stem)
-    world = world.with_changes(textures=_copy_textures(world, source.parent, args.output.parent))
+    world = world.with_changes(textures=_copy_textures(world, source, args.output.parent))
     save_world(world, args.output)
     print(f"{args.output}: new world {world.name!r} from template {args.template!r}, "
           f"{len(world.rooms)} rooms, {len(world.textures)} textures")  # fmt: skip
@@ -66,8 +68,6 @@ def _copy_textures(world: World, source_dir: Path, target_dir: Path) -> tuple[Te
     textures = []
     for texture in world.textures:
         source = source_dir / texture.path
-        if source.suffix != ".png":
-            source = source_dir / f"{texture.name}.png"
         target = Path("textures") / f"{texture.name}.png"
         if source.is_file():
             shutil.copyfile(source, target_dir / target)
