@@ -453,6 +453,36 @@ def test_zero_length_line_is_dropped_and_its_sectors_reported_open(raw):
     assert set(unclosed[0].elements[1:]) == set(linedefs[line][:2])
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_collapsed_lines_are_dropped_and_exactly_their_sectors_reported_open(raw, data):
+    """Collapse one-sided lines of a few open sectors (one line each, so no whole loop goes)
+    to a point: those lines go, and exactly their sectors are reported unclosed at the lines'
+    end vertices."""
+    linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
+    sidedefs = raw.records("MAP30", "SIDEDEFS", SIDEDEF)
+    sectors = raw.records("MAP30", "SECTORS", SECTOR)
+    lines_of: dict[int, list[int]] = {}
+    for i, ld in enumerate(linedefs):
+        sector = sidedefs[ld[5]][5]
+        if ld[6] == 0xFFFF and sectors[sector][0] < sectors[sector][1]:
+            lines_of.setdefault(sector, []).append(i)
+    picked = data.draw(st.sets(st.sampled_from(sorted(lines_of)), min_size=1, max_size=4))
+    chosen = {data.draw(st.sampled_from(lines_of[sector])) for sector in sorted(picked)}
+    edited = bytearray(raw.data)
+    offset = raw.map_lump("MAP30", "LINEDEFS").offset
+    for line in chosen:
+        struct.pack_into("<H", edited, offset + 14 * line + 2, linedefs[line][0])
+    doom_map = import_map(parse_wad(bytes(edited), "edited"), "MAP30")
+    zero = {r.elements[0] for r in doom_map.repairs if r.kind is RepairKind.ZERO_LENGTH_LINE}
+    assert zero == chosen
+    unclosed = [r for r in doom_map.repairs if r.kind is RepairKind.UNCLOSED_SECTOR]
+    assert {r.elements[0] for r in unclosed} == {sidedefs[linedefs[i][5]][5] for i in chosen}
+    vertices = raw.records("MAP30", "VERTEXES", VERTEX)
+    ends = {vertices[v] for i in chosen for v in linedefs[i][:2]}
+    assert {vertices[v] for r in unclosed for v in r.elements[1:]} <= ends
+
+
 def test_line_with_only_a_left_side_is_flipped(raw, imported):
     linedefs = raw.records("MAP30", "LINEDEFS", LINEDEF)
     line = next(i for i, ld in enumerate(linedefs) if ld[6] == 0xFFFF)
