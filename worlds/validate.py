@@ -15,7 +15,15 @@ Tolerances, in metres:
   per-wall texture coordinates degenerate.
 
 Broad-phase geometry runs over the blockmap of `worlds.compiled` in numba kernels, so a
-100k-wall world validates in well under a second plus compile time.
+100k-wall world validates in about half a second (benchmarks/validate.py).
+
+Codes (stable; messages may change). Errors: coordinate-range, value-not-finite,
+wall-vertex-missing, wall-no-front, wall-room-missing, portal-self, wall-too-short,
+vertex-duplicate, vertex-on-wall, wall-crossing, wall-overlap, room-unclosed,
+room-too-few-walls, room-zero-area, room-inside-out, room-hole-outside, room-overlap,
+room-height, channel-missing, channel-invalid, link-without-url, link-bad-url,
+thing-outside, thing-in-wall. Warnings: vertex-unused, window-without-source,
+thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed.
 """
 
 from __future__ import annotations
@@ -652,8 +660,6 @@ class _Loops:
 
     edge_room: np.ndarray
     edge_wall: np.ndarray
-    edge_src: np.ndarray
-    edge_dst: np.ndarray
     loop_of_edge: np.ndarray
     loop_room: np.ndarray
     loop_area: np.ndarray  # signed, counter-clockwise positive: a room's outer loops are < 0
@@ -725,7 +731,7 @@ def _trace_loops(c: _Context, room, wall, src, dst) -> _Loops:
     area, probe = _loop_geometry(src, dst, loop_of_edge, loop_count, vx, vy, PROBE_OFFSET)
     loop_room = np.full(loop_count, NO_INDEX, np.int64)
     loop_room[loop_of_edge] = room
-    return _Loops(room, wall, src, dst, loop_of_edge, loop_room, area, probe)
+    return _Loops(room, wall, loop_of_edge, loop_room, area, probe)
 
 
 @njit(cache=True, nogil=True)

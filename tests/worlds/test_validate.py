@@ -392,6 +392,23 @@ def test_an_exhibit_plane_through_a_wall_is_stuck():
     assert [(f.things, f.walls) for f in found] == [((0,), (west,))]
 
 
+def test_bad_link_urls_missing_channels_windows_and_exhibit_media_are_found():
+    world = square_room()
+    walls = world.walls.copy()
+    walls["flags"][0], walls["link"][0] = WallFlag.LINK, 0
+    walls["flags"][1], walls["source"][1] = WallFlag.WINDOW, NO_INDEX
+    rooms = world.rooms.copy()
+    rooms["channel"][0] = 5
+    things = np.concatenate([world.things, empty(world.things.dtype, 1)])
+    things[-1]["kind"], things[-1]["x"], things[-1]["y"] = ThingKind.EXHIBIT, 2.0, 2.0
+    broken = world.with_changes(walls=walls, rooms=rooms, things=things, links=("far/away",))
+    findings = validate(broken)
+    assert [f.walls for f in with_code(findings, "link-bad-url")] == [(0,)]
+    assert [f.rooms for f in with_code(findings, "channel-missing")] == [(0,)]
+    assert [f.walls for f in with_code(findings, "window-without-source")] == [(1,)]
+    assert [f.things for f in with_code(findings, "thing-without-media")] == [(1,)]
+
+
 def test_non_finite_numbers_are_found():
     world = square_room()
     things = world.things.copy()
