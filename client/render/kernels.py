@@ -207,29 +207,33 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
     dv = t / focal / plane_height
     v_at_row0 = (z_top[j] - eye + (0.5 - horizon) * t / focal) / plane_height
     r = ref[j]
+    y = first_row(y0, phase)
     if kind[j] == 0:
         w = frame_width[r]
         h = frame_height[r]
-        offset = frame_offset[r]
-        column = min(max(int(s_fraction * w), 0), w - 1)
-        for yy in range(first_row(y0, phase), y1, step):
-            row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
-            value = buffer[offset + row * w + column]
-            if value == 0 and seg[j]:
+        base = frame_offset[r] + min(max(int(s_fraction * w), 0), w - 1)
+        v = (v_at_row0 + y * dv) * h
+        dv_rows = dv * h * step
+        transparent = seg[j] != 0
+        for yy in range(y, y1, step):
+            value = buffer[base + min(max(int(v), 0), h - 1) * w]
+            v += dv_rows
+            if value == 0 and transparent:
                 continue
             shaded = lut[shade, grey[value]]
             out[c, yy, 0] = shaded
             out[c, yy, 1] = shaded
             out[c, yy, 2] = shaded
         return
-    base = tex_first[r]
-    level = mip_level(base, tex_count[r], level_height[base] * dv)
+    level = mip_level(tex_first[r], tex_count[r], level_height[tex_first[r]] * dv)
     w = level_width[level]
     h = level_height[level]
-    column = min(max(int(s_fraction * w), 0), w - 1)
-    for yy in range(first_row(y0, phase), y1, step):
-        row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
-        texel = level_offset[level] + row * w + column
+    base = level_offset[level] + min(max(int(s_fraction * w), 0), w - 1)
+    v = (v_at_row0 + y * dv) * h
+    dv_rows = dv * h * step
+    for yy in range(y, y1, step):
+        texel = base + min(max(int(v), 0), h - 1) * w
+        v += dv_rows
         out[c, yy, 0] = lut[shade, texels[texel, 0]]
         out[c, yy, 1] = lut[shade, texels[texel, 1]]
         out[c, yy, 2] = lut[shade, texels[texel, 2]]

@@ -172,7 +172,7 @@ class Renderer:
                 raise ValueError(f"video frames must be 2-D uint8 4-bit values, got "
                                  f"{frame.shape} {frame.dtype}")  # fmt: skip
             h, w = frame.shape
-            np.minimum(frame.reshape(-1), 15, out=buffer[offset : offset + frame.size])
+            buffer[offset : offset + frame.size] = frame.reshape(-1)
             table[:, row] = (offset, w, h)
             offset += frame.size
         return (buffer, table[0], table[1], table[2]), refs

@@ -19,7 +19,8 @@ from worlds.model import ThingKind, World
 
 VIDEO_WIDTH, VIDEO_HEIGHT = 160, 120
 ASPECT = VIDEO_HEIGHT / VIDEO_WIDTH
-GREY_LUT = (255 - 17 * np.arange(16)).astype(np.uint8)  # CU-SeeMe 4-bit value -> luma
+# CU-SeeMe 4-bit value -> luma, for every byte (above 15 shows as 15), so frames need no clamp.
+GREY_LUT = (255 - 17 * np.minimum(np.arange(256), 15)).astype(np.uint8)
 
 
 class SpriteKind(enum.IntEnum):
