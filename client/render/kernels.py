@@ -35,6 +35,7 @@ SQRT2 = 1.4142135623730951
 WALK_EPSILON = 1e-7  # metres: walls this far behind the entry point still count (vertex hits)
 U_EPSILON = 1e-9
 NEAR_SPRITE = 0.05  # metres: sprite planes nearer than this are not drawn
+ROOM_SCAN_LIMIT = 24  # rooms with more walls find their exit wall through the blockmap
 MIN_DEPTH = 1e-6  # metres: a wall the eye touches is drawn at this depth
 MISSING_TEXEL = 150  # grey for a surface without a texture
 TEXEL_BIAS = float(1 << 24)  # a multiple of every texture size, larger than any world
@@ -294,9 +295,28 @@ def escape(c, n, room, seg):
 
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo):
+    """(t, u, denom) where the ray meets wall w past t_enter and nearer than best_t; t is
+    inf when it does not."""
+    x0, y0, ex, ey = geo[0], geo[1], geo[2], geo[3]
+    denom = dx * ey[w] - dy * ex[w]
+    if denom == 0.0:
+        return np.inf, 0.0, 0.0
+    qx = x0[w] - cx
+    qy = y0[w] - cy
+    t = (qx * ey[w] - qy * ex[w]) / denom
+    if t <= t_enter - WALK_EPSILON or t >= best_t:
+        return np.inf, 0.0, 0.0
+    u = (qx * dy - qy * dx) / denom
+    if u < -U_EPSILON or u > 1.0 + U_EPSILON:
+        return np.inf, 0.0, 0.0
+    return t, u, denom
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     """The wall of `room` the ray leaves it through: (wall, t, u, denom); wall -1 if none."""
-    x0, y0, ex, ey, room_start, room_walls = geo[0], geo[1], geo[2], geo[3], geo[11], geo[12]
+    room_start, room_walls = geo[11], geo[12]
     best_t = np.inf
     best_w = -1
     best_u = 0.0
@@ -305,18 +325,67 @@ def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
         w = room_walls[k]
         if w == previous:
             continue
-        denom = dx * ey[w] - dy * ex[w]
-        if denom == 0.0:
-            continue
-        qx = x0[w] - cx
-        qy = y0[w] - cy
-        t = (qx * ey[w] - qy * ex[w]) / denom
-        if t <= t_enter - WALK_EPSILON or t >= best_t:
-            continue
-        u = (qx * dy - qy * dx) / denom
-        if u < -U_EPSILON or u > 1.0 + U_EPSILON:
-            continue
-        best_t, best_w, best_u, best_denom = t, w, u, denom
+        t, u, denom = exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo)
+        if t < best_t:
+            best_t, best_w, best_u, best_denom = t, w, u, denom
+    return best_w, best_t, best_u, best_denom
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def dda_start(px, py, cx, cy, dx, dy, blockmap):
+    """Grid DDA (Amanatides & Woo) over the blockmap for the ray (cx, cy) + t*(dx, dy) from
+    its point (px, py): cell, cell steps, t at the next x and y cell edges, t per cell."""
+    ox, oy, cell = blockmap[0], blockmap[1], blockmap[2]
+    gx = int((px - ox) // cell)
+    gy = int((py - oy) // cell)
+    step_x = 1 if dx > 0 else -1
+    step_y = 1 if dy > 0 else -1
+    t_next_x = ((ox + (gx + (1 if dx > 0 else 0)) * cell) - cx) / dx if dx != 0 else np.inf
+    t_next_y = ((oy + (gy + (1 if dy > 0 else 0)) * cell) - cy) / dy if dy != 0 else np.inf
+    t_step_x = cell / abs(dx) if dx != 0 else np.inf
+    t_step_y = cell / abs(dy) if dy != 0 else np.inf
+    return gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y):
+    """The DDA's next cell: (gx, gy, t_next_x, t_next_y)."""
+    if t_next_x < t_next_y:
+        return gx + step_x, gy, t_next_x + t_step_x, t_next_y
+    return gx, gy + step_y, t_next_x, t_next_y + t_step_y
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo, blockmap):
+    """`nearest_wall_of_room` for a room with many walls: a grid DDA over the blockmap from
+    where the ray enters the room tests only the room's walls in the cells the ray crosses."""
+    front, back = geo[5], geo[6]
+    nx, ny, cell_start, cell_walls = blockmap[3], blockmap[4], blockmap[5], blockmap[6]
+    # Start where the room scan's tolerance starts, so vertex hits just behind count too.
+    t_start = t_enter - WALK_EPSILON
+    gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y = dda_start(
+        cx + t_start * dx, cy + t_start * dy, cx, cy, dx, dy, blockmap
+    )
+    best_t = np.inf
+    best_w = -1
+    best_u = 0.0
+    best_denom = 0.0
+    while 0 <= gx < nx and 0 <= gy < ny:
+        cell_id = gy * nx + gx
+        for k in range(cell_start[cell_id], cell_start[cell_id + 1]):
+            w = cell_walls[k]
+            if w == previous or (front[w] != room and back[w] != room):
+                continue
+            t, u, denom = exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo)
+            if t < best_t:
+                best_t, best_w, best_u, best_denom = t, w, u, denom
+        # Every wall the ray meets before leaving this cell is listed in a cell crossed so
+        # far; a nearer one than the best found may still lie in a later cell otherwise. The
+        # best carries over, so rounding at a cell's edge cannot lose it.
+        if best_t <= min(t_next_x, t_next_y):
+            return best_w, best_t, best_u, best_denom
+        gx, gy, t_next_x, t_next_y = dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y,
+                                              t_step_x, t_step_y)  # fmt: skip
     return best_w, best_t, best_u, best_denom
 
 
@@ -325,18 +394,13 @@ def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     """Painter's trace: every wall the ray crosses, nearest first, up to the first solid one,
     from a grid DDA over the blockmap. Returns the number of segments written."""
     x0, y0, ex, ey = geo[0], geo[1], geo[2], geo[3]
-    ox, oy, cell, nx, ny, cell_start, cell_walls = blockmap
+    nx, ny, cell_start, cell_walls = blockmap[3], blockmap[4], blockmap[5], blockmap[6]
     seg_t, seg_far = seg[1], seg[4]
     capacity = seg_t.shape[1]
     n = 0
-    gx = int((cx - ox) // cell)
-    gy = int((cy - oy) // cell)
-    step_x = 1 if dx > 0 else -1
-    step_y = 1 if dy > 0 else -1
-    t_next_x = ((ox + (gx + (1 if dx > 0 else 0)) * cell) - cx) / dx if dx != 0 else np.inf
-    t_next_y = ((oy + (gy + (1 if dy > 0 else 0)) * cell) - cy) / dy if dy != 0 else np.inf
-    t_step_x = cell / abs(dx) if dx != 0 else np.inf
-    t_step_y = cell / abs(dy) if dy != 0 else np.inf
+    gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y = dda_start(
+        cx, cy, cx, cy, dx, dy, blockmap
+    )
     t_cell_in = 0.0
     room = start_room
     while 0 <= gx < nx and 0 <= gy < ny and n < capacity:
@@ -370,12 +434,8 @@ def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
         if n > 0:
             room = seg_far[c, n - 1]
         t_cell_in = t_cell_out
-        if t_next_x < t_next_y:
-            t_next_x += t_step_x
-            gx += step_x
-        else:
-            t_next_y += t_step_y
-            gy += step_y
+        gx, gy, t_next_x, t_next_y = dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y,
+                                              t_step_x, t_step_y)  # fmt: skip
     return escape(c, n, room, seg)
 
 
@@ -443,11 +503,12 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
 
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
-def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut, row_distance,
-                params, seg, clips, out_height, step, phase, out):  # fmt: skip
+def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, grey, lut,
+                row_distance, params, seg, clips, out_height, step, phase, out):  # fmt: skip
     """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
     nearer portals left open, until the column is closed. Returns the segment count."""
     cx, cy = cam[0], cam[1]
+    room_start = geo[11]
     clip_top, clip_bottom = clips
     capacity = seg[1].shape[1]
     room = start_room
@@ -456,7 +517,11 @@ def walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
     top, bottom = 0, out_height
     n = 0
     while True:
-        w, t, u, denom = nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo)
+        if room_start[room + 1] - room_start[room] > ROOM_SCAN_LIMIT:
+            w, t, u, denom = blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo,
+                                                blockmap)  # fmt: skip
+        else:
+            w, t, u, denom = nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo)
         if w < 0 or n == capacity - 1:
             n = escape(c, n, room, seg)
         else:
@@ -555,7 +620,7 @@ def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprite
         paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
                      row_distance, params, seg, hits, step, phase)  # fmt: skip
     else:
-        n = walk_column(c, start_room, cam, dx, dy, geo, rooms, atlas, video, grey, lut,
+        n = walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, grey, lut,
                         row_distance, params, seg, clips, out_height, step, phase, out)  # fmt: skip
         clip_top, clip_bottom = clips
         for p in range(m):

@@ -46,7 +46,8 @@ def rotated_star():
 
 @pytest.fixture(scope="session")
 def builder_worlds() -> dict[str, CompiledWorld]:
-    worlds = {"stepped": stepped_rooms(), "star": rotated_star(), "lattice": lattice_world(6, 5)}
+    worlds = {"stepped": stepped_rooms(), "star": rotated_star(), "lattice": lattice_world(6, 5),
+              "fine_lattice": lattice_world(5, 4, segments=10)}  # fmt: skip
     return {name: compile_world(world) for name, world in worlds.items()}
 
 
