@@ -2,7 +2,13 @@
 
 Seeds are valid datagrams from our own encoders; each round mutates one (byte changes, bit
 flips, truncation, extension, slice insert/delete, splices, pure noise) and feeds it to its
-decoder. Reports escapes per decoder (the target is 0) and datagrams/s, one summary line last.
+decoder. Decoders: RTP, RTCP (SR/RR/SDES/BYE), CU-SeeMe (payload and receiver canvas),
+RFC 2435 JPEG (fragments, and a stream through reassembly and OpenCV), pose, µ-law, chat
+(datagrams and a member's SRM state machine), scene manifest, signed update (as sent, and
+re-signed after mutation so the parser is reached), update fragments and their reassembly,
+WebSocket client and server frames, the edit batch, SDP, room SDP and SAP. Reports escapes
+per decoder (the target is 0), datagrams/s and the peak resident memory (hostile input must
+not grow state without bound), one summary line last.
 
     .venv/bin/python benchmarks/fuzz_protocol.py --count 1000000
 """
@@ -10,24 +16,30 @@ decoder. Reports escapes per decoder (the target is 0) and datagrams/s, one summ
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import contextlib
+import itertools
+import os
 import random
+import resource
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from protocol import cuseeme, jpeg, mulaw, pose, rtp
+from protocol import chat, cuseeme, edit_batch, jpeg, mulaw, pose, rtp, sap, scene, sdp
 from protocol.errors import ProtocolError
 
 INTERESTING = (0x00, 0x01, 0x7F, 0x80, 0xFE, 0xFF)
+# A fixed test key, so runs repeat; it signs nothing outside this campaign.
+SERVER_KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
 
 
 @dataclass
@@ -119,17 +131,23 @@ def pose_seeds() -> list[bytes]:
 
 
 def jpeg_stream_decoder() -> Callable[[bytes], object]:
-    """A JPEG receiver fed whole datagrams: RTP parse, then reassembly across calls."""
+    """A JPEG receiver fed whole datagrams: RTP parse, reassembly across calls, OpenCV decode."""
     depacketizer = jpeg.JpegDepacketizer()
-    return lambda datagram: depacketizer.push(rtp.decode_rtp(datagram))
+
+    def receive(datagram: bytes) -> object:
+        whole = depacketizer.push(rtp.decode_rtp(datagram))
+        return None if whole is None else jpeg.decode_pixels(whole)
+
+    return receive
 
 
-def our_targets() -> list[Target]:
+def media_targets() -> list[Target]:
     jpeg_packets = rtp.packetize_frame(jpeg_seeds(), jpeg.PAYLOAD_TYPE, 3, 0, 9000)
     return [
         Target("rtp", rtp.decode_rtp, rtp_seeds()),
         Target("rtcp", rtp.decode_rtcp, rtcp_seeds()),
         Target("cuseeme", cuseeme.decode_payload, cuseeme_seeds()),
+        Target("cuseeme.canvas", cuseeme.CuSeeMeCanvas().apply, cuseeme_seeds()),
         Target("jpeg.fragment", jpeg.decode_fragment, jpeg_seeds()),
         Target("jpeg.stream", jpeg_stream_decoder(), [p.encode() for p in jpeg_packets]),
         Target("pose", pose.decode_pose, pose_seeds()),
@@ -137,32 +155,135 @@ def our_targets() -> list[Target]:
     ]
 
 
-def other_targets() -> list[Target]:
-    """Decoders of the rest of protocol/ (chat, scene, SDP, SAP), when their modules exist."""
-    targets = []
-    if importlib.util.find_spec("protocol.chat"):
-        from protocol import chat
+def chat_targets() -> list[Target]:
+    datagrams = [chat.Data(1, 1, 5, "hello, room"), chat.Data(2, 1, 6, "été", repair=True),
+                 chat.Request(2, 1, 5), chat.Session(1, ((1, 5), (9, 70000)))]  # fmt: skip
+    seeds = [chat.encode_datagram(d) for d in datagrams]
+    session = chat.ChatSession(99, random.Random(0))
+    clock = itertools.count()
 
-        datagrams = [chat.Data(1, 1, 5, "hello, room"), chat.Request(2, 1, 5),
-                     chat.Session(1, ((1, 5), (9, 70000)))]  # fmt: skip
-        seeds = [chat.encode_datagram(d) for d in datagrams]
-        targets.append(Target("chat", chat.decode_datagram, seeds))
-    if importlib.util.find_spec("protocol.scene"):
-        from protocol import scene
+    def receive(datagram: bytes) -> object:
+        """A member's state machine: hostile sequence numbers must not grow it unboundedly."""
+        now = next(clock) * 0.01
+        events = session.receive(datagram, now)
+        session.poll(now)
+        return events
 
-        fragments = scene.fragment_update(bytes(range(256)) * 8, seq=42)
-        targets.append(Target("scene.fragment", scene.decode_fragment, fragments))
-        frames = [scene.encode_binary_frame(scene.UpdateFrame(b"signed update"))]
-        targets.append(Target("scene.server_frame", scene.decode_server_frame, frames))
-    if importlib.util.find_spec("protocol.sdp") and importlib.util.find_spec("protocol.sap"):
-        from protocol import sap, sdp
+    return [
+        Target("chat", chat.decode_datagram, seeds),
+        Target("chat.session", receive, seeds),
+    ]
 
-        description = sdp.room_sdp(sdp.RoomSession("Lobby", "239.255.0.1", 50000))
-        targets.append(Target("sdp", sdp.parse, [description]))
-        packets = [sap.announcement(description, "127.0.0.1"),
-                   sap.deletion(description, "127.0.0.1")]  # fmt: skip
-        targets.append(Target("sap", sap.decode, [sap.encode(p) for p in packets]))
-    return targets
+
+def edit_ops() -> tuple[scene.Op, ...]:
+    """One of every edit operation."""
+    return (
+        scene.AddWall(0, 0.0, 0.0, 4.0, 0.0, -1, 3, "brick"), scene.MoveWall(2, 1, 2, 3, 4.5),
+        scene.DeleteWall(7), scene.SetWallTextures(1, 1, "a", "b", "c"),
+        scene.SetFlatTextures(0, "floor", "sky"), scene.AddRoom("new", 0, 3, "f", "c", 0.8),
+        scene.RemoveRoom(1), scene.SetHeights(0, -0.5, 4), scene.AddExhibit(1, 2, 0, 0, 1, 1, "p"),
+        scene.MoveExhibit(0, 1, 1, 0, 1.5), scene.RemoveExhibit(0),
+        scene.SetChannel(0, "239.255.9.9", 6000),
+    )  # fmt: skip
+
+
+def scene_seeds() -> tuple[list[bytes], list[bytes]]:
+    """(manifests, update bodies) covering every room field and every edit operation."""
+    data = b"room bytes"
+    ref = scene.ChunkRef(scene.chunk_id(data), len(data), scene.ChunkKind.ROOM, "hall", 2)
+    rooms = (
+        scene.RoomEntry("hall", (0, 0, 4, 4), (1,), scene.ChannelRef("239.255.0.2", 5004),
+                        (ref.id,)),
+        scene.RoomEntry("café", (4, 0, 8.5, 4), (0,), scene.ChannelRef("239.255.0.4", 5010), ()),
+    )  # fmt: skip
+    manifest = scene.Manifest(
+        "demo", 3, rooms, (scene.SpawnPoint(1, 1, 0, 0.5, 0),), (ref,),
+        scene.public_key_hex(SERVER_KEY.public_key()), scene.ChannelRef("239.255.0.1", 5000),
+    )  # fmt: skip
+    updates = [scene.SceneUpdate("demo", 4, 4, edit_ops()), scene.SceneUpdate("demo", 5, 5, ())]
+    manifests = [scene.encode_manifest(manifest), scene.encode_manifest(
+        scene.Manifest("empty", 0, rooms[1:], (), (), manifest.server_key, manifest.update_group)
+    )]  # fmt: skip
+    return manifests, [scene.canonical_update_bytes(u) for u in updates]
+
+
+def update_stream_decoder() -> Callable[[bytes], object]:
+    """The update group's receiver: fragment reassembly across calls, then verify and parse."""
+    reassembler = scene.UpdateReassembler()
+
+    def receive(datagram: bytes) -> object:
+        signed = reassembler.add(datagram)
+        return None if signed is None else scene.decode_update(signed, SERVER_KEY.public_key())
+
+    return receive
+
+
+def text_decoder(decode: Callable[[str], object]) -> Callable[[bytes], object]:
+    """A WebSocket text frame: the transport hands over str, so bytes are decoded first."""
+    return lambda data: decode(data.decode("utf-8", "replace"))
+
+
+def scene_targets() -> list[Target]:
+    manifests, bodies = scene_seeds()
+    public = SERVER_KEY.public_key()
+    signed = [body + SERVER_KEY.sign(body) for body in bodies]
+    big = scene.encode_update(
+        scene.SceneUpdate("demo", 9, 9, (scene.AddRoom("x" * 200, 0, 3, "f", "c", 1),) * 40),
+        SERVER_KEY,
+    )
+    fragments = [f for i, s in enumerate([*signed, big]) for f in scene.fragment_update(s, i)]
+    client = [scene.Hello("demo", (scene.chunk_id(b"x"),)), scene.PoseUpdate(1, 2, 0, 0.5, 1.2, 0)]
+    server_text = [scene.Progress(1, 2, 10, 20), scene.Done(3), scene.Error("no such world")]
+    payload = b"chunk bytes"
+    ref = scene.ChunkRef(scene.chunk_id(payload), len(payload), scene.ChunkKind.EXHIBIT, "poster")
+    server_binary = [scene.Chunk(ref, payload), scene.UpdateFrame(signed[0])]
+    return [
+        Target("scene.manifest", scene.decode_manifest, manifests),
+        Target("scene.update", lambda data: scene.decode_update(data, public), signed),
+        # Re-signing each mutated body gets past the signature, so the parser itself is fuzzed.
+        Target("scene.update.body",
+               lambda body: scene.decode_update(body + SERVER_KEY.sign(body), public), bodies),
+        Target("scene.fragment", scene.decode_fragment, fragments),
+        Target("scene.update.stream", update_stream_decoder(), fragments),
+        Target("scene.client_frame", text_decoder(scene.decode_client_frame),
+               [scene.encode_text_frame(m).encode() for m in client]),
+        Target("scene.server_text", text_decoder(scene.decode_server_frame),
+               [scene.encode_text_frame(m).encode() for m in server_text]),
+        Target("scene.server_binary", scene.decode_server_frame,
+               [scene.encode_binary_frame(m) for m in server_binary]),
+        Target("edits", edit_batch.decode_batch,
+               [edit_batch.encode_batch(edit_ops()), edit_batch.encode_batch(edit_ops()[:1])]),
+    ]  # fmt: skip
+
+
+def session_targets() -> list[Target]:
+    rooms = [sdp.RoomSession("Lobby", "239.255.0.1", 50000),
+             sdp.RoomSession("Café 2", "239.255.3.4", 40010, ttl=0, session_version=7)]  # fmt: skip
+    descriptions = [sdp.room_sdp(room) for room in rooms]
+    packets = [sap.announcement(d, "127.0.0.1") for d in descriptions]
+    packets.append(sap.deletion(descriptions[0], "127.0.0.1"))
+    return [
+        Target("sdp", sdp.parse, descriptions),
+        Target("sdp.room", sdp.room_from_sdp, descriptions),
+        Target("sap", sap.decode, [sap.encode(p) for p in packets]),
+    ]
+
+
+def all_targets() -> list[Target]:
+    return media_targets() + chat_targets() + scene_targets() + session_targets()
+
+
+@contextlib.contextmanager
+def quiet_stderr() -> Iterator[None]:
+    """libjpeg (inside OpenCV) prints a warning per corrupt JPEG straight to fd 2."""
+    saved = os.dup(2)
+    with open(os.devnull, "wb") as null:
+        os.dup2(null.fileno(), 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def run(targets: list[Target], count: int, seed: int) -> float:
@@ -186,11 +307,12 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=1_000_000, help="datagrams in all")
     parser.add_argument("--seed", type=int, default=1996)
     arguments = parser.parse_args()
-    targets = our_targets() + other_targets()
+    targets = all_targets()
     for target in targets:  # seeds must be valid, or the campaign tests nothing
         for seed in target.seeds:
             target.decode(seed)
-    seconds = run(targets, arguments.count, arguments.seed)
+    with quiet_stderr():
+        seconds = run(targets, arguments.count, arguments.seed)
     print(f"{'decoder':<20}{'datagrams':>12}{'rejected':>10}{'escapes':>9}")
     for target in targets:
         rejected = target.rejected / max(target.runs, 1)
@@ -200,7 +322,8 @@ def main() -> None:
     escapes = sum(len(t.escapes) for t in targets)
     print(
         f"fuzz_protocol: {arguments.count:,} mutated datagrams over {len(targets)} decoders, "
-        f"{escapes} escapes, {arguments.count / seconds:,.0f} datagrams/s"
+        f"{escapes} escapes, {arguments.count / seconds:,.0f} datagrams/s, "
+        f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB"
     )
     sys.exit(1 if escapes else 0)
 

@@ -26,6 +26,9 @@ MAX_FRAME_BYTES = 1 << 22
 """A frame larger than this (4 MiB) is dropped rather than buffered."""
 MAX_FRAGMENTS = 4096
 """A frame in more fragments than this is dropped (bounds memory for empty fragments)."""
+LATE_TICKS = 2 * CLOCK_RATE
+"""Packets up to 2 s older than the frame in progress are late; older ones start afresh
+(a sender that restarted its timestamps must not be ignored for half the 32-bit clock)."""
 
 _MAIN_HEADER = struct.Struct(">I4B")
 _RESTART_HEADER = struct.Struct(">HH")
@@ -239,20 +242,25 @@ def _segment(marker: int, body: bytes) -> bytes:
 class JpegDepacketizer:
     """Reassembles one RTP/JPEG stream into JPEG files, a frame per RTP timestamp.
 
-    Frames with a missing fragment are dropped (returned as None), as RFC 2435 suggests.
-    In-band tables sent with length 0 reuse the last tables seen for that Q.
+    A frame's fragments may arrive in any order, its marker packet too: the frame is complete
+    once its fragments tile the scan from offset 0 to the end the marker packet gives. A frame
+    still incomplete when a newer timestamp arrives is dropped, as RFC 2435 suggests; a packet
+    up to LATE_TICKS older than the frame in progress is late, and dropped without disturbing
+    it. In-band tables sent with length 0 reuse the last tables seen for that Q.
     """
 
     def __init__(self) -> None:
         self._timestamp: int | None = None
-        self._fragments: dict[int, JpegFragment] = {}
-        self._size = 0
+        self._completed: int | None = None
+        self._clear()
         self._tables_by_q: dict[int, tuple[bytes, ...]] = {}
         self.dropped_frames = 0
 
     def push(self, packet: RtpPacket) -> bytes | None:
         """Add one RTP packet; returns a whole JPEG when `packet` completes a frame."""
         fragment = decode_fragment(packet.payload)
+        if self._is_late(packet.timestamp):
+            return None
         if packet.timestamp != self._timestamp:
             self._discard_partial()
             self._timestamp = packet.timestamp
@@ -262,38 +270,56 @@ class JpegDepacketizer:
             raise ProtocolError(
                 "jpeg.frame", f"frame exceeds {MAX_FRAME_BYTES} bytes or {MAX_FRAGMENTS} fragments"
             )
+        replaced = self._fragments.get(fragment.offset)
+        self._stored += len(fragment.data) - (len(replaced.data) if replaced else 0)
         self._fragments[fragment.offset] = fragment
-        if not packet.marker:
+        if packet.marker:
+            self._end = fragment.offset + len(fragment.data)
+        # The byte count is a cheap necessary condition; the sort runs once per frame.
+        if self._end is None or self._stored != self._end or self._tiled_length() != self._end:
             return None
         jpeg = self._assemble()
-        self._fragments, self._size, self._timestamp = {}, 0, None
+        self._completed = self._timestamp
+        self._timestamp = None
+        self._clear()
         if jpeg is None:
             self.dropped_frames += 1
         return jpeg
 
+    def _is_late(self, timestamp: int) -> bool:
+        """Is `timestamp` the frame just completed, or a little older than the newest frame?"""
+        newest = self._completed if self._timestamp is None else self._timestamp
+        if newest is None:
+            return False
+        behind = (newest - timestamp) % (1 << 32)
+        return timestamp == self._completed or 0 < behind <= LATE_TICKS
+
     def _discard_partial(self) -> None:
         if self._fragments:
             self.dropped_frames += 1
-        self._fragments, self._size = {}, 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self._fragments, self._end = {}, None
+        self._size = self._stored = 0  # bytes pushed (duplicates too), bytes held
+
+    def _tiled_length(self) -> int:
+        """The scan length if the fragments tile it from 0 with no gap or overlap, else -1."""
+        length = 0
+        for offset in sorted(self._fragments):
+            if offset != length:
+                return -1
+            length += len(self._fragments[offset].data)
+        return length
 
     def _assemble(self) -> bytes | None:
-        first = self._fragments.get(0)
-        if first is None or not self._contiguous():
-            return None
+        first = self._fragments[0]
         tables = self._tables_for(first)
         if tables is None:
             return None
         scan = b"".join(self._fragments[offset].data for offset in sorted(self._fragments))
         trailer = b"" if scan.endswith(b"\xff\xd9") else b"\xff\xd9"
         return jfif_headers(first, tables) + scan + trailer
-
-    def _contiguous(self) -> bool:
-        expected = 0
-        for offset in sorted(self._fragments):
-            if offset != expected:
-                return False
-            expected += len(self._fragments[offset].data)
-        return True
 
     def _tables_for(self, first: JpegFragment) -> tuple[bytes, ...] | None:
         if first.q < 128:

@@ -14,6 +14,9 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+# The codec owns the 4-bit grey scale (0 white, 15 black); the name is the receivers'.
+from protocol.cuseeme import from_luma as grey4_from_luma
+
 
 class FrameSize(Enum):
     """The two CU-SeeMe frame sizes, as (width, height)."""
@@ -32,16 +35,6 @@ class FrameSize(Enum):
 
 class VideoSourceError(RuntimeError):
     """A camera or video file could not be opened or read."""
-
-
-# CU-SeeMe grey: 0 is white and 15 is black; value v displays as luma 255 - 17 v.
-GREY4_FROM_LUMA = np.round((255 - np.arange(256)) / 17).astype(np.uint8)
-LUMA_FROM_GREY4 = (255 - 17 * np.arange(16)).astype(np.uint8)
-
-
-def grey4_from_luma(luma: np.ndarray) -> np.ndarray:
-    """8-bit luma -> CU-SeeMe 4-bit grey (values 0..15, 0 = white)."""
-    return GREY4_FROM_LUMA[luma]
 
 
 def luma_from_bgr(bgr: np.ndarray) -> np.ndarray:

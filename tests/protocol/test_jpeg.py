@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import random
 import struct
 
 import cv2
@@ -114,13 +113,40 @@ def test_packetise_reassemble_round_trip(size, quality, in_band, layout, max_pay
     np.testing.assert_array_equal(jpeg.decode_pixels(rebuilt), jpeg.decode_pixels(original))
 
 
-def test_fragments_out_of_order_within_a_frame() -> None:
-    original = libjpeg(gradient_image(320, 240))
+@given(order=st.permutations(range(len(jpeg.packetize_jpeg(libjpeg(gradient_image()), 300)))))
+def test_fragments_in_any_order_within_a_frame_complete_it(order: list[int]) -> None:
+    """The marker packet may come first: the frame completes with whichever fragment is last."""
+    original = libjpeg(gradient_image())
     packets = send(jpeg.packetize_jpeg(original, max_payload=300))
-    body = packets[:-1]
-    random.Random(4).shuffle(body)
-    rebuilt = reassemble([*body, packets[-1]])
+    depacketizer = JpegDepacketizer()
+    rebuilt = reassemble([packets[i] for i in order], depacketizer)
     np.testing.assert_array_equal(jpeg.decode_pixels(rebuilt), jpeg.decode_pixels(original))
+    assert depacketizer.dropped_frames == 0
+
+
+def test_late_packets_of_an_earlier_frame_are_ignored() -> None:
+    original = libjpeg(gradient_image())
+    depacketizer = JpegDepacketizer()
+    first = send(jpeg.packetize_jpeg(original, max_payload=300), timestamp=0)
+    second = send(jpeg.packetize_jpeg(original, max_payload=300), timestamp=9000)
+    assert reassemble(first[:2] + first[3:], depacketizer) is None  # fragment 2 is late
+    # Frame 2 starts (dropping frame 1); frame 1's straggler and a duplicate of frame 2's
+    # first packet must not disturb it.
+    arrivals = [second[0], first[2], *second[1:-1], second[0], second[-1]]
+    assert reassemble(arrivals, depacketizer) is not None
+    assert reassemble(second[:1], depacketizer) is None  # a late duplicate of a shown frame
+    assert depacketizer.dropped_frames == 1
+
+
+def test_timestamps_restarting_far_back_start_a_new_frame() -> None:
+    """Only a little older is 'late': a sender that restarted its clock is still shown."""
+    original = libjpeg(gradient_image())
+    depacketizer = JpegDepacketizer()
+    restarted = 10 * jpeg.CLOCK_RATE
+    assert reassemble(send(jpeg.packetize_jpeg(original), restarted), depacketizer) is not None
+    assert reassemble(send(jpeg.packetize_jpeg(original), restarted - 1), depacketizer) is None
+    far_back = restarted - jpeg.LATE_TICKS - 1
+    assert reassemble(send(jpeg.packetize_jpeg(original), far_back), depacketizer) is not None
 
 
 def test_lost_fragment_drops_only_that_frame() -> None:
@@ -259,4 +285,4 @@ def test_oversized_frames_are_refused() -> None:
     big = jpeg.JpegFragment(0, 1, 50, 16, 16, bytes(60000)).encode()
     with pytest.raises(ProtocolError, match="bytes"):
         for sequence in range(80):
-            depacketizer.push(rtp.RtpPacket(26, sequence, 5, 1, big))
+            depacketizer.push(rtp.RtpPacket(26, sequence, 18000, 1, big))

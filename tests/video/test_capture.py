@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 
 from client.video.capture import (
-    LUMA_FROM_GREY4,
+    CapturedFrame,
     FrameSize,
     OpenCVSource,
     SyntheticScene,
     SyntheticSource,
     VideoSourceError,
-    grey4_from_luma,
 )
 
 # Uniform grey levels 0, 51, ..., 255 map exactly onto CU-SeeMe values 15, 12, ..., 0.
@@ -91,12 +90,14 @@ def test_absent_camera_gives_a_clear_error() -> None:
 
 
 def test_grey4_follows_the_cu_seeme_display_rule() -> None:
-    # Value v displays as luma 255 - 17 v, so converting that luma back must give v, and any
-    # luma must land on the nearest displayable level.
-    assert np.array_equal(grey4_from_luma(LUMA_FROM_GREY4), np.arange(16))
-    luma = np.arange(256)
-    nearest = np.abs(luma[:, None] - LUMA_FROM_GREY4[None, :].astype(int)).argmin(axis=1)
-    assert np.array_equal(grey4_from_luma(luma.astype(np.uint8)), nearest)
+    # Value v displays as luma 255 - 17 v, so a grey pixel of that luma must capture as v, and
+    # any luma must land on the nearest displayable level.
+    display = 255 - 17 * np.arange(16)
+    luma = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    grey4 = CapturedFrame(np.dstack([luma] * 3)).grey4
+    nearest = np.abs(luma.reshape(-1, 1).astype(int) - display).argmin(axis=1)
+    assert np.array_equal(grey4.ravel(), nearest)
+    assert np.array_equal(grey4.ravel()[display], np.arange(16))
 
 
 def test_synthetic_source_is_deterministic_and_knows_its_truth() -> None:
