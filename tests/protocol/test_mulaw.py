@@ -52,6 +52,16 @@ def test_every_code_survives_decode_then_encode() -> None:
     assert again[0x7F] == 0xFF  # negative zero re-encodes as zero
 
 
+@given(st.binary(max_size=2000))
+def test_any_bytes_decode_one_sample_each(payload: bytes) -> None:
+    """Every byte string is PCMU (the decoder has no error path): one sample per byte, each
+    the G.711 level of its code."""
+    samples = mulaw.decode(payload)
+    assert samples.dtype == np.int16 and samples.shape == (len(payload),)
+    by_code = {code: int(mulaw.decode(bytes([code]))[0]) for code in set(payload)}
+    assert samples.tolist() == [by_code[code] for code in payload]
+
+
 @given(hnp.arrays(np.int16, st.integers(0, 400)))
 def test_round_trip_error_is_within_half_a_step(samples: np.ndarray) -> None:
     x = samples.astype(np.int32)

@@ -12,7 +12,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol import scene
+from protocol import edit_batch, scene
 from protocol.errors import ProtocolError
 
 VECTORS = json.loads((Path(scene.__file__).parent / "vectors" / "scene_update.json").read_text())
@@ -360,3 +360,55 @@ def test_mutated_chunk_frames_raise_only_protocol_error(
     ref = scene.ChunkRef(scene.chunk_id(payload), len(payload), scene.ChunkKind.EXHIBIT, "poster")
     for candidate in mutations(scene.encode_binary_frame(scene.Chunk(ref, payload)), data):
         only_protocol_error(scene.decode_server_frame, candidate)
+
+
+# --- edit batches (the JSON body of POST /worlds/{id}/edits) -----------------------------
+
+
+@given(st.lists(ops, min_size=1, max_size=20).map(tuple))
+def test_edit_batches_round_trip(batch: tuple[scene.Op, ...]) -> None:
+    assert edit_batch.decode_batch(edit_batch.encode_batch(batch)) == batch
+
+
+@pytest.mark.parametrize(
+    ("body", "where"),
+    [
+        (b'{"ops": []}', "0 operations"),
+        (b'{"ops": [{"op": "DeleteWall", "wall": 1}], "x": 1}', 'expected {"ops"'),
+        (b'{"ops": [{"op": "Explode", "wall": 1}]}', "unknown op"),
+        (b'{"ops": [{"op": "DeleteWall"}]}', "missing"),
+        (b'{"ops": [{"op": "DeleteWall", "wall": 1, "why": 2}]}', "unknown"),
+        (b'{"ops": [{"op": "DeleteWall", "wall": -2}]}', "ops\\[0\\]"),
+        (b'{"ops": [{"op": "MoveWall", "wall": 1, "x0": NaN, "y0": 0, "x1": 0, "y1": 0}]}',
+         "ops\\[0\\]"),
+        (b'{"ops": [{"op": "SetChannel", "room": 0, "group": "10.0.0.1", "port": 5000}]}',
+         "multicast"),
+        (b'{"ops": [7]}', "naming the operation"),
+        (b"[" * 100_000, "not JSON"),
+        (b"\xff\xfe", "not JSON"),
+    ],
+)  # fmt: skip
+def test_edit_batch_decoding_is_strict(body: bytes, where: str) -> None:
+    with pytest.raises(ProtocolError, match=where):
+        edit_batch.decode_batch(body)
+
+
+def test_edit_batches_are_bounded() -> None:
+    too_many = edit_batch.encode_batch((scene.DeleteWall(1),) * (scene.MAX_OPS + 1))
+    with pytest.raises(ProtocolError, match="operations"):
+        edit_batch.decode_batch(too_many)
+    with pytest.raises(ProtocolError, match="at most"):
+        edit_batch.decode_batch(b" " * (edit_batch.MAX_BATCH_BYTES + 1))
+
+
+@given(data=st.binary(max_size=600))
+def test_random_edit_bodies_raise_only_protocol_error(data: bytes, only_protocol_error) -> None:
+    only_protocol_error(edit_batch.decode_batch, data)
+
+
+@given(batch=st.lists(ops, min_size=1, max_size=8), data=st.data())
+def test_mutated_edit_batches_raise_only_protocol_error(
+    batch, data, only_protocol_error, mutations
+) -> None:
+    for candidate in mutations(edit_batch.encode_batch(batch), data):
+        only_protocol_error(edit_batch.decode_batch, candidate)
