@@ -107,6 +107,7 @@ class ScriptRunner:
         self.script = script
         self.index = 0
         self._started: float | None = None
+        self._budget = 0.0  # seconds the current goto may take, fixed when it starts
 
     @property
     def done(self) -> bool:
@@ -118,6 +119,7 @@ class ScriptRunner:
             action = self.script.steps[self.index]
             if self._started is None:
                 self._started = now
+                self._budget = _goto_budget(action, session)
             if not self._perform(action, session, now):
                 return
             self.index += 1
@@ -147,9 +149,17 @@ class ScriptRunner:
                     return True
                 session.yaw = math.atan2(y - session.y, x - session.x)
                 session.motion.forward = min(1.0, distance / 0.5)
-                budget = distance / session.config.walk_speed + STUCK_S
-                return now - self._started > max(budget, STUCK_S * 4)
+                return now - self._started > self._budget
         return True
+
+
+def _goto_budget(action: Action, session: Session) -> float:
+    """Time to walk the whole way from where the goto starts, and then some: measured from
+    the start, not from where the walker is now, or a long walk gives up half way."""
+    if not isinstance(action, Goto):
+        return 0.0
+    distance = math.hypot(action.x - session.x, action.y - session.y)
+    return max(distance / session.config.walk_speed + STUCK_S, STUCK_S * 4)
 
 
 def _nearest(session: Session, now: float) -> tuple[float, float] | None:
