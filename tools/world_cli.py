@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "convert",
     "map",
     "export",
+    "import_mesh",
     "render",
     "flythrough",
 )

@@ -11,6 +11,7 @@ manifold3d's boolean difference; portals need none, they are open already. Each 
 is a slab of `thickness` below its floor and its ceiling one above its ceiling, whose inner
 face is the room's earcut triangulation, the same triangles the USD geometry layer holds.
 
+GLB files are turned to glTF's +y up; OBJ, STL and 3MF keep our z up (3MF's own convention).
 Scene layout: one node per room, named as the room's USD prim, holding `wall<W>_<part>`,
 `floor` and `ceiling` meshes; one PBR material per texture, its image in the GLB. Texture
 coordinates are box-mapped in metres at TEXELS_PER_METRE (the renderer's density).
@@ -251,8 +252,17 @@ def write_scene(scene: trimesh.Scene, output: Path) -> None:
             (output.parent / name).write_bytes(data)
     elif suffix == ".stl":
         output.write_bytes(trimesh.exchange.stl.export_stl(scene.to_mesh()))
+    elif suffix == ".glb":
+        output.write_bytes(y_up(scene).export(file_type="glb"))
     else:
         output.write_bytes(scene.export(file_type=suffix[1:]))
+
+
+def y_up(scene: trimesh.Scene) -> trimesh.Scene:
+    """The scene turned so that our z-up is glTF's +y up (and our +y its -z)."""
+    turned = scene.copy()
+    turned.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    return turned
 
 
 def load_export(data: bytes, file_type: str) -> trimesh.Scene:

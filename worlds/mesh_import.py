@@ -69,7 +69,8 @@ class NoteKind(enum.StrEnum):
     WINDOW = "opening with a sill kept closed (window)"
     LONE_DOORWAY = "doorway touching no room dropped"
     HEIGHTS_DISAGREE = "floor or ceiling heights disagree inside a room"
-    NO_FLOOR = "no floor below a room"
+    NO_FLOOR = "free region with no floor below dropped"
+    TALL_ROOM = "upper part of a lower storey's room dropped"
     NO_CEILING = "no ceiling above a room"
     STOREY_EMPTY = "level without rooms dropped"
     STOREY_OFFSET = "storey laid beside the others"
@@ -157,13 +158,15 @@ def model_of(meshes: Sequence[trimesh.Trimesh], scale: float = 1.0, up: str = "z
         points = np.column_stack([points[:, 0], -points[:, 2], points[:, 1]])
     label = np.repeat(np.arange(len(bodies)), [len(b.faces) for b in bodies])
     mesh = trimesh.Trimesh(points, joined.faces, process=False)
-    void = np.array([b.is_watertight and b.volume < 0 for b in bodies])
+    with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's centre of a flat body
+        void = np.array([b.is_watertight and b.volume < 0 for b in bodies])
     return Model(mesh, label, void)
 
 
 def _bodies(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     mesh = trimesh.Trimesh(mesh.vertices, mesh.faces)  # welded: texture seams do not split
-    return list(mesh.split(only_watertight=False)) or [mesh]
+    # No repair: trimesh would fill holes silently, and every repair here is reported.
+    return list(mesh.split(only_watertight=False, repair=False)) or [mesh]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,9 +254,13 @@ def material(model: Model, z: float, cleanup: _Cleanup) -> shapely.Geometry:
         (body_area(part, int(bodies[s]), cleanup), model.void[bodies[s]])
         for s, part in zip(starts, np.split(segments, starts[1:]), strict=True)
     ]
-    solid = shapely.union_all([area for area, void in areas if not void])
+    solids = [area for area, void in areas if not void and not area.is_empty]
     cavities = shapely.union_all([area for area, void in areas if void])
-    return shapely.set_precision(shapely.difference(solid, cavities), GRID)
+    # A body standing inside a cavity (a pillar, furniture) is solid again.
+    around = cavities.buffer(GRID)
+    inside = [a for a in solids if around.covers(a)]
+    solid = shapely.union_all([shapely.difference(shapely.union_all(solids), cavities), *inside])
+    return shapely.set_precision(solid, GRID)
 
 
 def _cleanup_notes(cleanup: _Cleanup, storey: int, z: float) -> list[Note]:
@@ -354,22 +361,37 @@ def _where(polygon: shapely.Geometry) -> tuple[float, float]:
     return (float(x), float(y))
 
 
-def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Region:
-    heights = _heights(model, polygon, z)
+def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Region | None:
+    """The region with its heights, or None (noted) where there is no floor below it."""
+    heights, where = _heights(model, polygon, z), _where(polygon)
+    if heights.floor is None:
+        cut.notes.append(Note(NoteKind.NO_FLOOR, cut.storey, name, 1, where))
+        return None
     if heights.spread > HEIGHT_AGREEMENT:
         detail = f"{name}: samples span {heights.spread:.2f} m, the median is used"
-        cut.notes.append(Note(NoteKind.HEIGHTS_DISAGREE, cut.storey, detail, 1, _where(polygon)))
-    floor, ceiling = heights.floor, heights.ceiling
-    if floor is None:
-        floor = cut.level
-        cut.notes.append(Note(NoteKind.NO_FLOOR, cut.storey, name, 1, _where(polygon)))
+        cut.notes.append(Note(NoteKind.HEIGHTS_DISAGREE, cut.storey, detail, 1, where))
+    ceiling = heights.ceiling
     if ceiling is None:
         ceiling = cut.closed_z + 1.0
-        cut.notes.append(Note(NoteKind.NO_CEILING, cut.storey, name, 1, _where(polygon)))
-    return _Region(name, polygon, floor, ceiling)
+        cut.notes.append(Note(NoteKind.NO_CEILING, cut.storey, name, 1, where))
+    return _Region(name, polygon, heights.floor, ceiling)
 
 
-def _cut_storey(model: Model, cut: _StoreyCut) -> None:
+def _free_regions(cut: _StoreyCut, frame, high) -> list[shapely.Polygon]:
+    """The enclosed free regions of the closed cut large enough for a room."""
+    regions = []
+    for region in shapely.get_parts(frame.difference(high)):
+        if region.intersects(frame.exterior):
+            continue  # the outside
+        if region.area < MIN_ROOM_AREA:
+            detail = f"{region.area:.3f} m²"
+            cut.notes.append(Note(NoteKind.POCKET, cut.storey, detail, 1, _where(region)))
+            continue
+        regions.append(region)
+    return regions
+
+
+def _cut_storey(model: Model, cut: _StoreyCut, lowest: bool) -> None:
     high_cleanup, low_cleanup = _Cleanup(), _Cleanup()
     high = material(model, cut.closed_z, high_cleanup)
     low = material(model, cut.door_z, low_cleanup)
@@ -379,34 +401,36 @@ def _cut_storey(model: Model, cut: _StoreyCut) -> None:
         return
     cut.extent = high.bounds
     frame = shapely.box(*high.bounds).buffer(1.0, join_style="mitre")
-    rooms = []
-    for region in shapely.get_parts(frame.difference(high)):
-        if region.intersects(frame.exterior):
-            continue  # the outside
-        if region.area < MIN_ROOM_AREA:
-            detail = f"{region.area:.3f} m²"
-            cut.notes.append(Note(NoteKind.POCKET, cut.storey, detail, 1, _where(region)))
+    for polygon in _free_regions(cut, frame, high):
+        region = _region(model, cut, f"storey{cut.storey}_room{cut.rooms}", polygon, cut.closed_z)
+        if region is None:
             continue
-        rooms.append(region)
-    cut.rooms = len(rooms)
-    cut.regions += [
-        _region(model, cut, f"storey{cut.storey}_room{i}", room, cut.closed_z)
-        for i, room in enumerate(rooms)
-    ]
+        if not lowest and region.floor < cut.level - SILL_HEIGHT:
+            detail = f"{region.name}: its floor is at {region.floor:.2f} m"
+            cut.notes.append(Note(NoteKind.TALL_ROOM, cut.storey, detail, 1, _where(polygon)))
+            continue
+        cut.regions.append(region)
+        cut.rooms += 1
+    rooms = list(cut.regions)
     doorways = shapely.get_parts(shapely.intersection(frame.difference(low), high))
     for i, doorway in enumerate(d for d in doorways if d.area >= MIN_DOORWAY_AREA):
         _add_doorway(model, cut, f"storey{cut.storey}_door{i}", doorway, rooms)
 
 
 def _add_doorway(model: Model, cut: _StoreyCut, name: str, doorway, rooms) -> None:
-    touching = [r for r in rooms if doorway.boundary.intersection(r.boundary).length > 10 * GRID]
+    touching = [
+        r for r in rooms if doorway.boundary.intersection(r.polygon.boundary).length > 10 * GRID
+    ]
     where = _where(doorway)
     if not touching:
         cut.notes.append(Note(NoteKind.LONE_DOORWAY, cut.storey, name, 1, where))
         return
     region = _region(model, cut, name, doorway, cut.door_z)
-    if region.floor - cut.level > SILL_HEIGHT:
-        detail = f"{name}: sill {region.floor - cut.level:.2f} m above the floor"
+    if region is None:
+        return
+    sill = region.floor - max(r.floor for r in touching)
+    if sill > SILL_HEIGHT:
+        detail = f"{name}: sill {sill:.2f} m above the floor beside it"
         cut.notes.append(Note(NoteKind.WINDOW, cut.storey, detail, 1, where))
         return
     if len(touching) == 1:
@@ -462,7 +486,7 @@ def import_model(
     for cut in cuts:
         if progress:
             progress(f"cutting storey {cut.storey} at {cut.level:.2f} m", cut.storey, len(cuts))
-        _cut_storey(model, cut)
+        _cut_storey(model, cut, lowest=cut is cuts[0])
     kept = [c for c in cuts if c.rooms]
     notes = [n for c in cuts for n in c.notes]
     notes += [

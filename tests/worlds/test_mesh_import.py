@@ -1,0 +1,256 @@
+"""worlds.mesh_import and `cuvr-world import-mesh` on buildings made here with manifold3d (the
+expected rooms and walls come from the boxes that made them) and on a real scan nobody here
+made."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import manifold3d
+import numpy as np
+import pytest
+import shapely
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tools.world_cli import main
+from worlds import mesh_import
+from worlds.geometry import room_polygons
+from worlds.mesh_import import NoteKind
+from worlds.model import NO_INDEX, World
+from worlds.usd_store import load_world
+from worlds.validate import has_errors
+
+WALL = 0.2  # metres of wall between and around rooms
+SLAB = 0.3  # metres of floor between storeys
+HEIGHT = 3.0  # metres from floor to ceiling
+# Real models from Debian's opencv-doc: a range scan (open surfaces) and the Stanford bunny.
+OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples")
+SCAN = OPENCV_DATA / "surface_matching" / "data" / "rs1_normals.ply"
+BUNNY = OPENCV_DATA / "viz" / "data" / "bunny.ply"
+
+
+def box(x0: float, y0: float, z0: float, x1: float, y1: float, z1: float) -> manifold3d.Manifold:
+    return manifold3d.Manifold.cube((x1 - x0, y1 - y0, z1 - z0)).translate((x0, y0, z0))
+
+
+def cavity(plan: shapely.Polygon, z0: float, z1: float) -> manifold3d.Manifold:
+    """The free space of a room: its plan extruded from its floor to its ceiling."""
+    ring = shapely.orient_polygons(plan).exterior  # manifold3d wants outlines anticlockwise
+    section = manifold3d.CrossSection([np.asarray(ring.coords)[:-1]])
+    return section.extrude(z1 - z0).translate((0.0, 0.0, z0))
+
+
+def building(storeys: list[list[shapely.Polygon]], cuts: list[manifold3d.Manifold]):
+    """A block around the rooms of each storey (storey k's floor at k (HEIGHT + SLAB)), minus
+    the rooms and the cut-outs, as a trimesh."""
+    plans = shapely.union_all([p for rooms in storeys for p in rooms])
+    x0, y0, x1, y1 = plans.bounds
+    top = len(storeys) * (HEIGHT + SLAB)
+    solid = box(x0 - WALL, y0 - WALL, -SLAB, x1 + WALL, y1 + WALL, top - SLAB + WALL)
+    for k, rooms in enumerate(storeys):
+        level = k * (HEIGHT + SLAB)
+        for plan in rooms:
+            solid = solid - cavity(plan, level, level + HEIGHT)
+    for cut in cuts:
+        solid = solid - cut
+    mesh = solid.to_mesh()
+    return trimesh.Trimesh(mesh.vert_properties[:, :3], mesh.tri_verts)
+
+
+def rect(x0: float, y0: float, x1: float, y1: float) -> shapely.Polygon:
+    return shapely.box(x0, y0, x1, y1)
+
+
+def lines(world: World, which: np.ndarray) -> shapely.MultiLineString:
+    start, end = world.wall_points()
+    return shapely.union_all(shapely.linestrings(np.stack([start[which], end[which]], axis=1)))
+
+
+def assert_same_lines(found: shapely.Geometry, expected: shapely.Geometry, tol=2e-3) -> None:
+    assert found.length == pytest.approx(expected.length, abs=10 * tol)
+    assert shapely.hausdorff_distance(found, expected) < tol
+
+
+def assert_same_area(found: shapely.Geometry, expected: shapely.Geometry, tol=1e-3) -> None:
+    assert shapely.symmetric_difference(found, expected).area < tol * max(expected.length, 1.0)
+
+
+def rooms_named(world: World, part: str) -> list[int]:
+    return [i for i, name in enumerate(world.room_names) if part in name]
+
+
+def plan_of(world: World, rooms: list[int], offset: float = 0.0) -> shapely.Geometry:
+    polygons = room_polygons(world)
+    return shapely.affinity.translate(shapely.union_all([polygons[i] for i in rooms]), -offset)
+
+
+def test_two_rooms_and_the_door_cut_between_them():
+    left, right = rect(0, 0, 3.9, 4), rect(3.9 + WALL, 0, 8, 4)
+    door = box(3.8, 1.5, 0, 4.2, 2.4, 2.0)
+    result = mesh_import.import_model(mesh_import.model_of([building([[left, right]], [door])]))
+    world = result.world
+    assert not has_errors(result.findings)
+    assert [s.rooms for s in result.storeys] == [2] and [s.doorways for s in result.storeys] == [1]
+    rooms, doorways = rooms_named(world, "_room"), rooms_named(world, "_door")
+    found = sorted((room_polygons(world)[i] for i in rooms), key=lambda p: p.bounds[0])
+    for polygon, expected in zip(found, (left, right), strict=True):
+        assert_same_area(polygon, expected)
+    assert_same_area(plan_of(world, doorways), rect(3.9, 1.5, 3.9 + WALL, 2.4))
+    np.testing.assert_allclose(world.rooms["floor"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(world.rooms["ceiling"][rooms], HEIGHT, atol=1e-6)
+    np.testing.assert_allclose(world.rooms["ceiling"][doorways], 2.0, atol=1e-6)
+    # The portals are the door's two faces; every other wall lies on the rooms' outline.
+    portal = world.walls["back"] != NO_INDEX
+    faces = shapely.MultiLineString([[(x, 1.5), (x, 2.4)] for x in (3.9, 3.9 + WALL)])
+    assert_same_lines(lines(world, portal), faces)
+    outline = shapely.union_all([left, right, rect(3.9, 1.5, 3.9 + WALL, 2.4)]).boundary
+    assert_same_lines(lines(world, ~portal), outline)
+
+
+def test_an_l_shaped_room_with_a_pillar_comes_back_with_its_hole():
+    ell = shapely.union_all([rect(0, 0, 6, 2.5), rect(0, 0, 2.5, 5)])
+    pillar = rect(1.0, 1.0, 1.4, 1.4)
+    mesh = building([[ell]], [])
+    mesh = trimesh.util.concatenate([mesh, trimesh.creation.box(bounds=[[1, 1, 0], [1.4, 1.4, 3]])])
+    result = mesh_import.import_model(mesh_import.model_of([mesh]))
+    (polygon,) = room_polygons(result.world)
+    expected = ell.difference(pillar)
+    assert_same_area(polygon, expected)
+    assert len(polygon.interiors) == 1
+    assert_same_lines(
+        lines(result.world, np.ones(len(result.world.walls), bool)), expected.boundary
+    )
+    # Six sides of the L and four of the pillar, collinear cut pieces joined.
+    assert len(result.world.walls) == 10
+
+
+def test_storeys_are_found_and_laid_side_by_side():
+    ground = [rect(0, 0, 3.9, 4), rect(3.9 + WALL, 0, 8, 4)]
+    upper = [shapely.union_all([rect(0, 0, 8, 1.5), rect(0, 0, 1.5, 4)]), rect(1.7, 1.7, 8, 4)]
+    stair_hall_door = box(1.2, 1.4, HEIGHT + SLAB, 1.8, 1.8, HEIGHT + SLAB + 2.0)
+    result = mesh_import.import_model(
+        mesh_import.model_of([building([ground, upper], [stair_hall_door])])
+    )
+    levels = [s.level for s in result.storeys]
+    np.testing.assert_allclose(levels, [0.0, HEIGHT + SLAB], atol=1e-6)
+    # The roof is a level too, with no room: dropped and said so.
+    assert any(n.kind is NoteKind.STOREY_EMPTY for n in result.notes)
+    world = result.world
+    for k, (storey, plans) in enumerate(zip(result.storeys, (ground, upper), strict=True)):
+        rooms = rooms_named(world, f"storey{k}_room")
+        assert storey.rooms == len(plans) == len(rooms)
+        assert_same_area(plan_of(world, rooms, storey.offset), shapely.union_all(plans))
+        np.testing.assert_allclose(world.rooms["floor"][rooms], storey.level, atol=1e-6)
+    assert result.storeys[1].offset >= 8 + mesh_import.STOREY_GAP
+    assert [s.doorways for s in result.storeys] == [0, 1]
+    offsets = [n for n in result.notes if n.kind is NoteKind.STOREY_OFFSET]
+    assert [n.storey for n in offsets] == [1]
+
+
+def test_exterior_doors_and_windows_are_told_apart_by_their_sill():
+    room = rect(0, 0, 5, 4)
+    door = box(1, -0.5, 0, 2, 0.5, 2.0)  # in the south wall, from the floor
+    window = box(4.5, 1.5, 0.9, 5.5, 2.5, 2.0)  # in the east wall, 0.9 m up
+    result = mesh_import.import_model(mesh_import.model_of([building([[room]], [door, window])]))
+    kinds = [n.kind for n in result.notes]
+    assert kinds.count(NoteKind.EXTERIOR_DOOR) == 1 and kinds.count(NoteKind.WINDOW) == 1
+    window_note = next(n for n in result.notes if n.kind is NoteKind.WINDOW)
+    assert window_note.location[0] == pytest.approx(5 + WALL / 2, abs=0.05)
+    (doorway,) = rooms_named(result.world, "_door")
+    assert_same_area(room_polygons(result.world)[doorway], rect(1, -WALL, 2, 0))
+
+
+def test_an_open_body_is_dropped_and_reported_where_it_was():
+    room = rect(0, 0, 5, 4)
+    shelf = trimesh.creation.box(bounds=[[3, 2, 0], [4, 3, 2.5]])
+    west = shelf.face_normals[:, 0] < -0.5
+    shelf = trimesh.Trimesh(shelf.vertices, shelf.faces[~west])  # no west side: not closed
+    result = mesh_import.import_model(mesh_import.model_of([building([[room]], []), shelf]))
+    dropped = [n for n in result.notes if n.kind is NoteKind.OPEN_CUT]
+    assert dropped, result.notes
+    for note in dropped:
+        assert shapely.Point(note.location).distance(rect(3, 2, 4, 3)) < 0.01
+    # The room is still there, whole: the open shelf did not cut into it.
+    (polygon,) = room_polygons(result.world)
+    assert_same_area(polygon, room)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    width=st.floats(1.5, 8.0),
+    depth=st.floats(1.5, 8.0),
+    split=st.floats(0.3, 0.7),
+    door_at=st.floats(0.1, 0.9),
+)
+def test_random_two_room_buildings_come_back(width, depth, split, door_at):
+    middle = width * split
+    left, right = rect(0, 0, middle, depth), rect(middle + WALL, 0, width + WALL, depth)
+    y = 0.2 + door_at * (depth - 1.2)
+    door = box(middle - 0.1, y, 0, middle + WALL + 0.1, y + 0.8, 2.0)
+    result = mesh_import.import_model(mesh_import.model_of([building([[left, right]], [door])]))
+    rooms = rooms_named(result.world, "_room")
+    assert len(rooms) == 2 and len(rooms_named(result.world, "_door")) == 1
+    assert_same_area(plan_of(result.world, rooms), shapely.union_all([left, right]))
+    assert not has_errors(result.findings)
+
+
+def test_import_mesh_command_reads_a_y_up_glb_and_writes_the_world(tmp_path, capsys):
+    left, right = rect(0, 0, 3.9, 4), rect(3.9 + WALL, 0, 8, 4)
+    mesh = building([[left, right]], [box(3.8, 1.5, 0, 4.2, 2.4, 2.0)])
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # y up
+    model, output = tmp_path / "house.glb", tmp_path / "house.usda"
+    model.write_bytes(trimesh.Scene(mesh).export(file_type="glb"))
+    assert main(["import-mesh", str(model), "-o", str(output)]) == 0
+    out = capsys.readouterr().out
+    assert "1 storeys, 3 rooms" in out
+    world = load_world(output)
+    rooms = rooms_named(world, "_room")
+    assert_same_area(plan_of(world, rooms), shapely.union_all([left, right]))
+
+
+def test_progress_is_reported_for_each_step(tmp_path):
+    model = tmp_path / "house.stl"
+    building([[rect(0, 0, 4, 4)]], []).export(model)
+    steps = []
+    mesh_import.import_mesh(model, progress=lambda step, done, total: steps.append(step))
+    assert steps[0].startswith("reading") and steps[-1] == "building the world"
+    assert any(step.startswith("cutting storey 0") for step in steps)
+
+
+def test_bad_models_exit_2_with_one_line(tmp_path, capsys):
+    (tmp_path / "junk.glb").write_bytes(b"not a model at all")
+    solid = tmp_path / "solid.stl"
+    trimesh.creation.box(extents=(2, 2, 2)).export(solid)
+    assert main(["import-mesh", str(tmp_path / "junk.glb"), "-o", str(tmp_path / "a.usda")]) == 2
+    assert main(["import-mesh", str(tmp_path / "none.obj"), "-o", str(tmp_path / "a.usda")]) == 2
+    assert main(["import-mesh", str(solid), "-o", str(tmp_path / "a.usda")]) == 2
+    assert main(["import-mesh", str(solid), "-o", str(tmp_path / "a.fbx")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 4
+    assert "junk.glb" in lines[0] and "none.obj" in lines[1] and "no enclosed room" in lines[2]
+    assert "a.fbx" in lines[3]
+
+
+@pytest.mark.skipif(not SCAN.exists(), reason=f"{SCAN} is absent (Debian package opencv-doc)")
+def test_a_real_open_scan_imports_as_far_as_it_can_and_says_what_it_dropped(tmp_path, capsys):
+    """No package here ships a building; this range scan (read at one metre per unit) is the
+    real model at hand: mostly open surfaces, which the import drops piece by piece."""
+    output = tmp_path / "scan.usda"
+    code = main(["import-mesh", str(SCAN), "-o", str(output), "-v"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    world = load_world(output)
+    assert len(world.rooms) >= 1
+    notes = [line for line in out.splitlines() if line.startswith("  storey 0: ")]
+    dropped = [line for line in notes if str(NoteKind.OPEN_CUT) in line]
+    assert dropped and all(" at (" in line for line in dropped)
+    assert str(NoteKind.STOREY_EMPTY) in out
+
+
+@pytest.mark.skipif(not BUNNY.exists(), reason=f"{BUNNY} is absent (Debian package opencv-doc)")
+def test_a_real_model_that_is_no_building_is_refused_in_one_line(tmp_path, capsys):
+    assert main(["import-mesh", str(BUNNY), "-o", str(tmp_path / "bunny.usda")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "bunny" in line and "no enclosed room" in line and "levels tried" in line
