@@ -414,10 +414,16 @@ class Session:
                           group=who.group if who else "")  # fmt: skip
             elif isinstance(event, Renamed):
                 self._log(now, "participant-named", room=room, ssrc=event.ssrc, name=event.name)
+                self._name_chat(event)
             elif isinstance(event, Left):
                 self.mixer.forget(event.slot)
                 self._log(now, "participant-left", ssrc=event.ssrc, name=event.name,
                           text=event.reason)  # fmt: skip
+
+    def _name_chat(self, renamed: Renamed) -> None:
+        """Lines heard before the sender's RTCP NAME carry its SSRC: now they carry the name."""
+        unnamed = f"{renamed.ssrc:08x}"
+        self.chat_log = [(renamed.name if n == unnamed else n, t) for n, t in self.chat_log]
 
     def _room_of(self, who: Participant, now: float) -> int:
         if who.remote_pose is not None and self.compiled is not None:

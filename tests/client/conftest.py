@@ -1,0 +1,133 @@
+"""Real processes on loopback for the client's end-to-end tests: one scene server per module
+hosting a small world per test (each on its own multicast groups), and headless clients.
+
+The test worlds are two rooms side by side, `west` (0..10 x 0..6) and `east` (10..30 x 0..6),
+joined by a portal at x = 10, with a cylinder for pose-less participants in `east`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from tools.demo import free_port, wait_for_server
+from worlds.builder import RoomSpec, build_world, cylinder, spawn
+from worlds.model import World
+from worlds.usd_store import save_world
+
+REPO = Path(__file__).resolve().parents[2]
+MCAST_RANGE = "239.255.224.0/20"
+EDITOR = "client-test-editor"
+WORLDS = ("hop", "view", "voice", "chat", "edit", "ui", "poseless", "bench")
+
+
+def two_rooms(name: str, block: int) -> World:
+    rooms = [
+        RoomSpec("west", [(0, 0), (10, 0), (10, 6), (0, 6)]),
+        RoomSpec("east", [(10, 0), (30, 0), (30, 6), (10, 6)], wall_tex="brick"),
+    ]
+    things = [spawn(3, 3, 0.0), spawn(22, 3, math.pi), cylinder(26, 3, facets=6, speed=0.0)]
+    return build_world(rooms, things, name=name, base_group=f"239.255.{224 + block}.0")
+
+
+@dataclass
+class Server:
+    process: subprocess.Popen
+    url: str
+
+    def manifest(self, world: str) -> dict:
+        with urllib.request.urlopen(f"{self.url}/worlds/{world}", timeout=5) as reply:
+            return json.load(reply)
+
+    def post_edit(self, world: str, body: bytes) -> dict:
+        request = urllib.request.Request(
+            f"{self.url}/worlds/{world}/edits", data=body, method="POST",
+            headers={"Authorization": f"Bearer {EDITOR}", "Content-Type": "application/json"},
+        )  # fmt: skip
+        with urllib.request.urlopen(request, timeout=5) as reply:
+            return json.load(reply)
+
+
+def server_command(worlds: Path, state: Path, port: int) -> list[str]:
+    return [sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds), "--state",
+            str(state), "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
+            "--mcast-range", MCAST_RANGE, "--token", f"{EDITOR}:editor"]  # fmt: skip
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    folder = tmp_path_factory.mktemp("client-worlds")
+    for block, name in enumerate(WORLDS):
+        save_world(two_rooms(name, block), folder / "worlds" / f"{name}.usda")
+    port = free_port()
+    log = folder / "server.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(server_command(folder / "worlds", folder / "state.sqlite", port),
+                                   cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                   start_new_session=True)  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_for_server(url, process, log)
+        yield Server(process, url)
+    finally:
+        stop(process)
+
+
+@dataclass
+class Client:
+    process: subprocess.Popen
+    events: Path
+    log: Path
+
+    def finish(self, timeout: float = 60) -> str:
+        self.process.wait(timeout=timeout)
+        output = self.log.read_text()
+        assert self.process.returncode == 0, output[-2000:]
+        return output
+
+    def read_events(self) -> list[dict]:
+        return [json.loads(line) for line in self.events.read_text().splitlines()]
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator:
+    """Start `cuvr-client --headless` with a script; stopped at the end of the test."""
+    started: list[subprocess.Popen] = []
+
+    def start(url: str, world: str, name: str, steps: list[dict], *extra: str,
+              prefix: tuple[str, ...] = ()) -> Client:  # fmt: skip
+        script = tmp_path / f"{name}.json"
+        script.write_text(json.dumps({"steps": steps}))
+        events, log = tmp_path / f"{name}.jsonl", tmp_path / f"{name}.log"
+        command = [*prefix, sys.executable, "-m", "tools.client_cli", "--server", url,
+                   "--world", world, "--name", name, "--headless", "--script", str(script),
+                   "--events", str(events), "--size", "160x120", *extra]  # fmt: skip
+        with log.open("wb") as out:
+            process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                       start_new_session=True)  # fmt: skip
+        started.append(process)
+        return Client(process, events, log)
+
+    yield start
+    for process in started:
+        stop(process)

@@ -1,0 +1,234 @@
+"""The client end to end: real scene server, real headless clients, real multicast on loopback.
+
+Expectations come from the geometry, not from running the client: a pinhole camera gives the
+screen column a pose implies, the paper's pan law gives which ear a voice belongs in.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import shutil
+import subprocess
+import time
+import wave
+
+import numpy as np
+import pytest
+
+from client.audio.devices import read_wav
+from client.session import Session, SessionConfig
+from protocol import rtp
+from protocol.chat import is_chat
+from protocol.edit_batch import encode_batch
+from protocol.multicast import join, open_receiver
+from protocol.scene import SetHeights
+
+pytestmark = pytest.mark.slow
+ALSA_VOICE = "/usr/share/sounds/alsa/Front_Center.wav"
+WIDTH, HEIGHT = 640, 480
+
+
+def _in_process(url: str, world: str, name: str = "bob") -> Session:
+    session = Session(SessionConfig(url, world, name, WIDTH, HEIGHT))
+    session.connect(time.monotonic)
+    return session
+
+
+def _run_until(session: Session, done, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        session.step(time.monotonic())
+        if done():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _kinds(events: list[dict], kind: str) -> list[dict]:
+    return [e for e in events if e["kind"] == kind]
+
+
+def test_walking_into_the_next_room_hops_groups(server, client) -> None:
+    west = server.manifest("hop")["rooms"][0]["channel"]
+    watch = open_receiver(west["port"] + 4)
+    join(watch, west["group"])
+    steps = [{"wait": 1}, {"goto": [18, 3]}, {"wait": 2}]
+    ada = client(server.url, "hop", "ada", steps, "--synthetic", "1", "--no-audio",
+                 "--radius", "4")  # fmt: skip
+    heard: list[float] = []
+    while ada.process.poll() is None:
+        if select.select([watch], [], [], 0.1)[0]:
+            data = watch.recv(65536)
+            if not is_chat(data) and rtp.decode_rtp(data).payload_type == 97:
+                heard.append(time.monotonic())
+    ada.finish()
+    watch.close()
+    events = ada.read_events()
+    entered = _kinds(events, "entered-room")
+    assert [e["room"] for e in entered] == [1]
+    crossed = entered[0]["time"]
+    joined = {e["room"]: e["time"] for e in _kinds(events, "joined-group")}
+    left = {e["room"]: e["time"] for e in _kinds(events, "left-group")}
+    assert joined[0] < joined[1] < crossed, "east's group is joined before the doorway"
+    assert crossed < left[0], "west's group is left after crossing, not before"
+    # Monotonic clocks are system-wide, so the client's event times compare with ours.
+    assert any(t < crossed for t in heard), "ada's poses were on west's group while there"
+    assert not [t for t in heard if t > crossed + 0.5], "ada still sends to west's group"
+
+
+def _pinhole_column(session: Session, x: float, y: float) -> float:
+    """Column of a point for a 90-degree camera: right = forward rotated clockwise."""
+    fx, fy = math.cos(session.yaw), math.sin(session.yaw)
+    ahead = (x - session.x) * fx + (y - session.y) * fy
+    right = (x - session.x) * fy - (y - session.y) * fx
+    return WIDTH / 2 + (WIDTH / 2) * right / ahead
+
+
+def test_video_plane_is_drawn_where_the_pose_says_and_cut_out(server, client) -> None:
+    steps = [{"goto": [7, 4]}, {"face": 180}, {"wait": 30}]
+    client(server.url, "view", "ada", steps, "--spawn", "1", "--synthetic", "1", "--segment",
+           "--no-audio")  # fmt: skip
+    bob = _in_process(server.url, "view")
+    try:
+
+        def ada_still() -> bool:
+            people = list(bob.table.participants.values())
+            return bool(people) and people[0].frame is not None and people[0].has_pose and (
+                math.dist(people[0].position(time.monotonic())[:2], (7, 4)) < 0.35
+                and people[0].remote_pose.pose.velocity == (0.0, 0.0, 0.0)
+            )  # fmt: skip
+
+        assert _run_until(bob, ada_still, 40), "ada never arrived in bob's view"
+        now = time.monotonic()
+        ada = next(iter(bob.table.participants.values()))
+        assert ada.segmented
+        with_ada = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        bob.render(with_ada, now)
+        empty = np.zeros_like(with_ada)
+        bob.renderer.render(bob.compiled, bob.camera(), [], out=empty)
+        x, y, _ = ada.position(now)
+        left = _pinhole_column(bob, x, y + 0.6)  # the plane faces -x: its ends at y +- 0.6
+        right = _pinhole_column(bob, x, y - 0.6)
+        changed = np.any(with_ada != empty, axis=2)
+        columns = np.flatnonzero(changed.any(axis=0))
+        assert len(columns), "ada's plane is not drawn"
+        assert left - 3 <= columns.min() and columns.max() <= right + 3
+        centre = _pinhole_column(bob, x, y)
+        assert columns.min() < centre < columns.max()
+        inside = changed[:, math.ceil(left) : math.floor(right)]
+        rows = np.flatnonzero(inside.any(axis=1))
+        plane = inside[rows.min() : rows.max() + 1]
+        # Segmented: the figure is drawn, the background around it is transparent.
+        assert 0.05 < plane.mean() < 0.9
+    finally:
+        bob.close(time.monotonic())
+
+
+def test_voice_is_panned_to_the_side_the_speaker_stands(server, client, tmp_path) -> None:
+    # bob stands at (3, 3) facing +x; ada talks from (5, 5): 45 degrees to his left.
+    steps = [{"goto": [5, 5]}, {"wait": 8}]
+    client(server.url, "voice", "ada", steps, "--spawn", "1", "--no-video", "--wav", ALSA_VOICE)
+    wav = tmp_path / "bob.wav"
+    bob = client(server.url, "voice", "bob", [{"wait": 14}], "--no-video", "--no-audio",
+                 "--audio-out", str(wav))  # fmt: skip
+    bob.finish()
+    with wave.open(str(wav)) as file:
+        stereo = np.frombuffer(file.readframes(file.getnframes()), "<i2").reshape(-1, 2)
+    energy = (stereo.astype(np.float64) ** 2).sum(axis=0)
+    assert energy[0] > 0, "bob heard nothing"
+    # The paper's pan law at q = 45 degrees: L/R amplitude (1 + sin q)/(1 - sin q) = 5.8.
+    assert energy[0] > 4 * energy[1]
+    assert len(read_wav(wav)) > 8000 * 10  # the mix ran for the whole stay
+
+
+def test_every_chat_line_arrives(server, client) -> None:
+    lines = [f"line {n}: {'x' * n}" for n in range(8)]
+    steps = [{"wait": 2}, *({"say": text} for text in lines), {"wait": 3}]
+    ada = client(server.url, "chat", "ada", steps, "--spawn", "1", "--no-video", "--no-audio")
+    bob = _in_process(server.url, "chat")
+    try:
+        # A line may come before ada's first RTCP NAME; it is labelled once the name comes.
+        _run_until(bob, lambda: bob.chat_log == [("ada", text) for text in lines], 30)
+    finally:
+        bob.close(time.monotonic())
+    ada.finish()
+    assert bob.chat_log == [("ada", text) for text in lines]
+
+
+def test_an_edit_appears_in_the_view_within_a_second(server) -> None:
+    bob = _in_process(server.url, "edit")
+    try:
+        before = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        _run_until(bob, lambda: False, 1.0)
+        bob.render(before, time.monotonic())
+        version = bob.assembled.version
+        server.post_edit("edit", encode_batch([SetHeights(0, 0.0, 4.5)]))
+        posted = time.monotonic()
+        assert _run_until(bob, lambda: bob.assembled.version > version, 1.0)
+        after = np.zeros_like(before)
+        bob.render(after, time.monotonic())
+        assert time.monotonic() - posted < 1.0
+        assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.5)
+        # The ceiling rose: rows above the horizon changed, the floor below did not move.
+        upper = np.any(before[: HEIGHT // 2] != after[: HEIGHT // 2], axis=2).mean()
+        assert upper > 0.05
+        assert any(e.kind == "world-updated" for e in bob.events)
+    finally:
+        bob.close(time.monotonic())
+
+
+def _ffmpeg_into(group: str, port: int, seconds: int) -> subprocess.Popen:
+    """Stock ffmpeg as a participant: MJPEG on the video port, PCMU on the audio port. Bound to
+    127.0.0.1, its multicast leaves by loopback (Linux routes a bound source's multicast so)."""
+    where = "?localaddr=127.0.0.1&ttl=1"
+    command = ["ffmpeg", "-loglevel", "error", "-re",
+               "-t", str(seconds), "-f", "lavfi", "-i", "testsrc=size=160x120:rate=10",
+               "-t", str(seconds), "-f", "lavfi", "-i", "sine=frequency=440:sample_rate=8000",
+               "-map", "0:v", "-c:v", "mjpeg", "-huffman", "default", "-pix_fmt", "yuvj420p",
+               "-f", "rtp", f"rtp://{group}:{port + 2}{where}",
+               "-map", "1:a", "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1",
+               "-f", "rtp", f"rtp://{group}:{port}{where}"]  # fmt: skip
+    return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_an_ffmpeg_sender_rides_the_cylinder(server) -> None:
+    east = server.manifest("poseless")["rooms"][1]["channel"]
+    bob = _in_process(server.url, "poseless")
+    sender = _ffmpeg_into(east["group"], east["port"], 30)
+    try:
+        # The cylinder (26, 3) has facet 0 at (27, 3) facing +x: stand east of it, facing west.
+        bob.teleport(29.5, 3.0, math.pi)
+        people = bob.table.participants
+
+        def seen_and_heard() -> bool:
+            poseless = [p for p in people.values() if not p.has_pose]
+            return any(p.frame is not None for p in poseless) and any(
+                p.heard_audio >= 0 for p in poseless
+            )
+
+        assert _run_until(bob, seen_and_heard, 20), "ffmpeg's streams never arrived"
+        assert not any(p.has_pose for p in people.values())
+        video = next(p for p in people.values() if p.frame is not None)
+        assert len(np.unique(video.frame)) > 4, "testsrc's bars and gradients, not a flat frame"
+        now = time.monotonic()
+        drawn = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        bob.render(drawn, now)
+        empty = np.zeros_like(drawn)
+        bob.renderer.render(bob.compiled, bob.camera(), [], out=empty)
+        half = math.tan(math.pi / 6)  # facet half-width for six facets of apothem 1
+        left, right = _pinhole_column(bob, 27, 3 - half), _pinhole_column(bob, 27, 3 + half)
+        columns = np.flatnonzero(np.any(drawn != empty, axis=2).any(axis=0))
+        assert len(columns), "nothing drawn on the cylinder"
+        assert left - 3 <= columns.min() and columns.max() <= right + 3
+        assert columns.max() - columns.min() > 0.8 * (right - left), "the facet is not filled"
+        # Its voice comes from the cylinder straight ahead: both ears alike.
+        mixed = np.concatenate([bob.mix_block(now + i * 0.02) for i in range(25)])
+        energy = (mixed.astype(np.float64) ** 2).sum(axis=0)
+        assert energy.min() > 0 and energy.max() / energy.min() < 1.5
+    finally:
+        sender.terminate()
+        sender.wait(timeout=10)
+        bob.close(time.monotonic())
