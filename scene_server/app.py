@@ -1,8 +1,9 @@
 """The HTTP and WebSocket app: an aiohttp app factory over a `SceneServer`, with thin handlers.
 
-Hostile input gets a clear 4xx and never takes the server down: bodies are size-limited by
-aiohttp, chunk ids must be 64 hex digits, JSON that does not parse is a 400, a batch that breaks
-the world is a 422 with the validator's findings.
+Hostile input gets a clear 4xx and never takes the server down: bodies are size-limited,
+chunk ids must be 64 hex digits, JSON that does not parse is a 400, a batch that breaks the world
+is a 422 with the validator's findings, a world upload that is not a self-contained USD file is a
+400 (it is parsed in a child process, see `scene_server.upload`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from collections.abc import Awaitable, Callable
 from aiohttp import web
 
 from protocol import scene
+from protocol.errors import ProtocolError
+from scene_server.config import Limits
 from scene_server.edits import EditError
 from scene_server.hosting import HostedWorld
 from scene_server.manifest import federation_links, manifest
@@ -27,6 +30,9 @@ SERVER_KEY = web.AppKey("server", SceneServer)
 SAP_TASK = web.AppKey("sap", asyncio.Task)
 CHUNK_ID = re.compile(r"[0-9a-f]{64}")
 EDITING_ROLES = ("editor", "owner")
+MAX_TRACKED_PEERS = 10_000
+REJECTION_STATUS = {400: web.HTTPBadRequest, 409: web.HTTPConflict,
+                    422: web.HTTPUnprocessableEntity}  # fmt: skip
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 
@@ -34,7 +40,7 @@ def create_app(server: SceneServer) -> web.Application:
     limits = server.config.limits
     app = web.Application(
         client_max_size=limits.max_body_bytes,
-        middlewares=[_errors, _RateLimiter(limits.requests_per_second, limits.request_burst)],
+        middlewares=[_errors, _Admission(limits)],
     )
     app[SERVER_KEY] = server
     app.on_startup.append(_start_announcing)
@@ -46,6 +52,7 @@ def create_app(server: SceneServer) -> web.Application:
             web.get("/metrics", metrics),
             web.get("/worlds", list_worlds),
             web.get("/worlds/{world}", get_manifest),
+            web.put("/worlds/{world}", put_world),
             web.get("/worlds/{world}/world.usdc", download_world),
             web.get("/worlds/{world}/links", links),
             web.get("/worlds/{world}/rooms/{room}.sdp", room_description),
@@ -96,26 +103,38 @@ async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
         raise _problem(web.HTTPInternalServerError, "internal error; see the server log") from None
 
 
-class _RateLimiter:
-    """Per-client-address token buckets, and the connection limit."""
+class _Admission:
+    """The connection limit (requests in progress, open streams included) and per-client-address
+    token buckets."""
 
-    def __init__(self, rate: float, burst: float) -> None:
-        self.rate, self.burst = rate, burst
+    def __init__(self, limits: Limits) -> None:
+        self.limits = limits
+        self.active = 0
         self._buckets: dict[str, tuple[float, float]] = {}
         self.__middleware_version__ = 1
 
     async def __call__(self, request: web.Request, handler: Handler) -> web.StreamResponse:
-        server = request.app[SERVER_KEY]
-        if server.metrics.clients >= server.config.limits.max_connections:
+        if self.active >= self.limits.max_connections:
             raise _problem(web.HTTPServiceUnavailable, "connection limit reached; retry later")
-        peer = request.remote or "?"
+        self._spend_token(request.remote or "?")
+        self.active += 1
+        try:
+            return await handler(request)
+        finally:
+            self.active -= 1
+
+    def _spend_token(self, peer: str) -> None:
+        rate, burst = self.limits.requests_per_second, self.limits.request_burst
         now = time.monotonic()
-        tokens, last = self._buckets.get(peer, (self.burst, now))
-        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        tokens, last = self._buckets.get(peer, (burst, now))
+        tokens = min(burst, tokens + (now - last) * rate)
         if tokens < 1:
             raise _problem(web.HTTPTooManyRequests, "rate limit exceeded; slow down")
         self._buckets[peer] = (tokens - 1, now)
-        return await handler(request)
+        if len(self._buckets) > MAX_TRACKED_PEERS:
+            # A bucket that has refilled is the same as no bucket: forget those.
+            full = now - burst / max(rate, 1e-9)
+            self._buckets = {p: b for p, b in self._buckets.items() if b[1] > full}
 
 
 def _hosted(request: web.Request) -> HostedWorld:
@@ -226,6 +245,47 @@ def _role(request: web.Request, world_id: str) -> str:
     return role
 
 
+def _rejection(rejected: EditRejected) -> web.HTTPException:
+    status = REJECTION_STATUS[rejected.status]
+    return _problem(status, rejected.reason, findings=list(rejected.findings))
+
+
+async def _read_limited(request: web.Request, limit: int) -> bytes:
+    """The body, refusing (413) one over `limit` bytes before reading it all."""
+    if (request.content_length or 0) > limit:
+        raise _too_large(limit, request.content_length or 0)
+    body = bytearray()
+    async for piece in request.content.iter_chunked(64 * 1024):
+        body += piece
+        if len(body) > limit:
+            raise _too_large(limit, len(body))
+    return bytes(body)
+
+
+def _too_large(limit: int, size: int) -> web.HTTPException:
+    body = json.dumps({"error": f"the body is over the limit of {limit} bytes"})
+    return web.HTTPRequestEntityTooLarge(
+        max_size=limit, actual_size=size, text=body, content_type="application/json"
+    )
+
+
+async def put_world(request: web.Request) -> web.Response:
+    """Owners upload a new world as one self-contained USD file (the form /world.usdc has)."""
+    server = request.app[SERVER_KEY]
+    try:
+        world_id = scene.check_world_id(request.match_info["world"])
+    except ProtocolError as error:
+        raise _problem(web.HTTPBadRequest, str(error)) from None
+    if _role(request, world_id) != "owner":
+        raise _problem(web.HTTPForbidden, "only owners may upload worlds")
+    data = await _read_limited(request, server.config.limits.max_upload_bytes)
+    try:
+        hosted = await server.add_world(world_id, data)
+    except EditRejected as rejected:
+        raise _rejection(rejected) from None
+    return web.json_response(_manifest(request, hosted), status=201)
+
+
 async def post_edits(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
     role = _role(request, hosted.id)
@@ -235,8 +295,7 @@ async def post_edits(request: web.Request) -> web.Response:
     try:
         seq = await server.accept_edit(hosted, body)
     except EditRejected as rejected:
-        status = {400: web.HTTPBadRequest, 422: web.HTTPUnprocessableEntity}[rejected.status]
-        raise _problem(status, rejected.reason, findings=list(rejected.findings)) from None
+        raise _rejection(rejected) from None
     except EditError as error:
         raise _problem(web.HTTPUnprocessableEntity, str(error)) from None
     return web.json_response({"seq": seq, "version": seq})

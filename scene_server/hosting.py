@@ -58,8 +58,3 @@ def _drop_oldest_and_mark(queue: asyncio.Queue) -> None:
     while not queue.empty():
         queue.get_nowait()
     queue.put_nowait(None)
-
-
-def world_id_for(path: Path) -> str:
-    """A world's id is its file name without the USD extension."""
-    return path.name.split(".")[0]

@@ -74,7 +74,7 @@ def _spawns(hosted: HostedWorld) -> tuple[scene.SpawnPoint, ...]:
 def federation_links(world: World) -> list[dict]:
     """LINK walls: the room on this side and the URL of the room on another server."""
     walls = world.walls
-    linked = np.flatnonzero((walls["flags"] & WallFlag.LINK) & (walls["link"] != NO_INDEX))
+    linked = np.flatnonzero(((walls["flags"] & WallFlag.LINK) != 0) & (walls["link"] != NO_INDEX))
     return [
         {"wall": int(w), "room": int(walls["front"][w]), "url": world.links[walls["link"][w]]}
         for w in linked

@@ -4,8 +4,11 @@ and the update group. Handlers in `scene_server.app` stay thin by calling into t
 from __future__ import annotations
 
 import asyncio
+import shutil
 import socket
+import tempfile
 import time
+from pathlib import Path
 
 from aiohttp import web
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -22,8 +25,10 @@ from scene_server.hosting import HostedWorld, WorldState, build_state
 from scene_server.library import load_hosted, save_snapshot, single_usdc, world_files
 from scene_server.store import Allocation, JournalEntry, StateStore
 from scene_server.telemetry import Metrics, log
+from scene_server.upload import UploadError, stage_in_child
 from worlds.chunks import Chunk
 from worlds.model import World
+from worlds.usd_store import load_world
 from worlds.validate import has_errors, validate
 
 SIGNING_KEY_SETTING = "ed25519-private-key"
@@ -66,6 +71,7 @@ class SceneServer:
         self._downloads: dict[tuple[str, int], bytes] = {}
         self._compactions: set[asyncio.Task] = set()
         self.sockets: set[web.WebSocketResponse] = set()
+        self._uploading = asyncio.Lock()
 
     def _signing_key(self) -> Ed25519PrivateKey:
         raw = self.store.setting(SIGNING_KEY_SETTING)
@@ -105,6 +111,30 @@ class SceneServer:
         self.worlds[hosted.id] = hosted
         self._allocate(hosted)
         self._publish(hosted, hosted.state)
+
+    async def add_world(self, world_id: str, data: bytes) -> HostedWorld:
+        """Host an uploaded world file as a new world `world_id`, saved into the worlds
+        directory so a restart hosts it too. Raises EditRejected: 400 for a file that is not a
+        self-contained world, 409 for an id in use (or used before), 422 for an invalid world."""
+        async with self._uploading:
+            directory = self.config.worlds_dir
+            if world_id in self.worlds or any(directory.glob(f"{world_id}.*")):
+                raise EditRejected(409, f"world {world_id!r} exists; edit it or pick another id")
+            if self.store.last_seq(world_id):
+                raise EditRejected(409, f"world id {world_id!r} has a journal; pick another id")
+            with tempfile.TemporaryDirectory(prefix="cuvr-upload-") as folder:
+                try:
+                    staged = await stage_in_child(data, Path(folder), world_id)
+                except UploadError as error:
+                    raise EditRejected(400, f"upload refused: {error}") from None
+                reject_invalid(await asyncio.to_thread(load_world, staged))
+                for part in staged.parent.iterdir():
+                    shutil.move(part, directory / part.name)
+            path = directory / staged.name
+            hosted = await asyncio.to_thread(load_hosted, path, self.store, self.config.limits)
+            self.host(hosted)
+        log("world uploaded", world=world_id, path=str(path), bytes=len(data))
+        return hosted
 
     def _allocate(self, hosted: HostedWorld) -> None:
         self._save_allocations(self.allocator.allocate_world(hosted.id, hosted.state.world))
