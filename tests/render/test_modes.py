@@ -125,3 +125,74 @@ def test_bad_output_buffer_is_refused(builder_worlds):
 def test_outside_the_world_draws_black(builder_worlds):
     out = frames(builder_worlds["stepped"], Camera(-5.0, -5.0, 1.6, 0.0))
     assert not out.any()
+
+
+def coded_texture() -> np.ndarray:
+    """64x64 texels whose red channel names the texel column and green the texel row."""
+    rows, columns = np.mgrid[:64, :64]
+    return np.stack([columns * 4, rows * 4, np.zeros_like(rows)], axis=-1).astype(np.uint8)
+
+
+def offset_wall_frames(xoff: float, yoff: float) -> tuple[np.ndarray, np.ndarray]:
+    """The far wall of a box seen square-on from 2.5 m, plain and with the given offsets on
+    its front side."""
+    room = RoomSpec("box", [(0, 0), (5, 0), (5, 8), (0, 8)], light=1.0, ceiling=3.0)
+    world = build_world([room], [spawn(2.5, 2.0)])
+    a, b = world.wall_points()
+    far = int(np.argmin(np.hypot(*((a + b) / 2 - (5.0, 4.0)).T)))  # the wall x = 5
+    camera = Camera(2.5, 4.0, 1.5, 0.0)
+    plain = frames(compile_world(world, {"wall": coded_texture()}), camera)
+    world.walls["front_xoff"][far] = xoff
+    world.walls["front_yoff"][far] = yoff
+    return plain, frames(compile_world(world, {"wall": coded_texture()}), camera)
+
+
+def matching(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.mean(a == b))
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_texture_offsets_slide_the_wall_texture(axis):
+    """Doom's convention: an offset of d metres shows, at each pixel, the texel the plain wall
+    shows d metres further right (x) or further down (y). Square-on at 2.5 m with a 90 degree
+    view, a metre is W / 2 / 2.5 = 40 pixels, so 0.375 m (12 texels) is 15 pixels."""
+    shift = 15
+    xoff, yoff = (0.375, 0.0) if axis == "x" else (0.0, 0.375)
+    plain, offset = offset_wall_frames(xoff, yoff)
+    wall_rows = slice(H // 2 - 25, H // 2 + 25)  # the wall, 1.5 m above and below the eye
+    if axis == "x":
+        red_plain, red_offset = plain[wall_rows, :, 0], offset[wall_rows, :, 0]
+        assert matching(red_offset[:, :-shift], red_plain[:, shift:]) > 0.97
+        assert matching(red_offset, red_plain) < 0.2
+    else:
+        green_plain, green_offset = plain[wall_rows, :, 1], offset[wall_rows, :, 1]
+        assert matching(green_offset[:-shift], green_plain[shift:]) > 0.97
+        assert matching(green_offset, green_plain) < 0.2
+
+
+def test_room_light_level_scales_the_whole_view():
+    def view(light: float) -> np.ndarray:
+        room = RoomSpec("room", [(0, 0), (8, 0), (8, 6), (0, 6)], light=light)
+        return frames(compile_world(build_world([room], [spawn(1, 3)])), Camera(1, 3, 1.6, 0.3))
+
+    bright, dim = view(1.0).astype(float), view(0.5).astype(float)
+    # Shading has 32 levels, so half the light is half the brightness to within a level.
+    assert abs(dim.sum() / bright.sum() - 0.5) < 1.0 / 31
+    assert (dim <= bright).all()
+
+
+def test_far_floor_rows_use_coarser_mips():
+    """Looking down a long room: a floor row 46 to 64 m away sees the floor's 64-texel
+    checker (8-texel squares) at over 11 texels a pixel, where the nearest mip is a flat
+    average; near rows still show the checker. Each row is one distance, so one shade."""
+    room = RoomSpec("hall", [(0, 0), (80, 0), (80, 40), (0, 40)], light=1.0, ceiling=3.0)
+    out = frames(compile_world(build_world([room], [spawn(1, 20)])), Camera(1.0, 20.0, 1.6, 0.0))
+    columns = slice(W // 2 - 5, W // 2 + 5)
+    # Row y shows the floor at 1.6 * focal / (y + 0.5 - H / 2) metres (focal = W / 2).
+    far_rows = [y for y in range(H // 2, H) if 45 < 1.6 * W / 2 / (y + 0.5 - H / 2) < 65]
+    near_rows = range(H - 20, H)
+    for y in near_rows:
+        assert np.ptp(out[y, columns].astype(int), axis=0).max() > 20
+    for y in far_rows:
+        assert np.ptp(out[y, columns].astype(int), axis=0).max() <= 2
+    assert far_rows

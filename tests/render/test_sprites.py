@@ -12,9 +12,16 @@ import numpy as np
 import pytest
 
 from client.render.renderer import Camera, Renderer
-from client.render.sprites import Sprite, cylinder_facets, cylinder_sprites, default_bitmap
-from worlds.builder import RoomSpec, build_world, cylinder, spawn
+from client.render.sprites import (
+    Sprite,
+    cylinder_facets,
+    cylinder_sprites,
+    default_bitmap,
+    exhibit_sprites,
+)
+from worlds.builder import RoomSpec, build_world, cylinder, exhibit, spawn
 from worlds.compiled import compile_world
+from worlds.model import Texture
 
 W, H = 320, 240
 FOCAL = W / 2  # 90 degree field of view
@@ -174,3 +181,21 @@ def test_participants_ride_the_cylinder_one_facet_each():
     assert not black(frame)[:, W // 2 - 2 : W // 2 + 2].any()
     seen = draw(compile_world(world), riders, Camera(18.0, 5.0, EYE, math.pi))
     assert black(seen)[:, W // 2].any()  # facet 0 (yaw 0) faces this camera: a participant
+
+
+def test_exhibit_is_a_plane_showing_its_image():
+    """An exhibit thing 8 m ahead, facing the camera, 2 m wide and 1 m tall from 1 m up: its
+    pure red image covers exactly the rectangle its pose projects to."""
+    world = build_world(
+        [RoomSpec("hall", [(0, 0), (20, 0), (20, 10), (0, 10)])],
+        [spawn(2, 5), exhibit(10, 5, math.pi, "poster", width=2.0, height=1.0, z=1.0)],
+        textures=[Texture("poster", "textures/poster.png")],
+    )
+    red = np.zeros((32, 32, 3), np.uint8)
+    red[..., 0] = 255
+    compiled = compile_world(world, {"poster": red})
+    sprites = exhibit_sprites(world, np.zeros(len(world.things)))
+    frame = draw(compiled, sprites)
+    shown = (frame[..., 0] > 0) & (frame[..., 1] == 0) & (frame[..., 2] == 0)
+    assert list(np.flatnonzero(shown.any(axis=0))) == list(expected_columns(1.0, -1.0, 8.0))
+    assert list(np.flatnonzero(shown.any(axis=1))) == list(expected_rows(2.0, 1.0, 8.0))
