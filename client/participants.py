@@ -84,7 +84,14 @@ class Renamed:
     name: str
 
 
-TableEvent = Joined | Left | Renamed
+@dataclass(frozen=True)
+class FirstFrame:
+    """The first video frame of this participant was decoded (join lag ends here)."""
+
+    ssrc: int
+
+
+TableEvent = Joined | Left | Renamed | FirstFrame
 
 
 def _grey4(bgr: np.ndarray) -> np.ndarray:
@@ -99,6 +106,7 @@ class ParticipantTable:
         self.participants: dict[int, Participant] = {}
         self.decode_video: set[int] | None = None  # None: decode everyone
         self.malformed = 0
+        self.frames_decoded = 0
         self._free_slots: list[int] = []
         self._next_slot = 0
         self._events: list[TableEvent] = []
@@ -188,7 +196,10 @@ class ParticipantTable:
         if frame.shape != (120, 160):
             frame = cv2.resize(frame, (160, 120), interpolation=cv2.INTER_AREA)
         who.frame = frame.copy()
+        if who.frame_serial == 0:
+            self._events.append(FirstFrame(who.ssrc))
         who.frame_serial += 1
+        self.frames_decoded += 1
 
     def _on_rtcp(self, data: bytes, datagram: Datagram, now: float) -> None:
         for packet in rtp.decode_rtcp(data):

@@ -8,6 +8,7 @@ draws the 3D view. Frames are drawn by the caller as often as it likes; audio ru
 
 from __future__ import annotations
 
+import hashlib
 import math
 import random
 import time
@@ -25,14 +26,14 @@ from client.net.groups import Reach, wanted_rooms
 from client.net.media import AUDIO, POSE, VIDEO, MediaNet
 from client.net.scene import Assembled, SceneLink, WorldAddress
 from client.outgoing import VIDEO_FPS, LocalVideo, Outgoing
-from client.participants import Joined, Left, Participant, ParticipantTable, Renamed
+from client.participants import FirstFrame, Joined, Left, Participant, ParticipantTable, Renamed
 from client.render.renderer import Camera, Renderer
 from client.render.sprites import Sprite, cylinder_sprites, exhibit_sprites
 from protocol import chat, mulaw, pose
 from protocol.errors import ProtocolError
 from worlds.chunks import thing_rooms
 from worlds.compiled import CompiledWorld, compile_world
-from worlds.model import NO_INDEX, Channel, ThingKind
+from worlds.model import NO_INDEX, Channel, ThingKind, World
 
 BLOCK_S = mulaw.PACKET_MS / 1000
 PLANE_WIDTH = 1.2  # metres: a head-and-shoulders video plane
@@ -40,6 +41,7 @@ PLANE_HEIGHT = 0.9
 PLANE_BELOW_EYE = 0.55
 REBUILD_INTERVAL_S = 0.5  # progressive loading: re-assemble at most this often
 WORLD_WAIT_S = 15.0
+STATS_INTERVAL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -59,18 +61,39 @@ class SessionConfig:
 
 
 @dataclass(frozen=True)
+class Stats:
+    """Running totals since the start (and a few figures of the moment), logged every
+    STATS_INTERVAL_S so trials and benchmarks can see what a client took in and threw away."""
+
+    datagrams: int  # received on the room groups
+    bytes: int
+    malformed: int  # room datagrams that did not parse
+    frames: int  # video frames decoded
+    decoding: int  # participants whose video is decoded now
+    heard: int  # participants heard now
+    concealed: int  # audio frames concealed, over the participants heard now
+    updates_rejected: int  # scene updates that failed the server's signature, or did not parse
+    version: int
+    digest: str  # world_digest of the world as assembled now
+    connected: bool  # the scene stream is up
+    cpu: float  # process CPU seconds
+
+
+@dataclass(frozen=True)
 class Event:
     """One line of the events log: what happened, when, and the details."""
 
     time: float
     kind: str  # joined-group, left-group, entered-room, participant-seen, participant-left,
-    # participant-named, chat, chat-sent, world-updated, hopped
+    # participant-named, first-frame, chat, chat-sent, world-updated, hopped, scene-lost,
+    # scene-reconnected, stats
     room: int = NO_INDEX
     group: str = ""
     ssrc: int = 0
     name: str = ""
     text: str = ""
     version: int = 0
+    stats: Stats | None = None
 
     def to_json(self) -> dict:
         """The fields that say something: those not at their defaults."""
@@ -130,6 +153,9 @@ class Session:
         self._video_due = 0.0
         self._last_step: float | None = None
         self._exhibits: list[Sprite] = []
+        self._stats_due = 0.0
+        self._connected = True
+        self.world_digest = ""
 
     # -- arrival and federation --------------------------------------------------------
 
@@ -204,6 +230,7 @@ class Session:
         self.table.expire(now)
         self._table_events(now)
         self._choose_decoded(now)
+        self._watch_link(now)
 
     def say(self, text: str, now: float) -> None:
         channel = self._current_channel()
@@ -231,6 +258,7 @@ class Session:
         if self.assembled is not None and assembled.version != self.assembled.version:
             self._log(now, "world-updated", version=assembled.version)
         self.assembled = assembled
+        self.world_digest = world_digest(assembled.world)
         self.compiled = compile_world(assembled.world, assembled.textures)
         self.mixer.set_world(self.compiled)
         self._exhibits = self._exhibit_sprites()
@@ -415,6 +443,8 @@ class Session:
             elif isinstance(event, Renamed):
                 self._log(now, "participant-named", room=room, ssrc=event.ssrc, name=event.name)
                 self._name_chat(event)
+            elif isinstance(event, FirstFrame):
+                self._log(now, "first-frame", room=room, ssrc=event.ssrc)
             elif isinstance(event, Left):
                 self.mixer.forget(event.slot)
                 self._log(now, "participant-left", ssrc=event.ssrc, name=event.name,
@@ -453,6 +483,27 @@ class Session:
             chosen |= set(choose_decoded(candidates, self.x, self.y, radius,
                                          self.config.decode_budget).tolist())  # fmt: skip
         self.table.decode_video = chosen
+
+    def _watch_link(self, now: float) -> None:
+        """Log the scene stream going and coming back, and the running totals."""
+        shared = self.link.shared
+        if shared.connected != self._connected:
+            self._connected = shared.connected
+            self._log(now, "scene-reconnected" if shared.connected else "scene-lost")
+        if now >= self._stats_due:
+            self._stats_due = now + STATS_INTERVAL_S
+            self._log(now, "stats", stats=self.stats())
+
+    def stats(self) -> Stats:
+        table, people = self.table, self.table.participants.values()
+        shared = self.link.shared
+        return Stats(
+            self.net.received_packets, self.net.received_bytes, table.malformed,
+            table.frames_decoded, len(table.decode_video or ()), len(people),
+            sum(p.jitter.stats().concealed for p in people), shared.updates_rejected,
+            self.assembled.version if self.assembled else 0, self.world_digest,
+            shared.connected, round(time.process_time(), 3),
+        )  # fmt: skip
 
     # -- drawing -----------------------------------------------------------------------
 
@@ -520,6 +571,17 @@ class Session:
 
     def _log(self, now: float, kind: str, **details) -> None:
         self.events.append(Event(round(now, 3), kind, **details))
+
+
+def world_digest(world: World) -> str:
+    """SHA-256 of what a world is (tables, names, channels, textures), not of how it was
+    encoded: two clients that applied the same edits have the same digest."""
+    digest = hashlib.sha256()
+    for table in (world.vertices, world.walls, world.rooms, world.things):
+        digest.update(np.ascontiguousarray(table).tobytes())
+    described = (world.room_names, world.textures, world.channels, world.links, world.sources)
+    digest.update(repr(described).encode())
+    return digest.hexdigest()
 
 
 def _group(channel: Channel | None) -> str:

@@ -47,6 +47,8 @@ class MediaNet:
         self._port_base: dict[int, int] = {}  # receiving port -> channel base port
         self.sent_packets = 0
         self.sent_bytes = 0
+        self.received_packets = 0
+        self.received_bytes = 0
 
     @property
     def joined(self) -> frozenset[Channel]:
@@ -79,6 +81,8 @@ class MediaNet:
                 except OSError:
                     break  # e.g. ICMP-induced errors on a UDP socket: skip this round
                 out.append(Datagram(data, _destination(ancillary), offset, sender))
+                self.received_bytes += len(data)
+        self.received_packets += len(out)
         return out
 
     def send(self, channel: Channel, offset: int, data: bytes) -> None:

@@ -30,10 +30,14 @@ from worlds.model import NO_INDEX, WallFlag, World
 
 STREAM_FOV = math.radians(90)
 CONNECT_TIMEOUT_S = 10.0
+RECONNECT_S = (0.25, 2.0)  # first and longest wait between attempts while the server is away
 
 
 class SceneError(RuntimeError):
     """The scene server could not be reached or sent something unusable."""
+
+
+UNREACHABLE = (TimeoutError, aiohttp.ClientError, OSError, ProtocolError, SceneError)
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,8 @@ class _Shared:
     version: int = 0
     updates_seen: list[int] = field(default_factory=list)
     repairs: int = 0
+    updates_rejected: int = 0  # not signed by our server, or not an update at all
+    connected: bool = True  # the stream is up (or being set up for the first time)
     error: str | None = None
     serial: int = 0  # bumped whenever something new arrived
 
@@ -168,6 +174,23 @@ class SceneLink:
                     self.shared.chunks[ref.id] = data
 
     async def _stream(self) -> None:
+        """Keep a stream open: when the server goes away, retry (with back-off) until it is
+        back, then catch up from its manifest; media never waits for any of this."""
+        wait = RECONNECT_S[0]
+        while True:
+            with contextlib.suppress(*UNREACHABLE):
+                await self._stream_once()
+            self.shared.connected = False
+            await asyncio.sleep(wait)
+            wait = min(wait * 2, RECONNECT_S[1])
+            try:
+                await self._refresh()
+            except UNREACHABLE:
+                continue
+            self.shared.connected = True
+            wait = RECONNECT_S[0]
+
+    async def _stream_once(self) -> None:
         url = self._url(f"/worlds/{self.address.world}/stream")
         async with self._http.ws_connect(url, max_msg_size=scene.MAX_CHUNK_BYTES + 4096) as ws:
             hello = scene.Hello(self.address.world, tuple(self.shared.chunks)[: scene.MAX_HAVE])
@@ -180,6 +203,7 @@ class SceneLink:
                 sender.cancel()
 
     async def _send_poses(self, ws) -> None:
+        self._pose_changed.set()  # a new stream (a reconnection too) needs our pose at once
         while True:
             await self._pose_changed.wait()
             self._pose_changed.clear()
@@ -211,9 +235,13 @@ class SceneLink:
         try:
             while True:
                 data = await self._loop.sock_recv(sock, 65536)
-                with contextlib.suppress(ProtocolError):
+                try:
                     signed = reassembler.add(data)
-                    if signed is not None:
+                except ProtocolError:
+                    self.shared.updates_rejected += 1
+                    continue
+                if signed is not None:
+                    with contextlib.suppress(*UNREACHABLE):  # repair waits for the next one
                         await self._on_update(signed)
         finally:
             sock.close()
@@ -223,7 +251,8 @@ class SceneLink:
         try:
             update = scene.decode_update(signed, scene.public_key_from_hex(manifest.server_key))
         except ProtocolError:
-            return  # not signed by our server: ignore it
+            self.shared.updates_rejected += 1  # not signed by our server: ignore it
+            return
         if update.version <= self.shared.version:
             return  # seen already (it comes on the stream and the group)
         if update.seq > self.shared.version + 1:

@@ -1,0 +1,139 @@
+"""What a session reports about itself, and how it rides out a scene server crash: a real
+scene-server process on loopback, in-process sessions, real multicast.
+
+Regressions from the whole-system trial (tests/system): the stream never came back after the
+server was killed and restarted, and there was no event for a participant's first decoded
+frame (join lag) nor running totals of what was received and dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from client.outgoing import LocalVideo
+from client.session import Session, SessionConfig, world_digest
+from client.video.capture import SyntheticScene, SyntheticSource
+from protocol import scene
+from protocol.edit_batch import encode_batch
+from worlds.builder import RoomSpec, build_world, spawn
+from worlds.usd_store import save_world
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[2]
+EDITOR = "reports-editor"
+
+
+def _start_server(folder: Path, port: int) -> subprocess.Popen:
+    command = [sys.executable, "-m", "tools.server_cli", "--worlds", str(folder / "worlds"),
+               "--state", str(folder / "state.sqlite"), "--listen", f"127.0.0.1:{port}",
+               "--mcast-if", "127.0.0.1", "--mcast-range", "239.255.240.0/24",
+               "--token", f"{EDITOR}:editor"]  # fmt: skip
+    with (folder / "server.log").open("ab") as log:
+        process = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1).close()
+            return process
+        except OSError:
+            assert process.poll() is None, (folder / "server.log").read_text()[-2000:]
+            time.sleep(0.1)
+    raise AssertionError("the scene server did not come up")
+
+
+@pytest.fixture
+def served(tmp_path: Path):
+    rooms = [RoomSpec("west", [(0, 0), (10, 0), (10, 6), (0, 6)]),
+             RoomSpec("east", [(10, 0), (20, 0), (20, 6), (10, 6)])]  # fmt: skip
+    world = build_world(rooms, [spawn(3, 3, 0.0), spawn(6, 3, math.pi)], name="reports",
+                        base_group="239.255.240.0")  # fmt: skip
+    save_world(world, tmp_path / "worlds" / "reports.usda")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    processes = [_start_server(tmp_path, port)]
+    yield tmp_path, port, processes
+    for process in processes:
+        process.kill()
+        process.wait()
+
+
+def _edit(port: int, ceiling: float) -> int:
+    request = urllib.request.Request(
+        f"http://127.0.0.1:{port}/worlds/reports/edits", method="POST",
+        data=encode_batch([scene.SetHeights(0, 0.0, ceiling)]),
+        headers={"Authorization": f"Bearer {EDITOR}"},
+    )  # fmt: skip
+    with urllib.request.urlopen(request, timeout=5) as reply:
+        return int(json.load(reply)["seq"])
+
+
+def _step_until(sessions: list[Session], done, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for session in sessions:
+            session.step(time.monotonic())
+        if done():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _kinds(session: Session, kind: str) -> list:
+    return [e for e in session.events if e.kind == kind]
+
+
+def test_the_stream_comes_back_after_the_server_is_killed_and_restarted(served) -> None:
+    folder, port, processes = served
+    bob = Session(SessionConfig(f"http://127.0.0.1:{port}", "reports", "bob", 160, 120))
+    bob.connect(time.monotonic)
+    try:
+        processes[0].send_signal(signal.SIGKILL)
+        processes[0].wait()
+        assert _step_until([bob], lambda: _kinds(bob, "scene-lost"), 10)
+        processes.append(_start_server(folder, port))
+        assert _step_until([bob], lambda: _kinds(bob, "scene-reconnected"), 15)
+        seq = _edit(port, 4.25)
+        assert _step_until([bob], lambda: bob.assembled.version == seq, 10)
+        assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.25)
+        assert _step_until([bob], lambda: _kinds(bob, "stats")[-1].stats.version == seq, 3)
+        stats = _kinds(bob, "stats")[-1].stats
+        assert stats.connected
+        assert stats.digest == world_digest(bob.assembled.world)
+    finally:
+        bob.close(time.monotonic())
+
+
+def test_first_frame_and_running_totals_are_reported(served) -> None:
+    _, port, _ = served
+    url = f"http://127.0.0.1:{port}"
+    video = LocalVideo(SyntheticSource(SyntheticScene(seed=3)))
+    ada = Session(SessionConfig(url, "reports", "ada", 160, 120, spawn=1), video=video)
+    bob = Session(SessionConfig(url, "reports", "bob", 160, 120))
+    for session in (ada, bob):
+        session.connect(time.monotonic)
+    try:
+        assert _step_until([ada, bob], lambda: len(_kinds(bob, "stats")) >= 3, 20)
+        seen = _kinds(bob, "participant-seen")
+        firsts = _kinds(bob, "first-frame")
+        assert [e.ssrc for e in firsts] == [ada.outgoing.ssrc] == [e.ssrc for e in seen]
+        assert seen[0].time <= firsts[0].time < seen[0].time + 0.5  # 10 frames a second
+        totals = _kinds(bob, "stats")[-1].stats
+        ada_heard = bob.table.participants[ada.outgoing.ssrc]
+        assert totals.frames == ada_heard.frame_serial > 0
+        assert totals.heard == 1 and totals.malformed == 0 and totals.updates_rejected == 0
+        assert 0 < totals.datagrams <= bob.net.received_packets
+        assert totals.bytes >= totals.datagrams * 12  # every one an RTP/RTCP packet at least
+    finally:
+        ada.close(time.monotonic())
+        bob.close(time.monotonic())
