@@ -6,10 +6,17 @@ from pathlib import Path
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location("netlab", Path(__file__).with_name("netlab.py"))
-netlab = importlib.util.module_from_spec(_spec)
-sys.modules["netlab"] = netlab
-_spec.loader.exec_module(netlab)
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+netlab = _load("netlab")
+trial_module = _load("trial")
 
 
 @pytest.fixture
@@ -19,3 +26,14 @@ def lab():
             yield made
     except netlab.NetLabUnavailable as why:
         pytest.skip(f"no network namespaces here: {why}")
+
+
+@pytest.fixture
+def trial(lab, tmp_path):
+    """A lab with the trial world's scene server running on host 0."""
+    made = trial_module.Trial(lab, tmp_path)
+    try:
+        made.start_server()
+        yield made
+    finally:
+        made.close()
