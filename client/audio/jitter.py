@@ -1,10 +1,12 @@
 """An adaptive playout buffer per participant, with loss concealment.
 
 Packets arrive out of order, late or not at all; the speaker wants one 20 ms frame every
-20 ms. The buffer delays playout by a target that follows the measured interarrival jitter
-(RFC 3550's estimator), conceals a missing frame by playing the previous one time-reversed
-(which joins it without a step) and fading, and cross-fades back into real audio, so loss
-sounds like a smear rather than a click. Time is passed in; nothing here reads a clock.
+20 ms. Samples are placed by RTP timestamp on a grid of 20 ms frames, so packets of any length
+play whole: cuvr sends 160 samples a packet, stock ffmpeg 1,024. The buffer delays playout by
+a target that follows the measured interarrival jitter (RFC 3550's estimator) and the packet
+length, conceals a missing frame by playing the previous one time-reversed (which joins it
+without a step) and fading, and cross-fades back into real audio, so loss sounds like a smear
+rather than a click. Time is passed in; nothing here reads a clock.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ class JitterStats:
 
 
 @dataclass
+class _Frame:
+    samples: np.ndarray
+    filled: np.ndarray  # which samples some packet supplied
+
+
+@dataclass
 class _Counts:
     received: int = 0
     late: int = 0
@@ -52,8 +60,10 @@ class _Counts:
 class JitterBuffer:
     def __init__(self, config: JitterConfig = JitterConfig()) -> None:
         self.config = config
-        self._frames: dict[int, np.ndarray] = {}
-        self._highest: int | None = None  # extended sequence number
+        self._frames: dict[int, _Frame] = {}  # by frame index on the timestamp grid
+        self._highest: int | None = None  # extended RTP timestamp
+        self._origin = 0  # extended timestamp where frame 0 starts
+        self._packet_samples = config.frame_samples  # the longest packet so far
         self._next: int | None = None
         self._playing = False
         self._first_arrival = 0.0
@@ -66,9 +76,10 @@ class JitterBuffer:
 
     @property
     def target_delay(self) -> float:
+        """One packet (it must have arrived whole) plus a few jitters, within the limits."""
         c = self.config
-        frame = c.frame_samples / SAMPLE_RATE
-        return float(np.clip(frame + c.jitter_multiple * self._jitter, c.min_delay, c.max_delay))
+        packet = max(c.frame_samples, self._packet_samples) / SAMPLE_RATE
+        return float(np.clip(packet + c.jitter_multiple * self._jitter, c.min_delay, c.max_delay))
 
     def stats(self) -> JitterStats:
         c = self._counts
@@ -78,25 +89,47 @@ class JitterBuffer:
         )  # fmt: skip
 
     def push(self, sequence: int, timestamp: int, samples: np.ndarray, arrival: float) -> None:
-        """Accept one packet: a 16-bit RTP sequence number, its RTP timestamp (8 kHz units),
-        its decoded samples (floats in [-1, 1]) and when it arrived (seconds)."""
-        extended = self._extend(sequence)
+        """Accept one packet: its 16-bit RTP sequence number (playout follows the timestamp,
+        so it is not needed), its RTP timestamp (8 kHz units), its decoded samples (floats in
+        [-1, 1]) and when it arrived (seconds)."""
+        size = self.config.frame_samples
+        samples = samples[: self.config.capacity_frames * size]
+        if len(samples) == 0:
+            return
+        start = self._extend(timestamp) - self._origin
         self._update_jitter(timestamp, arrival)
-        if self._next is not None and extended < self._next:
+        first, last = start // size, (start + len(samples) - 1) // size
+        if self._next is not None and last < self._next:
             self._counts.late += 1
             return
-        if extended in self._frames:
+        if self._next is not None and first - self._next >= self.config.capacity_frames:
+            return  # absurdly far ahead: hostile or a restarted sender; ignore
+        was_empty = not self._frames
+        lowest = first if self._next is None else max(first, self._next)
+        if not self._place(start, samples, lowest, last):
             self._counts.duplicates += 1
             return
-        if self._next is not None and extended - self._next >= self.config.capacity_frames:
-            return  # absurdly far ahead: hostile or a restarted sender; ignore
-        frame = np.zeros(self.config.frame_samples, np.float32)
-        n = min(len(samples), len(frame))
-        frame[:n] = samples[:n]
-        self._frames[extended] = frame
+        self._packet_samples = max(self._packet_samples, len(samples))
         self._counts.received += 1
-        if not self._playing and len(self._frames) == 1:
+        if not self._playing and was_empty:
             self._first_arrival = arrival
+
+    def _place(self, start: int, samples: np.ndarray, first: int, last: int) -> bool:
+        """Copy samples into frames first..last; False if every one was there already."""
+        size = self.config.frame_samples
+        new = False
+        for index in range(first, last + 1):
+            frame = self._frames.get(index)
+            if frame is None:
+                frame = self._frames[index] = _Frame(
+                    np.zeros(size, np.float32), np.zeros(size, bool)
+                )
+            low, high = max(start, index * size), min(start + len(samples), (index + 1) * size)
+            part = slice(low - index * size, high - index * size)
+            new |= not frame.filled[part].all()
+            frame.samples[part] = samples[low - start : high - start]
+            frame.filled[part] = True
+        return new
 
     def pop(self, now: float) -> np.ndarray:
         """The next 20 ms of output (call once per frame period)."""
@@ -112,13 +145,14 @@ class JitterBuffer:
         self._last_out = out
         return out
 
-    def _extend(self, sequence: int) -> int:
-        """RFC 3550-style 16-bit sequence extension around the highest seen so far."""
+    def _extend(self, timestamp: int) -> int:
+        """RFC 3550-style extension of the 32-bit timestamp around the highest seen so far;
+        the first packet's timestamp becomes the frame grid's origin."""
         if self._highest is None:
-            self._highest = sequence
-            return sequence
-        delta = (sequence - self._highest) & 0xFFFF
-        extended = self._highest + delta if delta < 0x8000 else self._highest + delta - 0x10000
+            self._highest = self._origin = timestamp
+            return timestamp
+        delta = (timestamp - self._highest) & 0xFFFFFFFF
+        extended = self._highest + delta if delta < 1 << 31 else self._highest + delta - (1 << 32)
         self._highest = max(self._highest, extended)
         return extended
 
@@ -131,12 +165,16 @@ class JitterBuffer:
         self._transit = transit
 
     def _trim_excess_latency(self) -> None:
-        """Skip a frame when the queue has grown two frames past the target delay."""
+        """Skip a frame when the queue has grown past the target delay by more than a packet
+        and two frames: a packet just arrived legitimately adds its whole length at once, and
+        the jitter estimate lags the first packets' jitter."""
         frame_seconds = self.config.frame_samples / SAMPLE_RATE
         if not self._frames:
             return
         depth = (max(self._frames) - self._next + 1) * frame_seconds
-        if depth > self.target_delay + 2 * frame_seconds and self._next in self._frames:
+        packet_seconds = max(self.config.frame_samples, self._packet_samples) / SAMPLE_RATE
+        limit = self.target_delay + packet_seconds + 2 * frame_seconds
+        if depth > limit and self._next in self._frames:
             del self._frames[self._next]
             self._next += 1
             self._counts.dropped += 1
@@ -156,11 +194,13 @@ class JitterBuffer:
         fade = np.linspace(1, self.config.conceal_fade, self.config.frame_samples)
         return (self._last_out[::-1] * fade).astype(np.float32)
 
-    def _resume(self, frame: np.ndarray) -> np.ndarray:
+    def _resume(self, received: _Frame) -> np.ndarray:
+        frame = received.samples
+        if not received.filled.all():  # part of a lost packet: smear over the hole
+            frame[~received.filled] = self._continuation()[~received.filled]
         if self._discontinuous:
             n = self.config.crossfade_samples
             ramp = np.linspace(0, 1, n, dtype=np.float32)
-            frame = frame.copy()
             frame[:n] = self._continuation()[:n] * (1 - ramp) + frame[:n] * ramp
         self._concealed_run = 0
         self._discontinuous = False

@@ -192,6 +192,34 @@ def test_jitter_buffer_survives_loss_and_reordering_without_clicks():
     assert stats.received + stats.late == len(arrivals)
 
 
+def play(buffer: JitterBuffer, arrivals: list[tuple[float, int, np.ndarray]], seconds: float):
+    """Push (arrival, timestamp, samples) as the clock reaches them, popping every 20 ms."""
+    output, clock, pending = [], 0.0, sorted(arrivals, key=lambda item: item[0])
+    while clock < seconds:
+        while pending and pending[0][0] <= clock:
+            when, timestamp, samples = pending.pop(0)
+            buffer.push(0, timestamp & 0xFFFFFFFF, samples, when)
+        output.append(buffer.pop(clock))
+        clock += 0.02
+    return np.concatenate(output)
+
+
+def test_jitter_buffer_plays_long_packets_whole_across_a_timestamp_wrap():
+    """Stock ffmpeg sends 1,024 samples a packet: every sample must play, in order."""
+    signal = np.concatenate(sine_packets(150))  # 3 s
+    rng = np.random.default_rng(11)
+    origin = 2**32 - 5000  # the RTP timestamp wraps 0.6 s in
+    arrivals = [(start / RATE + rng.uniform(0, 0.03), origin + start, signal[start : start + 1024])
+                for start in range(0, len(signal), 1024)]  # fmt: skip
+    buffer = JitterBuffer()
+    output = play(buffer, arrivals, 3.5)
+    begin = np.flatnonzero(output)[0] - 1  # the sine starts at 0, its next sample does not
+    np.testing.assert_allclose(output[begin : begin + len(signal)], signal, atol=1e-6)
+    stats = buffer.stats()
+    assert (stats.received, stats.late, stats.dropped_for_latency) == (len(arrivals), 0, 0)
+    assert begin / RATE < 0.128 + 0.2  # about one packet of delay, not more
+
+
 def test_jitter_buffer_reports_depth_and_adapts_its_delay():
     packets = sine_packets(100)
     calm, jumpy = JitterBuffer(), JitterBuffer()

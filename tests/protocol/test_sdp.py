@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol import pose, sdp
+from protocol import mulaw, pose, sdp
 from protocol.errors import ProtocolError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -122,12 +122,19 @@ sock = multicast.open_sender()
 n = mulaw.SAMPLES_PER_PACKET
 start = time.monotonic()
 for seq in range(int(seconds * 50)):
-    t = (seq * n + np.arange(n)) / mulaw.CLOCK_RATE
-    samples = (8000 * np.sin(2 * np.pi * 440 * t)).astype(np.int16)
+    samples = np.random.default_rng(seq).normal(0, 4000, n).clip(-32768, 32767).astype(np.int16)
     packet = RtpPacket(mulaw.PAYLOAD_TYPE, seq, seq * n, 0x1234, mulaw.encode(samples))
     sock.sendto(packet.encode(), (group, port))
     time.sleep(max(0.0, start + (seq + 1) * 0.02 - time.monotonic()))
 """
+
+
+def sent_samples(packets: int) -> np.ndarray:
+    """What SENDER puts on the wire, decoded: noise seeded by each packet's sequence number."""
+    n = mulaw.SAMPLES_PER_PACKET
+    sent = [np.random.default_rng(seq).normal(0, 4000, n).clip(-32768, 32767).astype(np.int16)
+            for seq in range(packets)]  # fmt: skip
+    return mulaw.decode(mulaw.encode(np.concatenate(sent)))
 
 
 @pytest.fixture
@@ -171,5 +178,9 @@ def test_ffmpeg_receives_room_audio_from_our_sdp(namespace: str, tmp_path: Path)
         assert (wav.getframerate(), wav.getnchannels()) == (8000, 1)
         samples = np.frombuffer(wav.readframes(wav.getnframes()), "<i2").astype(float)
     assert 8000 <= len(samples) <= 8000 + 160  # -t 1 ends on a whole 20 ms packet
-    spectrum = np.abs(np.fft.rfft(samples))
-    assert abs(np.argmax(spectrum) * 8000 / len(samples) - 440) <= 2
+    # ffmpeg starts on whichever packet it hears first; from there it must decode every sample
+    # exactly as sent (no packet is lost on loopback, and G.711 decoding is a fixed table).
+    n = mulaw.SAMPLES_PER_PACKET
+    sent = sent_samples(8 * 50)
+    first = next(k for k in range(8 * 50) if np.array_equal(sent[k * n : (k + 1) * n], samples[:n]))
+    np.testing.assert_array_equal(samples, sent[first * n : first * n + len(samples)])
