@@ -90,8 +90,14 @@ def _video(args: argparse.Namespace) -> LocalVideo | None:
         return video
     if args.video is not None:
         video = LocalVideo(OpenCVSource(args.video, loop=True))
+    elif args.camera is not None:
+        video = LocalVideo(OpenCVSource(args.camera))
     else:
-        video = LocalVideo(OpenCVSource(args.camera or 0))
+        try:
+            video = LocalVideo(OpenCVSource(0))
+        except VideoSourceError as error:
+            _warn(f"{error}; joining without video (a lurker)")
+            return None
     if args.segment:
         video.capture_background()
     return video
@@ -104,8 +110,18 @@ def _voice(args: argparse.Namespace):
         return WavVoice(read_wav(args.wav))
     if args.say is not None:
         return WavVoice(spoken(args.say))
-    device = int(args.mic) if args.mic and args.mic.isdigit() else args.mic
-    return MicVoice(open_input(device))
+    if args.mic is not None:
+        return MicVoice(open_input(int(args.mic) if args.mic.isdigit() else args.mic))
+    try:
+        return MicVoice(open_input(None))
+    except AudioDeviceError as error:
+        _warn(f"{error}; joining without a microphone")
+        return None
+
+
+def _warn(text: str) -> None:
+    """The default camera or microphone is missing: say so once and carry on without it."""
+    print(f"cuvr-client: {text}", file=sys.stderr)
 
 
 def _config(args: argparse.Namespace) -> SessionConfig:
