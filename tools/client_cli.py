@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import signal
 import sys
@@ -160,8 +159,10 @@ def _run_window(args: argparse.Namespace, session: Session) -> None:
 
     speaker = None
     if os.environ.get("SDL_AUDIODRIVER") != "dummy":
-        with contextlib.suppress(AudioDeviceError):
+        try:
             speaker = open_output(args.speaker)
+        except AudioDeviceError as error:
+            _warn(f"{error}; joining without sound")
     if speaker is not None:
         session.audio_sink = lambda block: speaker.write(block.astype("float32"))
     try:

@@ -50,12 +50,21 @@ def _open(stream_type, channels: int, device, frame_samples: int, kind: str):
             blocksize=frame_samples,
         )  # fmt: skip
     except (sd.PortAudioError, ValueError) as error:
-        raise AudioDeviceError(
-            f"no usable audio {kind} device{'' if device is None else f' {device!r}'}: {error}; "
-            f"pick one from the device list, or run headless with a WAV file"
-        ) from error
+        raise AudioDeviceError(_device_problem(kind, device, error)) from error
     stream.start()
     return stream
+
+
+def _device_problem(kind: str, device: int | str | None, error: Exception) -> str:
+    """One line: what failed, and either the devices there are or the headless way out."""
+    names = list_devices()
+    if not names:
+        return (
+            f"no audio {kind} device: PortAudio finds none on this machine; run headless with"
+            " a WAV file (--audio-out FILE.wav for what you hear, --wav FILE for what you say)"
+        )
+    which = "the default" if device is None else repr(device)
+    return f"cannot open {which} audio {kind} device ({error}); devices: {'; '.join(names)}"
 
 
 class WavWriter:
