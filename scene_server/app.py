@@ -23,7 +23,7 @@ from scene_server.edits import EditError
 from scene_server.hosting import HostedWorld
 from scene_server.manifest import federation_links, manifest
 from scene_server.server import EditRejected, SceneServer
-from scene_server.stream import StreamSession, Throttle
+from scene_server.stream import RateBucket, StreamSession, Throttle
 from scene_server.telemetry import log
 
 SERVER_KEY = web.AppKey("server", SceneServer)
@@ -110,31 +110,32 @@ class _Admission:
     def __init__(self, limits: Limits) -> None:
         self.limits = limits
         self.active = 0
-        self._buckets: dict[str, tuple[float, float]] = {}
+        self._buckets: dict[str, RateBucket] = {}
         self.__middleware_version__ = 1
 
     async def __call__(self, request: web.Request, handler: Handler) -> web.StreamResponse:
         if self.active >= self.limits.max_connections:
             raise _problem(web.HTTPServiceUnavailable, "connection limit reached; retry later")
-        self._spend_token(request.remote or "?")
+        if not self._bucket(request.remote or "?").take():
+            raise _problem(web.HTTPTooManyRequests, "rate limit exceeded; slow down")
         self.active += 1
         try:
             return await handler(request)
         finally:
             self.active -= 1
 
-    def _spend_token(self, peer: str) -> None:
-        rate, burst = self.limits.requests_per_second, self.limits.request_burst
-        now = time.monotonic()
-        tokens, last = self._buckets.get(peer, (burst, now))
-        tokens = min(burst, tokens + (now - last) * rate)
-        if tokens < 1:
-            raise _problem(web.HTTPTooManyRequests, "rate limit exceeded; slow down")
-        self._buckets[peer] = (tokens - 1, now)
+    def _bucket(self, peer: str) -> RateBucket:
         if len(self._buckets) > MAX_TRACKED_PEERS:
             # A bucket that has refilled is the same as no bucket: forget those.
-            full = now - burst / max(rate, 1e-9)
-            self._buckets = {p: b for p, b in self._buckets.items() if b[1] > full}
+            now = time.monotonic()
+            self._buckets = {p: b for p, b in self._buckets.items() if not b.refilled(now)}
+        if peer not in self._buckets:
+            self._buckets[peer] = _rate_bucket(self.limits)
+        return self._buckets[peer]
+
+
+def _rate_bucket(limits: Limits) -> RateBucket:
+    return RateBucket(limits.requests_per_second, limits.request_burst)
 
 
 def _hosted(request: web.Request) -> HostedWorld:
@@ -303,12 +304,14 @@ async def post_edits(request: web.Request) -> web.Response:
 
 async def stream(request: web.Request) -> web.WebSocketResponse:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
-    ws = web.WebSocketResponse(max_msg_size=server.config.limits.max_body_bytes, heartbeat=30)
+    # A Hello lists every chunk the client holds, which for a big world is megabytes.
+    ws = web.WebSocketResponse(max_msg_size=scene.MAX_FRAME_JSON_BYTES, heartbeat=30)
     await ws.prepare(request)
     server.metrics.clients += 1
     server.sockets.add(ws)
     try:
-        session = StreamSession(ws, hosted, server.metrics, server.config.throttle_bytes_per_second)
+        rate, limits = server.config.throttle_bytes_per_second, server.config.limits
+        session = StreamSession(ws, hosted, server.metrics, rate, _rate_bucket(limits))
         await session.run()
     except ConnectionResetError:
         pass

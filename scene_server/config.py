@@ -135,7 +135,9 @@ def parse_network(text: str) -> ipaddress.IPv4Network:
 
 def _grant(table: dict) -> TokenGrant:
     try:
-        return TokenGrant(str(table["token"]), str(table["role"]), tuple(table.get("worlds", "*")))
+        worlds = table.get("worlds", "*")
+        worlds = (worlds,) if isinstance(worlds, str) else tuple(str(w) for w in worlds)
+        return TokenGrant(str(table["token"]), str(table["role"]), worlds)
     except (KeyError, TypeError):
         raise ConfigError(f"token entry {table!r} needs token, role and maybe worlds") from None
 

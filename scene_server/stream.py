@@ -49,6 +49,28 @@ class Throttle:
             await asyncio.sleep(-self._available / self.rate)
 
 
+@dataclass
+class RateBucket:
+    """A token bucket admitting `rate` events per second, `burst` at once."""
+
+    rate: float
+    burst: float
+    tokens: float = math.inf
+    last: float = field(default_factory=time.monotonic)
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens < 1:
+            return False
+        self.tokens -= 1
+        return True
+
+    def refilled(self, now: float) -> bool:
+        return self.tokens + (now - self.last) * self.rate >= self.burst
+
+
 def view_pose(pose: scene.PoseUpdate) -> ViewPose:
     """The scheduler's pose, quantised (POSE_STEP metres, YAW_STEPS per turn) so viewers
     standing close together share one cached order."""
@@ -66,10 +88,12 @@ def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
 
 class StreamSession:
     def __init__(
-        self, ws: web.WebSocketResponse, hosted: HostedWorld, metrics: Metrics, rate: float
-    ) -> None:
+        self, ws: web.WebSocketResponse, hosted: HostedWorld, metrics: Metrics, rate: float,
+        frames: RateBucket,
+    ) -> None:  # fmt: skip
         self.ws, self.hosted, self.metrics = ws, hosted, metrics
         self.throttle = Throttle(rate)
+        self.frames = frames  # every pose makes the server reschedule: a hostile flood is cut
         self.pose: ViewPose | None = None
         self.have: set[str] = set()
         self.moved = asyncio.Event()
@@ -88,6 +112,9 @@ class StreamSession:
         async for message in self.ws:
             if message.type != WSMsgType.TEXT:
                 await self._refuse("clients send text frames only")
+                return
+            if not self.frames.take():
+                await self._refuse("rate limit exceeded: too many frames; send poses as you move")
                 return
             try:
                 frame = scene.decode_client_frame(message.data)

@@ -8,6 +8,7 @@ import ipaddress
 import math
 import re
 import signal
+import subprocess
 import sys
 
 import aiohttp
@@ -18,7 +19,7 @@ from pxr import Sdf
 from protocol import scene
 from protocol.edit_batch import encode_batch
 from scene_server.library import single_usdc
-from tests.scene_server.conftest import free_port, gallery_world
+from tests.scene_server.conftest import REPO, free_port, gallery_world
 from tests.scene_server.test_server_process import (
     EDITOR,
     _manifest,
@@ -393,3 +394,14 @@ def test_every_operation_kind_applies_and_replays_after_restart(
     assert [r[1]["seq"] for r in replies] == [len(batches) + 1, len(batches) + 2]
     assert [r.name for r in after.rooms] == list(gallery.room_names)
     assert not any(c.kind == scene.ChunkKind.EXHIBIT and c.name == "closet" for c in after.chunks)
+
+
+def test_bad_configuration_exits_2_with_one_line(tmp_path):
+    broken = tmp_path / "broken.toml"
+    broken.write_text('worlds_dir = "w"\nlisten = \n')
+    for flags in (["--config", str(broken)], ["--worlds", str(tmp_path / "nowhere")], []):
+        result = subprocess.run([sys.executable, "-m", "tools.server_cli", *flags], cwd=REPO,
+                                capture_output=True, text=True, timeout=60)  # fmt: skip
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1, (flags, result.stderr)
+        assert lines[0].startswith("cuvr-scene-server: ") and "Traceback" not in result.stderr

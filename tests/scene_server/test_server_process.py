@@ -113,6 +113,9 @@ def test_streamed_freedoom_map_reassembles_to_the_servers_world(doom_dir, server
         expected = mips.texels[offset : offset + w * h].reshape(h, w, 3)
         np.testing.assert_array_equal(decode_texture(chunk.data), expected)
     assert len(by_kind[scene.ChunkKind.TEXTURE_MIP]) == int(mips.level_count.sum())
+    # A client returning with all of it cached (a Hello of megabytes) is sent nothing.
+    held = [c.id for c in manifest.chunks]
+    assert run(_stream(server.url, "map12", _spawn_pose(manifest), held)) == []
 
 
 def test_progressive_order_and_cache(gallery_dir, server_process):
@@ -124,7 +127,9 @@ def test_progressive_order_and_cache(gallery_dir, server_process):
         pose = _spawn_pose(manifest)
         first = await _stream(server.url, "gallery", pose)
         have = [c.ref.id for c in first[: len(first) // 2]]
-        return manifest, first, await _stream(server.url, "gallery", pose, have), have
+        # Ids of chunks from elsewhere (another world's cache) swell the Hello past 256 KiB.
+        foreign = [scene.chunk_id(str(i).encode()) for i in range(5000)]
+        return manifest, first, await _stream(server.url, "gallery", pose, have + foreign), have
 
     manifest, chunks, rest, have = run(fetch())
     rooms = [c.ref.name for c in chunks if c.ref.kind == scene.ChunkKind.ROOM]
@@ -497,9 +502,18 @@ def test_rate_limit_answers_429_and_the_server_stays_up(
             await asyncio.sleep(1.0)
             async with session.get(f"{server.url}/worlds") as reply:
                 statuses.append(reply.status)
-        return statuses
+            await asyncio.sleep(1.0)
+            # A stream flooding poses is cut off too (each pose costs a reschedule).
+            async with session.ws_connect(f"{server.url}/worlds/gallery/stream") as ws:
+                pose = scene.encode_text_frame(scene.PoseUpdate(5.0, 5.0, 0.0, 0.0, 1.5))
+                for _ in range(20):
+                    await ws.send_str(pose)
+                frames = [scene.decode_server_frame(m.data) async for m in ws]
+        return statuses, frames, ws.close_code
 
-    statuses = run(hammer())
+    statuses, frames, close_code = run(hammer())
     # The burst of 5 (less the launcher's health checks) is served, then the bucket is dry.
     assert statuses[0] == 200 and statuses.count(200) <= 5 + 1 and 429 in statuses[:12]
     assert statuses[-1] == 200 and server.alive()
+    errors = [f for f in frames if isinstance(f, scene.Error)]
+    assert close_code == 1008 and "rate limit" in errors[0].message
