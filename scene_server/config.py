@@ -61,16 +61,11 @@ class ServerConfig:
     room_port: int = DEFAULT_ROOM_PORT
     update_port: int = DEFAULT_UPDATE_PORT
     throttle_bytes_per_second: float = 0.0  # pace every stream and download (benchmarks)
-    public_url: str = ""  # how other servers and clients reach us; defaults to http://host:port
     compact_every: int = 200  # edits between USD snapshots
     sap: bool = False
     sap_interval: float = 30.0  # seconds between announcements of every room
     tokens: tuple[TokenGrant, ...] = ()
     limits: Limits = field(default_factory=Limits)
-
-    @property
-    def base_url(self) -> str:
-        return self.public_url or f"http://{self.host}:{self.port}"
 
     @property
     def snapshot_dir(self) -> Path:
