@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from client.video.capture import FrameSize, OpenCVSource, luma_from_bgr
+from client.video.median import median3x3_packed, pack_mask, separable_median_packed
 from client.video.segmentation import (
     ColourMetric,
     MedianFilter,
@@ -183,12 +184,17 @@ class OursMethod:
         self.segmenter = Segmenter(config)
 
     def prime(self, sequence: Sequence) -> None:
+        self.prime_segmenter(self.segmenter, sequence)
+        self.segmenter.segment(sequence.frames[0])  # compile the kernels outside the timing
+
+    @staticmethod
+    def prime_segmenter(segmenter: Segmenter, sequence: Sequence) -> None:
+        """Capture one empty view; set the threshold from two, never from ground truth."""
         background = sequence.views[0]
-        self.segmenter.set_threshold(
+        segmenter.set_threshold(
             threshold_from_noise(luma_from_bgr(background), luma_from_bgr(sequence.threshold_view))
         )
-        self.segmenter.capture_background(background)
-        self.segmenter.segment(sequence.frames[0])  # compile the kernels outside the timing
+        segmenter.capture_background(background)
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
         return self.segmenter.segment(frame)
@@ -209,6 +215,7 @@ class PeerMethod:
 
 OURS = {
     "ours-luma-exact": SegmenterConfig(),
+    "ours-luma-exact16": SegmenterConfig(median=MedianFilter.EXACT_16),
     "ours-luma-separable": SegmenterConfig(median=MedianFilter.SEPARABLE),
     "ours-luma-nomedian": SegmenterConfig(median=MedianFilter.NONE),
     "ours-luma-multires": SegmenterConfig(multiresolution=True),
@@ -319,6 +326,29 @@ def threshold_sweep(sequence: Sequence) -> None:
         print(f"    {name:24s} " + " ".join(figures))
 
 
+def median_timing(sequence: Sequence) -> None:
+    """The median alone, on this sequence's thresholded masks: median of 5 passes, us/frame."""
+    segmenter = Segmenter(SegmenterConfig(median=MedianFilter.NONE))
+    OursMethod.prime_segmenter(segmenter, sequence)
+    packed = [pack_mask(segmenter.segment(frame)) for frame in sequence.frames]
+    filters = {
+        "exact, 8-pixel tables": lambda m: median3x3_packed(m, 8),
+        "exact, 16-pixel tables": lambda m: median3x3_packed(m, 16),
+        "separable 1Dx1D": separable_median_packed,
+    }
+    figures = []
+    for name, median_filter in filters.items():
+        median_filter(packed[0])  # compile outside the timing
+        passes = []
+        for _ in range(5):
+            start = time.perf_counter()
+            for mask in packed:
+                median_filter(mask)
+            passes.append(time.perf_counter() - start)
+        figures.append(f"{name} {1e6 * float(np.median(passes)) / len(packed):.1f}")
+    print(f"  median alone, us/frame: {', '.join(figures)}")
+
+
 def carphone_check(frames: list[np.ndarray], person: list[np.ndarray]) -> None:
     """How still is carphone's camera, and how still is what lies behind the speaker?"""
     grey = [luma_from_bgr(frame).astype(np.float32) for frame in frames]
@@ -384,6 +414,7 @@ def main() -> None:
     for sequence in sequences:
         rows = run_sequence(sequence)
         print_rows(rows)
+        median_timing(sequence)
         if not sequence.name.startswith("synthetic"):
             threshold_sweep(sequence)
         verdicts.append(verdict(rows))

@@ -4,17 +4,20 @@ Masks are packed 8 pixels to a byte along rows, least significant bit first: bit
 in a row is pixel x = 8 b + i. Widths must be multiples of 8, as both CU-SeeMe frame sizes are.
 
 The median of a binary 3x3 window is 1 exactly when at least 5 of its 9 pixels are 1. The
-exact filter counts them the way the paper does, with a lookup table over 8 pixels at a time:
-a row's 10-bit window (8 pixels and one neighbour each side) indexes a table whose entry holds
-the 8 horizontal 3-pixel counts as 4-bit fields. Adding the entries of three rows gives the 8
-window counts (at most 9, so fields never carry), and adding 3 to each field sets its top bit
-exactly when the count reaches 5.
+exact filter counts them the way the paper does, with lookup tables over 8 or 16 pixels at a
+time: a row's 10-bit (or 18-bit) window, the pixels and one neighbour each side, indexes a
+table whose entry holds their horizontal 3-pixel counts as 4-bit fields. Adding the entries
+of three rows gives the window counts (at most 9, so fields never carry), and adding 3 to
+each field sets its top bit exactly when the count reaches 5. The 16-pixel table halves the
+lookups but is 2 MB, which the paper already warns costs cache.
 
 Borders replicate the edge pixels: a window reaching past the image reads the nearest edge
 pixel instead.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 from numba import njit
@@ -31,58 +34,76 @@ def unpack_mask(packed: np.ndarray) -> np.ndarray:
     return np.unpackbits(packed, axis=1, bitorder="little")
 
 
-def require_packable_width(width: int) -> None:
-    if width % 8:
-        raise ValueError(f"mask width {width} is not a multiple of 8; pad or crop the frame")
+def require_packable_width(width: int, pixels: int = 8) -> None:
+    if width % pixels:
+        raise ValueError(f"mask width {width} is not a multiple of {pixels}; pad or crop the frame")
 
 
-def _row_count_table() -> np.ndarray:
-    """Entry w (10-bit window, bit 0 = left neighbour) -> 8 horizontal 3-counts, 4 bits each."""
-    windows = np.arange(1024, dtype=np.uint32)
-    table = np.zeros(1024, np.uint32)
-    for k in range(8):
+@functools.cache
+def row_count_table(pixels: int) -> np.ndarray:
+    """Entry w (a window of `pixels` + 2 bits, bit 0 = left neighbour) -> the `pixels`
+    horizontal 3-counts, 4 bits each. 8 pixels: 1,024 entries (8 KB); 16: 262,144 (2 MB)."""
+    windows = np.arange(1 << (pixels + 2), dtype=np.uint64)
+    table = np.zeros(len(windows), np.uint64)
+    for k in range(pixels):
         count = ((windows >> k) & 1) + ((windows >> (k + 1)) & 1) + ((windows >> (k + 2)) & 1)
         table |= count << (4 * k)
     return table
 
 
-ROW_COUNT_TABLE = _row_count_table()
+@njit(cache=True, nogil=True)
+def _row_window(row: np.ndarray, b: int, bits: int) -> np.uint64:
+    """The (bits + 2)-bit window around word b of a packed row, edges replicated."""
+    one, top = np.uint64(1), np.uint64(bits - 1)
+    current = np.uint64(row[b])
+    left = (np.uint64(row[b - 1]) >> top) if b > 0 else (current & one)
+    right = (np.uint64(row[b + 1]) & one) if b + 1 < row.shape[0] else (current >> top)
+    return left | (current << one) | (right << np.uint64(bits + 1))
 
 
 @njit(cache=True, nogil=True)
-def _row_window(row: np.ndarray, b: int) -> int:
-    """The 10-bit window around byte b of a packed row, edges replicated."""
-    current = np.int64(row[b])
-    left = (np.int64(row[b - 1]) >> 7) if b > 0 else (current & 1)
-    right = (np.int64(row[b + 1]) & 1) if b + 1 < row.shape[0] else (current >> 7)
-    return left | (current << 1) | (right << 9)
+def _majority_word(counts: np.uint64) -> np.uint64:
+    """Up to sixteen 4-bit counts -> a word whose bit k says count k >= 5.
+
+    Adding 3 sets a field's top bit exactly when it reaches 5 (counts are at most 9, so no
+    field carries); the shifts then gather the top bits together.
+    """
+    bits = ((counts + np.uint64(0x3333333333333333)) & np.uint64(0x8888888888888888)) >> np.uint64(
+        3
+    )
+    bits = (bits | (bits >> np.uint64(3))) & np.uint64(0x0303030303030303)
+    bits = (bits | (bits >> np.uint64(6))) & np.uint64(0x000F000F000F000F)
+    bits = (bits | (bits >> np.uint64(12))) & np.uint64(0x000000FF000000FF)
+    return (bits | (bits >> np.uint64(24))) & np.uint64(0xFFFF)
 
 
 @njit(cache=True, nogil=True)
-def _majority_byte(counts: int) -> np.uint8:
-    """Eight 4-bit counts -> a byte whose bit k says count k >= 5."""
-    bits = ((counts + 0x33333333) & 0x88888888) >> 3
-    bits = (bits | (bits >> 3)) & 0x03030303
-    bits = (bits | (bits >> 6)) & 0x000F000F
-    return np.uint8((bits | (bits >> 12)) & 0xFF)
-
-
-@njit(cache=True, nogil=True)
-def median3x3_packed(packed: np.ndarray, table: np.ndarray = ROW_COUNT_TABLE) -> np.ndarray:
-    """Exact binary 3x3 median of a packed mask, by counting with a lookup table."""
-    height, row_bytes = packed.shape
-    out = np.empty_like(packed)
+def _median_words(words: np.ndarray, table: np.ndarray, bits: int) -> np.ndarray:
+    height, count = words.shape
+    out = np.empty_like(words)
     for y in range(height):
-        above = packed[max(y - 1, 0)]
-        below = packed[min(y + 1, height - 1)]
-        for b in range(row_bytes):
+        above = words[max(y - 1, 0)]
+        below = words[min(y + 1, height - 1)]
+        for b in range(count):
             counts = (
-                np.int64(table[_row_window(above, b)])
-                + np.int64(table[_row_window(packed[y], b)])
-                + np.int64(table[_row_window(below, b)])
+                table[_row_window(above, b, bits)]
+                + table[_row_window(words[y], b, bits)]
+                + table[_row_window(below, b, bits)]
             )
-            out[y, b] = _majority_byte(counts)
+            out[y, b] = _majority_word(counts)
     return out
+
+
+def median3x3_packed(packed: np.ndarray, pixels_per_lookup: int = 8) -> np.ndarray:
+    """Exact binary 3x3 median of a packed mask, counting with a lookup table over 8 or 16
+    pixels at a time (16 needs a width that is a multiple of 16, as both frame sizes are)."""
+    if pixels_per_lookup == 8:
+        return _median_words(packed, row_count_table(8), 8)
+    if pixels_per_lookup != 16:
+        raise ValueError(f"lookup tables cover 8 or 16 pixels, not {pixels_per_lookup}")
+    require_packable_width(8 * packed.shape[1], 16)
+    words = np.ascontiguousarray(packed).view("<u2")  # little-endian keeps pixel order
+    return _median_words(words, row_count_table(16), 16).view(np.uint8)
 
 
 @njit(cache=True, nogil=True)

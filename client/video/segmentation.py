@@ -7,6 +7,7 @@ variants (separable median, colour metrics, multiresolution) are options of the 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -27,7 +28,8 @@ class ColourMetric(Enum):
 
 
 class MedianFilter(Enum):
-    EXACT = "exact"
+    EXACT = "exact"  # counting, with lookup tables over 8 pixels
+    EXACT_16 = "exact-16"  # the same counts, tables over 16 pixels
     SEPARABLE = "separable"
     NONE = "none"
 
@@ -58,6 +60,7 @@ _DISTANCE = {
 }
 _MEDIAN = {
     MedianFilter.EXACT: median.median3x3_packed,
+    MedianFilter.EXACT_16: functools.partial(median.median3x3_packed, pixels_per_lookup=16),
     MedianFilter.SEPARABLE: median.separable_median_packed,
 }
 
@@ -81,10 +84,11 @@ class Segmenter:
         """Take `image` (BGR, or grey for the luma metric) as the empty scene; drops drift."""
         planes = self._planes(image)
         height, width = planes.shape[:2]
-        if width % 8 or (self.config.multiresolution and height % difference.BLOCK):
+        word = 16 if self.config.median is MedianFilter.EXACT_16 else 8
+        if width % word or (self.config.multiresolution and height % difference.BLOCK):
             raise SegmentationError(
-                f"frame size {width}x{height} does not fit: masks pack 8 pixels to a byte and"
-                " multiresolution works on 8x8 blocks; use a CU-SeeMe frame size"
+                f"frame size {width}x{height} does not fit: the median works on {word} pixels"
+                " at a time and multiresolution on 8x8 blocks; use a CU-SeeMe frame size"
             )
         self._background = planes.astype(np.float32)
 

@@ -34,15 +34,36 @@ def separable(mask: np.ndarray) -> np.ndarray:
     return unpack_mask(separable_median_packed(pack_mask(mask)))
 
 
-masks = st.tuples(st.integers(1, 24), st.integers(1, 6)).flatmap(
-    lambda shape: arrays(np.uint8, (shape[0], 8 * shape[1]), elements=st.integers(0, 1))
-)
+def lut_median(mask: np.ndarray, pixels: int = 8) -> np.ndarray:
+    return unpack_mask(median3x3_packed(pack_mask(mask), pixels))
+
+
+def masks_of_width(multiple: int) -> st.SearchStrategy[np.ndarray]:
+    return st.tuples(st.integers(1, 24), st.integers(1, 48 // multiple)).flatmap(
+        lambda shape: arrays(np.uint8, (shape[0], multiple * shape[1]), elements=st.integers(0, 1))
+    )
+
+
+masks = masks_of_width(8)
 
 
 @settings(max_examples=300, deadline=None)
 @given(masks)
 def test_lut_median_equals_direct_count(mask: np.ndarray) -> None:
-    assert np.array_equal(unpack_mask(median3x3_packed(pack_mask(mask))), reference_median(mask))
+    assert np.array_equal(lut_median(mask), reference_median(mask))
+
+
+@settings(max_examples=300, deadline=None)
+@given(masks_of_width(16))
+def test_16_pixel_lut_median_equals_direct_count(mask: np.ndarray) -> None:
+    assert np.array_equal(lut_median(mask, 16), reference_median(mask))
+
+
+def test_16_pixel_tables_need_widths_in_sixteens() -> None:
+    with pytest.raises(ValueError, match="multiple of 16"):
+        median3x3_packed(pack_mask(np.zeros((4, 24), np.uint8)), 16)
+    with pytest.raises(ValueError, match="8 or 16"):
+        median3x3_packed(pack_mask(np.zeros((4, 32), np.uint8)), 32)
 
 
 @settings(max_examples=100, deadline=None)
@@ -50,8 +71,9 @@ def test_lut_median_equals_direct_count(mask: np.ndarray) -> None:
 def test_lut_median_on_dense_and_sparse_masks(
     rows: int, row_bytes: int, p: float, seed: int
 ) -> None:
-    mask = (np.random.default_rng(seed).random((rows, 8 * row_bytes)) < p).astype(np.uint8)
-    assert np.array_equal(unpack_mask(median3x3_packed(pack_mask(mask))), reference_median(mask))
+    mask = (np.random.default_rng(seed).random((rows, 16 * row_bytes)) < p).astype(np.uint8)
+    assert np.array_equal(lut_median(mask), reference_median(mask))
+    assert np.array_equal(lut_median(mask, 16), reference_median(mask))
 
 
 @settings(max_examples=200, deadline=None)
@@ -81,10 +103,7 @@ def test_separable_is_exact_on_masks_varying_along_one_axis(mask: np.ndarray, ro
 def test_both_filters_are_self_dual(mask: np.ndarray) -> None:
     inverse = 1 - mask
     assert np.array_equal(separable(inverse), 1 - separable(mask))
-    assert np.array_equal(
-        unpack_mask(median3x3_packed(pack_mask(inverse))),
-        1 - unpack_mask(median3x3_packed(pack_mask(mask))),
-    )
+    assert np.array_equal(lut_median(inverse), 1 - lut_median(mask))
 
 
 def test_separable_really_differs_from_the_median() -> None:

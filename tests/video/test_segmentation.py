@@ -109,7 +109,9 @@ def test_synthetic_scene_recovers_its_mask_as_well_as_the_noise_allows() -> None
 
 
 @pytest.mark.parametrize("size", list(FrameSize))
-@pytest.mark.parametrize("filter_", [MedianFilter.EXACT, MedianFilter.SEPARABLE])
+@pytest.mark.parametrize(
+    "filter_", [MedianFilter.EXACT, MedianFilter.EXACT_16, MedianFilter.SEPARABLE]
+)
 def test_noise_free_scene_gives_the_median_of_its_truth(
     size: FrameSize, filter_: MedianFilter
 ) -> None:
@@ -123,7 +125,7 @@ def test_noise_free_scene_gives_the_median_of_its_truth(
     truth = scene.truth(20)
     mask = segmenter.segment(scene.frame(20).bgr)
     reference = cv2.medianBlur(truth * 255, 3) // 255
-    if filter_ is MedianFilter.EXACT:
+    if filter_ is not MedianFilter.SEPARABLE:
         assert np.array_equal(mask, reference)
     else:
         counts = cv2.boxFilter(
@@ -321,6 +323,10 @@ def test_misuse_gets_clear_errors() -> None:
         segmenter.segment(np.zeros((8, 8, 3), np.float32))
     with pytest.raises(SegmentationError, match="12x8 does not fit"):
         segmenter.capture_background(np.zeros((8, 12, 3), np.uint8))
+    with pytest.raises(SegmentationError, match="16 pixels at a time"):
+        Segmenter(SegmenterConfig(median=MedianFilter.EXACT_16)).capture_background(
+            np.zeros((8, 24), np.uint8)
+        )
     coarse = Segmenter(SegmenterConfig(multiresolution=True))
     with pytest.raises(SegmentationError, match="8x12 does not fit"):
         coarse.capture_background(np.zeros((12, 8), np.uint8))
