@@ -1,5 +1,6 @@
 """Render modes and features: painter's reference vs front to back, interlacing, window
-video, distance shading, mip selection, and no allocation per frame."""
+video, distance and light shading, mip selection, texture offsets, floor and ceiling mapping,
+and no allocation per frame."""
 
 from __future__ import annotations
 
@@ -196,3 +197,36 @@ def test_far_floor_rows_use_coarser_mips():
     for y in far_rows:
         assert np.ptp(out[y, columns].astype(int), axis=0).max() <= 2
     assert far_rows
+
+
+def circular_error(a: np.ndarray, b: np.ndarray, period: int) -> np.ndarray:
+    d = np.abs(a - b) % period
+    return np.minimum(d, period - d)
+
+
+@pytest.mark.parametrize(("floor", "ceiling"), [(0.0, 3.0), (0.7, 2.9)])
+def test_floor_and_ceiling_pixels_show_the_texel_their_ray_meets(floor, ceiling):
+    """Flats are laid on the world grid, one texel per 1/32 m. A pixel's ray through the pinhole
+    meets the floor (or ceiling) at a world point; decoding the coded texture (with a white
+    texture's image to undo the shading) must give that point's texel."""
+    room = RoomSpec("hall", [(0, 0), (20, 0), (20, 20), (0, 20)], floor=floor, ceiling=ceiling,
+                    light=1.0, floor_tex="flat", ceiling_tex="flat")  # fmt: skip
+    world = build_world([room], [spawn(10, 10)])
+    camera = Camera(9.3, 10.6, floor + 1.6, 0.4)
+    coded = frames(compile_world(world, {"flat": coded_texture()}), camera).astype(float)
+    white = frames(compile_world(world, {"flat": np.full((64, 64, 3), 255, np.uint8)}), camera)
+    focal = W / 2
+    columns = np.arange(W // 4, 3 * W // 4)
+    k = (W / 2 - (columns + 0.5)) / focal
+    forward = np.array([math.cos(camera.yaw), math.sin(camera.yaw)])
+    left = np.array([-forward[1], forward[0]])
+    for rows, height in ((np.arange(H - 10, H), floor), (np.arange(10), ceiling)):
+        depth = (camera.z - height) * focal / (rows + 0.5 - H / 2)  # perpendicular metres
+        x = camera.x + depth[:, None] * (forward[0] + k[None, :] * left[0])
+        y = camera.y + depth[:, None] * (forward[1] + k[None, :] * left[1])
+        scale = 255 / white[rows][:, columns].astype(float) / 4  # undo shading, then R = 4u
+        u = coded[rows][:, columns, 0] * scale[..., 0]
+        v = coded[rows][:, columns, 1] * scale[..., 1]
+        error = np.maximum(circular_error(u, np.floor(x * 32) % 64, 64),
+                           circular_error(v, np.floor(y * 32) % 64, 64))  # fmt: skip
+        assert np.mean(error <= 0.6) > 0.95 and error.max() <= 1.6, (height, error.max())
