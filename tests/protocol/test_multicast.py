@@ -57,6 +57,32 @@ def test_two_groups_on_one_port_do_not_leak(sender: socket.socket) -> None:
     ]
 
 
+def test_a_socket_with_multicast_all_set_hears_groups_it_never_joined(sender) -> None:
+    """The kernel default the helper clears: without it the no-leak test above would fail."""
+    port = free_port()
+    first, second = groups(2)
+    with multicast.open_receiver(port) as ours, multicast.open_receiver(port) as leaky:
+        assert ours.getsockopt(socket.IPPROTO_IP, multicast.IP_MULTICAST_ALL) == 0
+        leaky.setsockopt(socket.IPPROTO_IP, multicast.IP_MULTICAST_ALL, 1)
+        multicast.join(ours, first)
+        multicast.join(leaky, second)
+        sender.sendto(b"to first", (first, port))
+        got = drain([ours, leaky])
+    assert sorted((sock is ours, data) for sock, data in got) == [
+        (False, b"to first"),
+        (True, b"to first"),
+    ]
+
+
+def test_sender_sends_on_loopback_with_ttl_one(sender: socket.socket) -> None:
+    interface = sender.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)
+    assert socket.inet_ntoa(interface) == multicast.LOOPBACK
+    assert sender.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 1
+    assert sender.getsockname()[0] == multicast.LOOPBACK
+    with pytest.raises(ValueError, match="TTL"):
+        multicast.open_sender(ttl=256)
+
+
 def test_receive_buffer_is_large(sender: socket.socket) -> None:
     with multicast.open_receiver(free_port()) as sock:
         # Linux reports twice the requested size (bookkeeping overhead); root may exceed rmem_max

@@ -255,8 +255,9 @@ def test_tshark_dissects_our_rtp_and_rtcp(tmp_path: Path) -> None:
         rtp.sdes_cname(0x55, "alice@127.0.0.1", "Alice"),
         Goodbye((0x55,), b"leaving"),
     ])  # fmt: skip
+    receiver = rtp.encode_rtcp([ReceiverReport(0x57, (block,)), rtp.sdes_cname(0x57, "bob@h")])
     pcap = tmp_path / "ours.pcap"
-    write_pcap(pcap, [(50002, p.encode()) for p in media] + [(50003, compound)])
+    write_pcap(pcap, [(50002, p.encode()) for p in media] + [(50003, compound), (50003, receiver)])
 
     rows = tshark(pcap, "rtp.seq", "rtp.p_type", "rtp.marker", "rtp.ssrc", "_ws.malformed")
     assert [r[:3] for r in rows[:5]] == [
@@ -267,9 +268,10 @@ def test_tshark_dissects_our_rtp_and_rtcp(tmp_path: Path) -> None:
 
     rtcp_fields = ("rtcp.pt", "rtcp.sdes.text", "rtcp.ssrc.fraction", "rtcp.ssrc.cum_nr",
                    "rtcp.ssrc.jitter", "_ws.malformed", "_ws.expert")  # fmt: skip
-    rtcp_rows = tshark(pcap, *rtcp_fields)
-    last = rtcp_rows[-1]
-    assert last[0] == "200,202,203"
-    assert last[1] == "alice@127.0.0.1,Alice,leaving"  # BYE reason shares the field
-    assert last[2:5] == ["64", "3", "12"]
-    assert last[5] == "" and last[6] == ""
+    sender_row, receiver_row = tshark(pcap, *rtcp_fields)[-2:]
+    assert sender_row[0] == "200,202,203"
+    assert sender_row[1] == "alice@127.0.0.1,Alice,leaving"  # BYE reason shares the field
+    assert receiver_row[:2] == ["201,202", "bob@h"]
+    for row in (sender_row, receiver_row):
+        assert row[2:5] == ["64", "3", "12"]
+        assert row[5] == "" and row[6] == ""
