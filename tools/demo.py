@@ -139,6 +139,11 @@ def tour_command(url: str, folder: Path, duration: float) -> list[str]:
                           str(folder / "tour.png"))  # fmt: skip
 
 
+def print_outputs(folder: Path) -> None:
+    print(f"recording {folder / 'tour.mp4'}, mix {folder / 'tour.wav'}, events "
+          f"{folder / 'tour.jsonl'}, contact sheet {folder / 'tour.png'}")  # fmt: skip
+
+
 def run(folder: Path, duration: float, windowed: bool) -> int:
     folder.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -158,18 +163,22 @@ def run(folder: Path, duration: float, windowed: bool) -> int:
             processes.start(bot.name, command, folder / f"{bot.name}.log")
             print(f"bot {bot.name}: walking and talking (log {folder / bot.name}.log)")
         if windowed:
-            client = processes.start("you", client_command(url, "you", "--no-video"))
+            log = folder / "you.log"
+            client = processes.start("you", client_command(url, "you", "--no-video"), log)
+            print(f"your window is open: walk with the arrows or WASD, Esc ends (log {log})")
         else:
             client = processes.start("you", tour_command(url, folder, duration),
                                      folder / "tour.log")  # fmt: skip
+            print(f"your headless tour: {duration:.0f} s")
         code = client.wait()
         if not windowed:
             print((folder / "tour.log").read_text(), end="")
-            print(f"recording {folder / 'tour.mp4'}, mix {folder / 'tour.wav'}, events "
-                  f"{folder / 'tour.jsonl'}, contact sheet {folder / 'tour.png'}")  # fmt: skip
+            print_outputs(folder)
         return code
     except KeyboardInterrupt:
         print("\ninterrupted: stopping the server and the bots")
+        if not windowed:
+            print_outputs(folder)
         return 0
     finally:
         processes.stop()
