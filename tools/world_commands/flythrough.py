@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from client.render.renderer import Renderer
+from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK
 from tools.world_commands.render import (
     add_view_options,
@@ -93,13 +94,16 @@ def run(args: argparse.Namespace) -> int:
     frame = np.zeros((height, width, 3), np.uint8)
     bgr = np.zeros_like(frame)
     try:
-        for i, camera in enumerate(cameras):
-            moving = i > 0 and cameras[i - 1] != camera
-            phase = i % 2 if args.interlace and moving else -1
-            renderer.render(compiled, camera, exhibits, out=frame, painter=args.painter,
-                            interlace_phase=phase)  # fmt: skip
-            cv2.cvtColor(frame, cv2.COLOR_RGB2BGR, dst=bgr)
-            writer.write(bgr)
+        with progress_bar() as progress:
+            task = progress.add_task(f"rendering {args.output.name}", total=len(cameras))
+            for i, camera in enumerate(cameras):
+                moving = i > 0 and cameras[i - 1] != camera
+                phase = i % 2 if args.interlace and moving else -1
+                renderer.render(compiled, camera, exhibits, out=frame, painter=args.painter,
+                                interlace_phase=phase)  # fmt: skip
+                cv2.cvtColor(frame, cv2.COLOR_RGB2BGR, dst=bgr)
+                writer.write(bgr)
+                progress.advance(task)
     finally:
         writer.release()
     seconds = len(cameras) / flight.fps
