@@ -4,6 +4,11 @@ name (RTCP SDES), flags and when we last heard them.
 cuvr clients use one SSRC for their audio, video and pose sessions, so one entry gathers a
 participant's streams. A stock tool (ffmpeg, VLC) sends no pose and uses a separate SSRC per
 stream; such entries have no pose and ride the room's cylinder.
+
+Anyone can send to a group, so a source is believed as RFC 3550 (A.1, 8.2) says: a new SSRC
+becomes a participant only after two packets in sequence on one stream, with a payload type
+that stream carries, from one address (its first pose is held, not lost); afterwards, packets
+claiming that SSRC from another address are dropped and counted as spoofed.
 """
 
 from __future__ import annotations
@@ -21,6 +26,10 @@ from protocol.chat import is_chat
 from protocol.errors import ProtocolError
 
 POSELESS_TIMEOUT_S = 5.0  # a stream with no pose is gone after this much silence
+PROBATION_S = 2.0  # a would-be source must send its second packet within this
+MAX_CANDIDATES = 256  # bounds memory against a flood of made-up SSRCs
+PAYLOAD_TYPES = {AUDIO: {mulaw.PAYLOAD_TYPE}, VIDEO: {cuseeme.PAYLOAD_TYPE, jpeg.PAYLOAD_TYPE},
+                 POSE: {pose.PAYLOAD_TYPE}}  # fmt: skip
 
 
 @dataclass
@@ -36,6 +45,7 @@ class Participant:
     frame_serial: int = 0  # bumped each time `frame` changes
     jitter: JitterBuffer = field(default_factory=JitterBuffer)
     heard_audio: float = -1.0
+    address: str = ""  # where its first packets came from; others claiming it are dropped
     _canvas: cuseeme.CuSeeMeCanvas | None = field(default=None, repr=False)
     _jpeg: jpeg.JpegDepacketizer | None = field(default=None, repr=False)
     _statistics: dict[int, rtp.SourceStatistics] = field(default_factory=dict, repr=False)
@@ -94,6 +104,20 @@ class FirstFrame:
 TableEvent = Joined | Left | Renamed | FirstFrame
 
 
+@dataclass
+class _Candidate:
+    """An SSRC heard once, not yet believed."""
+
+    address: str
+    since: float
+    sequences: dict[int, int] = field(default_factory=dict)  # port offset -> last sequence
+    held_pose: tuple[rtp.RtpPacket, Datagram] | None = None
+
+
+class _Spoofed(Exception):
+    """A packet claiming a participant's SSRC from an address not theirs."""
+
+
 def _grey4(bgr: np.ndarray) -> np.ndarray:
     return grey4_from_luma(luma_from_bgr(fit_to_size(bgr, FrameSize.SMALL)))
 
@@ -107,6 +131,9 @@ class ParticipantTable:
         self.decode_video: set[int] | None = None  # None: decode everyone
         self.malformed = 0
         self.frames_decoded = 0
+        self.spoofed = 0
+        self.unvalidated = 0  # packets of sources never believed
+        self._candidates: dict[int, _Candidate] = {}
         self._free_slots: list[int] = []
         self._next_slot = 0
         self._events: list[TableEvent] = []
@@ -127,6 +154,8 @@ class ParticipantTable:
                 self._on_rtp(rtp.decode_rtp(data), datagram, now)
         except ProtocolError:
             self.malformed += 1
+        except _Spoofed:
+            self.spoofed += 1
         return None
 
     def forget_groups(self, groups: set[str]) -> None:
@@ -137,13 +166,18 @@ class ParticipantTable:
     def expire(self, now: float) -> None:
         for ssrc in [s for s, p in self.participants.items() if p.gone(now)]:
             self._remove(ssrc, "timed out")
+        for ssrc in [s for s, c in self._candidates.items() if now - c.since > PROBATION_S]:
+            del self._candidates[ssrc]
 
     def _participant(self, ssrc: int, datagram: Datagram, now: float) -> Participant:
         found = self.participants.get(ssrc)
         if found is None:
             slot = self._free_slots.pop() if self._free_slots else self._allocate_slot()
-            found = self.participants[ssrc] = Participant(ssrc, slot, now, now)
+            found = self.participants[ssrc] = Participant(ssrc, slot, now, now,
+                                                          address=datagram.sender[0])  # fmt: skip
             self._events.append(Joined(ssrc))
+        elif found.address != datagram.sender[0]:
+            raise _Spoofed
         found.last_heard = now
         found.group = datagram.group
         return found
@@ -161,6 +195,40 @@ class ParticipantTable:
     def _on_rtp(self, packet: rtp.RtpPacket, datagram: Datagram, now: float) -> None:
         if packet.ssrc == self.own_ssrc:
             return
+        if packet.ssrc not in self.participants:
+            held = self._validate(packet, datagram, now)
+            if held is None:
+                return
+            for earlier in held:
+                self._absorb(*earlier, now)
+        self._absorb(packet, datagram, now)
+
+    def _validate(
+        self, packet: rtp.RtpPacket, datagram: Datagram, now: float
+    ) -> list[tuple[rtp.RtpPacket, Datagram]] | None:
+        """Probation for an unknown SSRC: None while not believed, else the packets held."""
+        if packet.payload_type not in PAYLOAD_TYPES.get(datagram.offset, ()):
+            raise ProtocolError("rtp.payload_type", f"{packet.payload_type} is not carried on "
+                                f"port offset {datagram.offset}")  # fmt: skip
+        address = datagram.sender[0]
+        candidate = self._candidates.get(packet.ssrc)
+        if candidate is None:
+            if len(self._candidates) >= MAX_CANDIDATES:
+                del self._candidates[next(iter(self._candidates))]  # the oldest
+            candidate = self._candidates[packet.ssrc] = _Candidate(address, now)
+        if candidate.address != address:
+            self.unvalidated += 1
+            return None
+        if candidate.sequences.get(datagram.offset) == (packet.sequence - 1) & 0xFFFF:
+            del self._candidates[packet.ssrc]
+            return [candidate.held_pose] if candidate.held_pose else []
+        self.unvalidated += 1
+        candidate.sequences[datagram.offset] = packet.sequence
+        if datagram.offset == POSE:
+            candidate.held_pose = (packet, datagram)
+        return None
+
+    def _absorb(self, packet: rtp.RtpPacket, datagram: Datagram, now: float) -> None:
         who = self._participant(packet.ssrc, datagram, now)
         statistics = who._statistics.setdefault(datagram.offset, rtp.SourceStatistics())
         statistics.update(packet.sequence, packet.timestamp, int(now * 1000))
@@ -208,6 +276,9 @@ class ParticipantTable:
                     self._on_sdes(chunk, datagram, now)
             elif isinstance(packet, rtp.Goodbye):
                 for ssrc in packet.ssrcs:
+                    who = self.participants.get(ssrc)
+                    if who is not None and who.address != datagram.sender[0]:
+                        raise _Spoofed  # only they may say they are leaving
                     self._remove(ssrc, "said goodbye")
 
     def _on_sdes(self, chunk: rtp.SdesChunk, datagram: Datagram, now: float) -> None:

@@ -67,7 +67,9 @@ class Stats:
 
     datagrams: int  # received on the room groups
     bytes: int
-    malformed: int  # room datagrams that did not parse
+    malformed: int  # room datagrams that did not parse, or carried a payload type not ours
+    spoofed: int  # packets claiming a participant's SSRC from another address
+    unvalidated: int  # packets of would-be sources not (yet) believed (RFC 3550 probation)
     frames: int  # video frames decoded
     decoding: int  # participants whose video is decoded now
     heard: int  # participants heard now
@@ -498,8 +500,8 @@ class Session:
         table, people = self.table, self.table.participants.values()
         shared = self.link.shared
         return Stats(
-            self.net.received_packets, self.net.received_bytes, table.malformed,
-            table.frames_decoded, len(table.decode_video or ()), len(people),
+            self.net.received_packets, self.net.received_bytes, table.malformed, table.spoofed,
+            table.unvalidated, table.frames_decoded, len(table.decode_video or ()), len(people),
             sum(p.jitter.stats().concealed for p in people), shared.updates_rejected,
             self.assembled.version if self.assembled else 0, self.world_digest,
             shared.connected, round(time.process_time(), 3),
