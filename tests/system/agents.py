@@ -194,7 +194,9 @@ def _hostile_datagram(count, rng, rooms, update_target, forged, ssrcs):
         fragments = forged[count // 50 % len(forged)]
         return "forged_updates", fragments[0], update_target
     if count % 10 == 0 and ssrcs:
-        return "claimed_poses", _claimed_pose(ssrcs[count % len(ssrcs)], count), (group, port + 4)
+        group, port = rooms[count // 10 % len(rooms)]
+        ssrc = ssrcs[count // (10 * len(rooms)) % len(ssrcs)]
+        return "claimed_poses", _claimed_pose(ssrc, count // 10), (group, port + 4)
     if count % 25 == 1:
         return "oversized", os.urandom(rng.randrange(9000, 65000)), (group, port + offset)
     return "random", os.urandom(rng.randrange(1, 1400)), (group, port + offset)
