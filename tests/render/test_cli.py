@@ -45,6 +45,13 @@ def test_render_refuses_a_malformed_pose(tmp_path):
     assert done.returncode == 2 and "X,Y,YAW" in done.stderr
 
 
+@pytest.mark.parametrize("fov", ["0", "-30", "180", "nan"])
+def test_render_refuses_a_field_of_view_out_of_range(tmp_path, fov):
+    done = cuvr_world("render", str(MUSEUM), "--at", "5,2,90", "--fov", fov, "-o",
+                      str(tmp_path / "v.png"))  # fmt: skip
+    assert done.returncode == 2 and "--fov" in done.stderr and "Traceback" not in done.stderr
+
+
 def test_flythrough_writes_one_frame_per_tick(tmp_path):
     path = tmp_path / "path.json"
     path.write_text(json.dumps({"fps": 10, "keyframes": [[5, 2, 90, 0], [5, 6, 90, 1.5]]}))
@@ -59,8 +66,12 @@ def test_flythrough_writes_one_frame_per_tick(tmp_path):
     assert count == 16  # 0.0, 0.1, ..., 1.5 s
 
 
-def test_flythrough_refuses_a_bad_path(tmp_path):
+@pytest.mark.parametrize(
+    ("keyframes", "complaint"),
+    [([[5, 2, 90, 1], [5, 6, 90, 0]], "increasing"), ([[5, 2, 90, 0], [5, 6, 90, 1e12]], "frames")],
+)
+def test_flythrough_refuses_a_bad_path(tmp_path, keyframes, complaint):
     path = tmp_path / "path.json"
-    path.write_text(json.dumps({"keyframes": [[5, 2, 90, 1], [5, 6, 90, 0]]}))
+    path.write_text(json.dumps({"keyframes": keyframes}))
     done = cuvr_world("flythrough", str(MUSEUM), "--path", str(path), "-o", str(tmp_path / "w.mp4"))
-    assert done.returncode == 2 and "increasing" in done.stderr
+    assert done.returncode == 2 and complaint in done.stderr and "Traceback" not in done.stderr

@@ -31,6 +31,7 @@ from tools.world_commands.render import (
 from worlds.errors import WorldError
 
 DEFAULT_FPS = 30.0
+MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,10 @@ def read_path(path: Path) -> FlightPath:
         raise WorldError(str(path), "keyframe times must be finite and increasing", hint)
     if not 0 < fps <= 240:
         raise WorldError(str(path), f"fps {fps:g} is out of range", "use 1..240")
+    frames = (keyframes[-1, 3] - keyframes[0, 3]) * fps
+    if frames > MAX_FRAMES:
+        raise WorldError(str(path), f"would be {frames:.3g} frames long",
+                         f"keep a path under {MAX_FRAMES:,} frames")  # fmt: skip
     return FlightPath(fps, keyframes)
 
 

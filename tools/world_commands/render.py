@@ -75,6 +75,8 @@ def world_exhibits(compiled: CompiledWorld) -> list[Sprite]:
 
 
 def placed_camera(compiled: CompiledWorld, x: float, y: float, yaw_degrees: float, args) -> Camera:
+    if not 1.0 <= args.fov <= 179.0:
+        raise WorldError(f"--fov {args.fov:g}", "is out of range", "use 1..179 degrees")
     if compiled.room_at(x, y) < 0:
         raise WorldError(f"({x:g}, {y:g})", "is outside every room of the world",
                          "pick a point inside a room (cuvr-world validate lists them)")  # fmt: skip
