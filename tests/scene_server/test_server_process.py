@@ -139,6 +139,46 @@ def test_progressive_order_and_cache(gallery_dir, server_process):
     assert set(rooms[3:]) == {"bend", "hidden_a", "hidden_b"}
     # A client holding half the chunks is sent exactly the other half, in the same order.
     assert [c.ref.id for c in rest] == [c.ref.id for c in chunks if c.ref.id not in set(have)]
+    # The manifest's rooms: boxes and portals as drawn (see conftest).
+    index = {room.name: i for i, room in enumerate(manifest.rooms)}
+    assert manifest.rooms[index["hub"]].bbox == (0.0, 0.0, 10.0, 10.0)
+    portals = {room.name: {manifest.rooms[p].name for p in room.portals} for room in manifest.rooms}
+    assert portals["hub"] == {"east", "north"}
+    assert portals["bend"] == {"north", "hidden_a", "hidden_b"}
+
+
+def test_moving_reprioritises_the_stream(gallery_dir, server_process):
+    # Paced, so the pose arrives while most of the world is still to come.
+    server = server_process(gallery_dir, *_mcast_range(), "--throttle", "20000")
+
+    async def walk():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+            stream = f"{server.url}/worlds/gallery/stream"
+            async with session.ws_connect(stream) as ws:
+                await ws.send_str(scene.encode_text_frame(scene.Hello("gallery", ())))
+                await ws.send_str(scene.encode_text_frame(_spawn_pose(manifest)))
+                before, after = [], None
+                async for message in ws:
+                    frame = scene.decode_server_frame(message.data)
+                    if isinstance(frame, scene.Done):
+                        return before, after
+                    if frame.ref.kind != scene.ChunkKind.ROOM:
+                        continue
+                    (before if after is None else after).append(frame.ref.name)
+                    if after is None:  # in the hub: walk into the bend, facing east
+                        await ws.send_str(scene.encode_text_frame(
+                            scene.PoseUpdate(10.0, 17.5, 0.0, 0.0, math.radians(90))))  # fmt: skip
+                        after = []
+        raise AssertionError("no Done")
+
+    before, after = run(walk())
+    assert before == ["hub"]
+    # At most one chunk was on its way; then the bend, and what it sees ahead of the east room,
+    # which from the spawn came right after the hub.
+    assert "bend" in after[:2]
+    assert after.index("hidden_a") < after.index("east")
+    assert after.index("hidden_b") < after.index("east")
 
 
 def test_chunks_are_immutable_http_resources(gallery_dir, server_process):
