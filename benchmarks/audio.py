@@ -10,9 +10,14 @@ its ratio to the sum (the floor any mixer pays) and to real time (20 ms).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+# The repository before this folder: benchmarks/client.py must not shadow the client package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from client.audio.mixer import Sources, SpatialMixer
 from client.audio.spatial import Listener

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
@@ -34,6 +35,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+# The repository before this folder: benchmarks/client.py must not shadow the client package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from client.video.capture import FrameSize, OpenCVSource, luma_from_bgr
 from client.video.median import median3x3_packed, pack_mask, separable_median_packed

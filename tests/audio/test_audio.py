@@ -11,7 +11,8 @@ import pytest
 from client.audio.devices import WavWriter, read_wav
 from client.audio.jitter import JitterBuffer
 from client.audio.mixer import Sources, SpatialMixer
-from client.audio.spatial import Directivity, Listener, Pan, SpatialModel
+from client.audio.reverb import Reverb, RoomAcoustics
+from client.audio.spatial import Directivity, Distance, Listener, Pan, SpatialModel
 from worlds.builder import RoomSpec, WallOverride, build_world
 from worlds.compiled import compile_world
 from worlds.model import WallFlag
@@ -238,3 +239,79 @@ def test_wav_round_trip_through_reader(tmp_path):
         for frame in tone:
             out.write(frame)
     np.testing.assert_allclose(read_wav(path), np.concatenate(tone), atol=1 / 32767)
+
+
+def web_audio_distance_gain(model: str, d: float, ref=1.0, rolloff=1.0, far=50.0) -> float:
+    """The PannerNode distance formulas, written from the Web Audio specification."""
+    d = max(d, ref)
+    if model == "inverse":
+        return ref / (ref + rolloff * (d - ref))
+    if model == "linear":
+        return 1 - rolloff * (min(d, far) - ref) / (far - ref)
+    return (d / ref) ** -rolloff
+
+
+def level_at(tmp_path, model: SpatialModel, distance: float) -> float:
+    path = tmp_path / f"d{distance}.wav"
+    mixer = SpatialMixer(model)
+    render_wav(path, mixer, Listener(0, 0, 0), distance, 0.0, -1.0, 0.0, noise(0.25))
+    return sum(channel_rms(path))
+
+
+@pytest.mark.parametrize(
+    ("distance", "per_doubling_db"),
+    [(Distance.INVERSE_SQUARE, -12.04), (Distance.INVERSE, -6.02), (Distance.EXPONENTIAL, -6.02)],
+)
+def test_distance_laws_fall_per_doubling_and_clamp_near_zero(tmp_path, distance, per_doubling_db):
+    model = SpatialModel(distance=distance, directivity=Directivity.NONE)
+    near, far = level_at(tmp_path, model, 2.0), level_at(tmp_path, model, 4.0)
+    assert 20 * np.log10(far / near) == pytest.approx(per_doubling_db, abs=0.05)
+    at_reference = level_at(tmp_path, model, model.ref_distance)
+    assert level_at(tmp_path, model, 0.05) == pytest.approx(at_reference, rel=1e-3)
+
+
+@pytest.mark.parametrize("name", ["inverse", "linear", "exponential"])
+@pytest.mark.parametrize("rolloff", [0.5, 2.0])
+def test_web_audio_distance_models_follow_the_specification(tmp_path, name, rolloff):
+    model = SpatialModel(distance=Distance(name), directivity=Directivity.NONE, rolloff=rolloff,
+                         ref_distance=1.5, max_distance=20.0)  # fmt: skip
+    base = level_at(tmp_path, model, 1.5)
+    for d in (3.0, 9.0):
+        expected = web_audio_distance_gain(name, d, 1.5, rolloff, 20.0) / web_audio_distance_gain(
+            name, 1.5, 1.5, rolloff, 20.0
+        )
+        assert level_at(tmp_path, model, d) / base == pytest.approx(max(expected, 0), abs=2e-4)
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 30.0, 90.0, 120.0, 180.0])
+def test_cone_gain_follows_web_audio(tmp_path, theta_deg):
+    """Inner 90°, outer 270°: full gain within 45° of the facing, outer gain beyond 135°."""
+    model = SpatialModel(directivity=Directivity.CONE, pan=Pan.EQUAL_POWER)
+    inner, outer, outer_gain = model.cone_inner_deg / 2, model.cone_outer_deg / 2, 0.3
+    blend = min(max((theta_deg - inner) / (outer - inner), 0.0), 1.0)
+    expected = 1 + blend * (outer_gain - 1)
+    levels = []
+    for turn in (0.0, np.radians(theta_deg)):
+        facing = np.pi + turn  # the source at (3, 0) faces the listener, then turns away
+        path = tmp_path / f"cone{turn:.2f}.wav"
+        render_wav(path, SpatialMixer(model), Listener(0, 0, 0), 3.0, 0.0, np.cos(facing),
+                   np.sin(facing), noise(0.25))  # fmt: skip
+        levels.append(sum(channel_rms(path)))
+    assert levels[1] / levels[0] == pytest.approx(expected, rel=1e-3)
+
+
+def test_reverb_tail_decays_in_the_sabine_time():
+    acoustics = RoomAcoustics(width=10, depth=8, height=3, absorption=0.3)
+    sabine = 0.161 * 10 * 8 * 3 / (2 * (10 * 8 + 10 * 3 + 8 * 3) * 0.3)
+    reverb = Reverb(acoustics)
+    impulse = np.zeros((2 * RATE, 2), np.float32)
+    impulse[0] = 1.0
+    tail = np.concatenate([reverb.process(block) for block in np.split(impulse, 100)])[:, 0]
+    tail[0] -= 1.0  # the dry impulse
+    # Schroeder's backward integration; T20 (-5 to -25 dB) times 3 estimates RT60.
+    decay = 10 * np.log10(np.cumsum(tail[::-1] ** 2)[::-1] / np.sum(tail**2))
+    t5, t25 = np.argmax(decay <= -5) / RATE, np.argmax(decay <= -25) / RATE
+    assert 3 * (t25 - t5) == pytest.approx(sabine, rel=0.15)
+    dead_room = Reverb(RoomAcoustics(10, 8, 3, absorption=0.9))
+    dead = np.concatenate([dead_room.process(block) for block in np.split(impulse, 100)])[:, 0]
+    assert np.sum(dead[RATE // 4 :] ** 2) < 0.1 * np.sum(tail[RATE // 4 :] ** 2)
