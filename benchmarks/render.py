@@ -17,6 +17,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+# The repository before this folder: benchmarks/client.py must not shadow the client package.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from client.render.renderer import Camera, Renderer, camera_in_room
 from client.render.sprites import Sprite, default_bitmap
