@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -448,7 +449,8 @@ def main() -> None:
         f" peer on {speed_wins}/{len(verdicts)}"
         f" ({'met' if speed_met else 'NOT met'}), min speedup"
         f" {min(v.speedup for v in verdicts):.1f}x, ours {ours_fps:.0f} fps"
-        f" ({'met' if ours_fps >= 5000 else 'NOT met'} >= 5000), MediaPipe {mediapipe_fps:.0f} fps"
+        f" ({'met' if ours_fps >= 5000 else 'NOT met'} >= 5000), MediaPipe "
+        + ("not run" if math.isnan(mediapipe_fps) else f"{mediapipe_fps:.0f} fps")
     )
 
 
