@@ -7,7 +7,8 @@ stream; such entries have no pose and ride the room's cylinder.
 
 Anyone can send to a group, so a source is believed as RFC 3550 (A.1, 8.2) says: a new SSRC
 becomes a participant only after two packets in sequence on one stream, with a payload type
-that stream carries, from one address (its first pose is held, not lost); afterwards, packets
+that stream carries, from one address (its latest packet per stream is held and used once
+it is believed, so a first pose or video packet is not lost); afterwards, packets
 claiming that SSRC from another address are dropped and counted as spoofed.
 """
 
@@ -28,6 +29,7 @@ from protocol.errors import ProtocolError
 POSELESS_TIMEOUT_S = 5.0  # a stream with no pose is gone after this much silence
 PROBATION_S = 2.0  # a would-be source must send its second packet within this
 MAX_CANDIDATES = 256  # bounds memory against a flood of made-up SSRCs
+MAX_HELD_BYTES = 2048  # media packets fit a link MTU; a would-be source's bigger ones are not held
 PAYLOAD_TYPES = {AUDIO: {mulaw.PAYLOAD_TYPE}, VIDEO: {cuseeme.PAYLOAD_TYPE, jpeg.PAYLOAD_TYPE},
                  POSE: {pose.PAYLOAD_TYPE}}  # fmt: skip
 
@@ -111,7 +113,7 @@ class _Candidate:
     address: str
     since: float
     sequences: dict[int, int] = field(default_factory=dict)  # port offset -> last sequence
-    held_pose: tuple[rtp.RtpPacket, Datagram] | None = None
+    held: dict[int, tuple[rtp.RtpPacket, Datagram]] = field(default_factory=dict)  # by offset
 
 
 class _Spoofed(Exception):
@@ -221,11 +223,11 @@ class ParticipantTable:
             return None
         if candidate.sequences.get(datagram.offset) == (packet.sequence - 1) & 0xFFFF:
             del self._candidates[packet.ssrc]
-            return [candidate.held_pose] if candidate.held_pose else []
+            return list(candidate.held.values())
         self.unvalidated += 1
         candidate.sequences[datagram.offset] = packet.sequence
-        if datagram.offset == POSE:
-            candidate.held_pose = (packet, datagram)
+        if len(datagram.data) <= MAX_HELD_BYTES:
+            candidate.held[datagram.offset] = (packet, datagram)
         return None
 
     def _absorb(self, packet: rtp.RtpPacket, datagram: Datagram, now: float) -> None:

@@ -44,7 +44,7 @@ def test_random_datagrams_make_no_participants(datagrams) -> None:
     assert table.participants == {}
 
 
-def test_two_packets_in_sequence_make_a_participant_and_the_first_pose_is_kept() -> None:
+def test_two_packets_in_sequence_make_a_participant_and_what_came_before_is_kept() -> None:
     ada, table = Outgoing("ada"), ParticipantTable(own_ssrc=1)
     table.handle(_datagram(ada.pose_packet(_pose_at(4.0, 2.0), 0.0), POSE), 0.0)
     assert table.participants == {}  # one packet is not yet a source
@@ -54,6 +54,7 @@ def test_two_packets_in_sequence_make_a_participant_and_the_first_pose_is_kept()
     table.handle(_datagram(ada.audio_packet(np.full(160, 0.2, np.float32)), AUDIO), 0.12)
     who = table.participants[ada.ssrc]
     assert who.position(0.12)[:2] == (4.0, 2.0)  # the pose heard during probation
+    assert who.frame is not None and np.all(who.frame == 7)  # and the video
     assert who.heard_audio == 0.12
 
 
