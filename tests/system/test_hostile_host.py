@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 
 import pytest
+from trial import EDITOR, WORLD, agent_result, ssrc_names, wait_for
 
 from client.outgoing import VIDEO_FPS
 
@@ -24,23 +25,13 @@ STAY_S = 22.0
 DROPPED = ("malformed", "spoofed", "unvalidated", "updates_rejected")
 
 
-def _wait_for(condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def test_hostile_host_is_survived(trial):
-    from trial import EDITOR, WORLD, agent_result, ssrc_names
 
     _, anne_host, bert_host, hostile_host = trial.lab.hosts
     anne = trial.start_client(anne_host, "anne", [{"wait": STAY_S}], "--no-audio", room="A")
     bert = trial.start_client(bert_host, "bert", [{"goto": [6, 3]}, {"wait": STAY_S}],
                               "--no-audio", room="A")  # fmt: skip
-    assert _wait_for(lambda: len(ssrc_names(anne, bert)) == 2, 20), "they never met"
+    assert wait_for(lambda: len(ssrc_names(anne, bert)) == 2, 20), "they never met"
     ssrcs = [str(s) for s in ssrc_names(anne, bert)]
     before = {c.name: c.last_stats() for c in (anne, bert)}
     started = time.monotonic()

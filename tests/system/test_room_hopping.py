@@ -13,6 +13,7 @@ the client's own join and leave events.
 from __future__ import annotations
 
 import pytest
+from trial import agent_result, ssrc_names
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
@@ -70,7 +71,6 @@ def join_to_frame(events: list[dict], ssrc: int, group: str, crossed: float) -> 
 
 
 def test_room_hopping_across_hosts(trial):
-    from trial import agent_result, ssrc_names
 
     _, anne_host, bert_host, cora_host = trial.lab.hosts
     channels = trial.room_channels()

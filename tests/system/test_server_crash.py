@@ -16,6 +16,7 @@ import signal
 import time
 
 import pytest
+from trial import EDITOR, WORLD, agent_result, wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
@@ -31,41 +32,31 @@ def _acks(path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
 
 
-def _wait_for(condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def _frames_between(stats: list[dict], start: float, end: float) -> int:
     inside = [e["stats"]["frames"] for e in stats if start <= e["time"] <= end]
     return inside[-1] - inside[0] if len(inside) >= 2 else 0
 
 
 def test_server_crash_during_an_edit_burst(trial):
-    from trial import EDITOR, WORLD, agent_result
 
     _, *client_hosts = trial.lab.hosts
     names = ("anne", "bert", "cora")
     clients = [trial.start_client(host, name, [{"wait": STAY_S}], "--no-audio", room="A")
                for host, name in zip(client_hosts, names, strict=True)]  # fmt: skip
-    assert _wait_for(lambda: all(len(c.kinds("first-frame")) >= 2 for c in clients), 30), (
+    assert wait_for(lambda: all(len(c.kinds("first-frame")) >= 2 for c in clients), 30), (
         "the clients never saw each other's video"
     )
     acks = trial.folder / "acks.jsonl"
     editor = trial.start_agent(client_hosts[0], "edit-burst", trial.url, WORLD, EDITOR,
                                str(EDITS), str(acks))  # fmt: skip
-    assert _wait_for(lambda: len(_acks(acks)) >= KILL_AFTER_ACKS, 30), trial.server_log()
+    assert wait_for(lambda: len(_acks(acks)) >= KILL_AFTER_ACKS, 30), trial.server_log()
     os.killpg(trial.server_process.pid, signal.SIGKILL)
     killed = time.monotonic()
     acked_before_kill = len(_acks(acks))
     trial.server_process.wait()
     time.sleep(DOWN_S)
+    relaunched = time.monotonic()
     trial.start_server()
-    restarted = time.monotonic()
     burst = agent_result(editor)
     edits_done = time.monotonic()
     for client in clients:
@@ -92,19 +83,20 @@ def test_server_crash_during_an_edit_burst(trial):
         )
         lost = [e["time"] for e in client.kinds("scene-lost")]
         back = [e["time"] for e in client.kinds("scene-reconnected")]
-        assert lost and back and killed <= lost[0] < restarted <= back[-1], (client.name, lost)
+        assert lost and back and killed <= lost[0] < relaunched <= back[-1], (client.name, lost)
         stats = client.kinds("stats")
         converged = next(e["time"] for e in stats if e["stats"]["version"] == served["version"])
-        decoded_while_down = _frames_between(stats, killed, restarted)
+        decoded_while_down = _frames_between(stats, killed, relaunched)
         assert decoded_while_down > 0, f"{client.name}'s video stopped with the server"
         departures = [e for e in client.kinds("participant-left") if e["time"] < edits_done]
         assert not departures, f"{client.name} lost people while the server was down"
         print(f"{client.name}: noticed the loss after {lost[0] - killed:.2f} s, reconnected "
-              f"{back[-1] - restarted:.2f} s after the restart, at version {served['version']} "
+              f"{back[-1] - relaunched:.2f} s after the relaunch, at version {served['version']} "
               f"{converged - edits_done:+.2f} s after the last acknowledgement; "
               f"{decoded_while_down} frames decoded while the server was down")  # fmt: skip
     print(
         f"edits: {len(acknowledged)} acknowledged ({acked_before_kill} before the kill, "
         f"{burst['retries']} retries while down), {unacknowledged} journaled but unanswered; "
-        f"server down {restarted - killed:.2f} s; world version {served['version']}"
+        f"server down {relaunched - killed:.2f} s before its relaunch; "
+        f"world version {served['version']}"
     )

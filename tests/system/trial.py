@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -165,6 +166,15 @@ class Trial:
     def close(self) -> None:
         for process in self.started:
             stop(process)
+
+
+def wait_for(condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def agent_result(process: subprocess.Popen, timeout: float = 120) -> dict:
