@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "map",
     "export",
     "import_mesh",
+    "import_plan",
     "render",
     "flythrough",
 )

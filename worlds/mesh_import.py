@@ -81,7 +81,7 @@ class Note:
     """One repair or ambiguity: what, on which storey (-1: all), how many, and where (in the
     model's plan, before storey offsets)."""
 
-    kind: NoteKind
+    kind: enum.StrEnum  # NoteKind here, plan_import's kinds there
     storey: int
     detail: str = ""
     count: int = 1
@@ -356,14 +356,14 @@ class _StoreyCut:
     extent: tuple[float, float, float, float] | None = None
 
 
-def _where(polygon: shapely.Geometry) -> tuple[float, float]:
+def location_of(polygon: shapely.Geometry) -> tuple[float, float]:
     x, y = shapely.get_coordinates(polygon.representative_point())[0]
     return (float(x), float(y))
 
 
 def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Region | None:
     """The region with its heights, or None (noted) where there is no floor below it."""
-    heights, where = _heights(model, polygon, z), _where(polygon)
+    heights, where = _heights(model, polygon, z), location_of(polygon)
     if heights.floor is None:
         cut.notes.append(Note(NoteKind.NO_FLOOR, cut.storey, name, 1, where))
         return None
@@ -377,18 +377,21 @@ def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Reg
     return _Region(name, polygon, heights.floor, ceiling)
 
 
+def enclosed_regions(frame, solid) -> tuple[list[shapely.Polygon], list[shapely.Polygon]]:
+    """The regions of `frame` free of `solid` that the frame's edge does not reach: those
+    large enough for a room, and the smaller pockets."""
+    free = shapely.get_parts(frame.difference(solid))
+    free = [r for r in free if not r.intersects(frame.exterior)]
+    return [r for r in free if r.area >= MIN_ROOM_AREA], [r for r in free if r.area < MIN_ROOM_AREA]
+
+
 def _free_regions(cut: _StoreyCut, frame, high) -> list[shapely.Polygon]:
     """The enclosed free regions of the closed cut large enough for a room."""
-    regions = []
-    for region in shapely.get_parts(frame.difference(high)):
-        if region.intersects(frame.exterior):
-            continue  # the outside
-        if region.area < MIN_ROOM_AREA:
-            detail = f"{region.area:.3f} m²"
-            cut.notes.append(Note(NoteKind.POCKET, cut.storey, detail, 1, _where(region)))
-            continue
-        regions.append(region)
-    return regions
+    rooms, pockets = enclosed_regions(frame, high)
+    for pocket in pockets:
+        detail = f"{pocket.area:.3f} m²"
+        cut.notes.append(Note(NoteKind.POCKET, cut.storey, detail, 1, location_of(pocket)))
+    return rooms
 
 
 def _cut_storey(model: Model, cut: _StoreyCut, lowest: bool) -> None:
@@ -407,7 +410,7 @@ def _cut_storey(model: Model, cut: _StoreyCut, lowest: bool) -> None:
             continue
         if not lowest and region.floor < cut.level - SILL_HEIGHT:
             detail = f"{region.name}: its floor is at {region.floor:.2f} m"
-            cut.notes.append(Note(NoteKind.TALL_ROOM, cut.storey, detail, 1, _where(polygon)))
+            cut.notes.append(Note(NoteKind.TALL_ROOM, cut.storey, detail, 1, location_of(polygon)))
             continue
         cut.regions.append(region)
         cut.rooms += 1
@@ -421,7 +424,7 @@ def _add_doorway(model: Model, cut: _StoreyCut, name: str, doorway, rooms) -> No
     touching = [
         r for r in rooms if doorway.boundary.intersection(r.polygon.boundary).length > 10 * GRID
     ]
-    where = _where(doorway)
+    where = location_of(doorway)
     if not touching:
         cut.notes.append(Note(NoteKind.LONE_DOORWAY, cut.storey, name, 1, where))
         return
@@ -442,7 +445,7 @@ def _add_doorway(model: Model, cut: _StoreyCut, name: str, doorway, rooms) -> No
 # Assembly
 
 
-def _snapped(polygons: list[shapely.Polygon]) -> tuple[list[shapely.Polygon], int]:
+def snapped_polygons(polygons: list[shapely.Polygon]) -> tuple[list[shapely.Polygon], int]:
     """Polygons with collinear runs joined and every vertex of another polygon that lies on
     an edge inserted there, so shared edges match vertex for vertex; and how many collinear
     vertices went."""
@@ -454,14 +457,13 @@ def _snapped(polygons: list[shapely.Polygon]) -> tuple[list[shapely.Polygon], in
     return [s if s.is_valid else p for s, p in zip(snapped, simple, strict=True)], int(removed)
 
 
-def _room_spec(region: _Region, polygon: shapely.Polygon, offset: float) -> RoomSpec:
-    polygon = shapely.affinity.translate(polygon, xoff=offset)
+def room_spec(name: str, polygon: shapely.Polygon, floor: float, ceiling: float) -> RoomSpec:
     return RoomSpec(
-        region.name,
+        name,
         [tuple(p) for p in np.asarray(polygon.exterior.coords)[:-1]],
         holes=[[tuple(p) for p in np.asarray(r.coords)[:-1]] for r in polygon.interiors],
-        floor=region.floor,
-        ceiling=region.ceiling,
+        floor=floor,
+        ceiling=ceiling,
     )
 
 
@@ -499,7 +501,7 @@ def import_model(
     width = max(c.extent[2] for c in kept) - min(c.extent[0] for c in kept)
     offsets = [k * (width + STOREY_GAP) for k in range(len(kept))]
     regions = [(r, off) for c, off in zip(kept, offsets, strict=True) for r in c.regions]
-    polygons, collinear = _snapped([r.polygon for r, _ in regions])
+    polygons, collinear = snapped_polygons([r.polygon for r, _ in regions])
     if collinear:
         notes.append(Note(NoteKind.COLLINEAR, -1, "vertices removed", collinear))
     notes += [
@@ -507,7 +509,10 @@ def import_model(
         for c, off in zip(kept, offsets, strict=True)
         if off
     ]
-    specs = [_room_spec(r, p, off) for (r, off), p in zip(regions, polygons, strict=True)]
+    specs = [
+        room_spec(r.name, shapely.affinity.translate(p, xoff=off), r.floor, r.ceiling)
+        for (r, off), p in zip(regions, polygons, strict=True)
+    ]
     if progress:
         progress("building the world", len(cuts), len(cuts))
     world = build_world(specs, name=name)

@@ -1,0 +1,203 @@
+"""worlds.plan_import and `cuvr-world import-plan` on plans drawn here with OpenCV at known
+geometry: clean, noisy, thin and thick walls, doors, a diagonal; the walls found must lie on
+the drawn centrelines."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tools.world_cli import main
+from worlds import plan_import
+from worlds.geometry import room_polygons
+from worlds.model import NO_INDEX
+from worlds.usd_store import load_world
+from worlds.validate import has_errors
+
+SCALE = 50.0  # pixels per metre
+TOLERANCE = 0.06  # metres: a grid step and a pixel
+
+
+@dataclass(frozen=True)
+class Plan:
+    image: np.ndarray
+    walls: shapely.MultiLineString  # drawn centrelines, metres
+    doors: list[shapely.LineString]  # the gaps left in them
+    rooms: list[shapely.Polygon]  # the free space each room should have
+
+
+def draw(walls, size, thickness: float, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    """White paper, each wall a black bar of `thickness` metres around its centreline (square
+    ends), then Gaussian grain and salt-and-pepper specks of share `noise`."""
+    width, height = size
+    image = np.full((round(height * SCALE), round(width * SCALE)), 255, np.uint8)
+    for a, b in walls:
+        bar = shapely.LineString([a, b]).buffer(thickness / 2, cap_style="square", join_style=2)
+        corners = np.asarray(bar.exterior.coords) * SCALE
+        corners[:, 1] = image.shape[0] - corners[:, 1]
+        cv2.fillPoly(image, [corners.round().astype(np.int32)], 0)
+    if noise:
+        rng = np.random.default_rng(seed)
+        grain = image + rng.normal(0.0, 30.0, image.shape)
+        image = np.clip(grain, 0, 255).astype(np.uint8)
+        specks = rng.random(image.shape)
+        image[specks < noise] = 0
+        image[specks > 1 - noise] = 255
+    return image
+
+
+def three_rooms(thickness: float = 0.2, noise: float = 0.0) -> Plan:
+    """A 12 x 8 m flat: a west room, and two east rooms above each other; a door from the west
+    room to the south-east one and one between the east rooms."""
+    outer = [((1, 1), (13, 1)), ((13, 1), (13, 9)), ((13, 9), (1, 9)), ((1, 9), (1, 1))]
+    inner = [((6, 1), (6, 4)), ((6, 5), (6, 9)), ((6, 6), (9, 6)), ((10, 6), (13, 6))]
+    walls = outer + inner
+    half = thickness / 2
+    rooms = [
+        shapely.box(1 + half, 1 + half, 6 - half, 9 - half),
+        shapely.box(6 + half, 1 + half, 13 - half, 6 - half),
+        shapely.box(6 + half, 6 + half, 13 - half, 9 - half),
+    ]
+    doors = [shapely.LineString([(6, 4), (6, 5)]), shapely.LineString([(9, 6), (10, 6)])]
+    return Plan(
+        draw(walls, (14, 10), thickness, noise), shapely.MultiLineString(walls), doors, rooms
+    )
+
+
+def found_walls(result: plan_import.PlanImport) -> shapely.Geometry:
+    return shapely.union_all([run.line() for run in result.walls])
+
+
+def assert_walls_on_the_drawing(result: plan_import.PlanImport, plan: Plan) -> None:
+    found = found_walls(result)
+    assert shapely.hausdorff_distance(found, plan.walls) < TOLERANCE
+    assert found.length == pytest.approx(plan.walls.length, abs=4 * TOLERANCE)
+    doors = shapely.union_all([d.line() for d in result.doorways])
+    assert shapely.hausdorff_distance(doors, shapely.union_all(plan.doors)) < TOLERANCE
+
+
+def assert_rooms_as_drawn(result: plan_import.PlanImport, plan: Plan, thickness: float) -> None:
+    world = result.world
+    polygons = room_polygons(world)
+    rooms = [p for p, n in zip(polygons, world.room_names, strict=True) if n.startswith("room")]
+    assert len(rooms) == len(plan.rooms)
+    for expected in plan.rooms:
+        (match,) = [p for p in rooms if p.contains(expected.centroid)]
+        # Within the wall thickness measurement error (a pixel each side) all round.
+        assert shapely.symmetric_difference(match, expected).area < expected.length * 2 / SCALE
+        assert result.thickness == pytest.approx(thickness, abs=2 / SCALE)
+
+
+@pytest.mark.parametrize(
+    ("thickness", "noise"),
+    [(0.2, 0.0), (0.2, 0.01), (0.1, 0.005), (0.45, 0.0), (0.45, 0.01)],
+    ids=["clean", "noisy", "thin-noisy", "thick", "thick-noisy"],
+)
+def test_walls_doors_and_rooms_come_back_from_the_drawing(thickness, noise):
+    plan = three_rooms(thickness, noise)
+    result = plan_import.import_plan(plan.image, SCALE)
+    assert_walls_on_the_drawing(result, plan)
+    assert_rooms_as_drawn(result, plan, thickness)
+    world = result.world
+    doorways = [i for i, n in enumerate(world.room_names) if n.startswith("door")]
+    assert len(doorways) == 2
+    # Each doorway is a portal on both its faces, into the two rooms it joins.
+    for door in doorways:
+        portals = world.walls[(world.walls["back"] != NO_INDEX) & (
+            (world.walls["front"] == door) | (world.walls["back"] == door))]  # fmt: skip
+        assert len(portals) == 2
+    assert not has_errors(result.findings)
+
+
+def test_noise_and_repairs_are_reported():
+    result = plan_import.import_plan(three_rooms(0.45, 0.01).image, SCALE)
+    kinds = {n.kind for n in result.notes}
+    assert plan_import.PlanNoteKind.SPECKS in kinds  # the pepper
+    assert plan_import.PlanNoteKind.JUNCTION in kinds  # skeletons stop short of corners
+    assert plan_import.PlanNoteKind.SPUR in kinds  # and branch at thick junctions
+
+
+def test_a_diagonal_wall_is_snapped_to_45_degrees():
+    walls = [((1, 1), (9, 1)), ((9, 1), (9, 7)), ((9, 7), (1, 7)), ((1, 7), (1, 1))]
+    diagonal = [((1.02, 1.0), (7.0, 6.98))]  # a hair off 45 degrees
+    plan = draw(walls + diagonal, (10, 8), 0.15, 0.003)
+    result = plan_import.import_plan(plan, SCALE)
+    (slanted,) = [r for r in result.walls if np.abs(np.subtract(r.end, r.start)).min() > 0.1]
+    dx, dy = np.abs(np.subtract(slanted.end, slanted.start))
+    assert dx == pytest.approx(dy, abs=1e-6)
+    assert shapely.hausdorff_distance(slanted.line(), shapely.LineString(diagonal[0])) < TOLERANCE
+    assert sum(n.startswith("room") for n in result.world.room_names) == 2
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    width=st.floats(4.0, 12.0),
+    depth=st.floats(4.0, 9.0),
+    split=st.floats(0.3, 0.7),
+    door_at=st.floats(0.0, 1.0),
+    thickness_px=st.integers(5, 22),
+)
+def test_random_two_room_plans_come_back(width, depth, split, door_at, thickness_px):
+    thickness = thickness_px / SCALE
+    x = round(1 + width * split, 1)
+    wall = max(0.5, 3 * thickness)  # beside the 0.9 m door: a stub shorter is hardly a wall
+    y0 = round(1 + wall + door_at * (depth - 2 * wall - 0.9), 1)
+    walls = [
+        ((1, 1), (1 + width, 1)),
+        ((1 + width, 1), (1 + width, 1 + depth)),
+        ((1 + width, 1 + depth), (1, 1 + depth)),
+        ((1, 1 + depth), (1, 1)),
+        ((x, 1), (x, y0)),
+        ((x, y0 + 0.9), (x, 1 + depth)),
+    ]
+    door = shapely.LineString([(x, y0), (x, y0 + 0.9)])
+    image = draw(walls, (width + 2, depth + 2), thickness)
+    result = plan_import.import_plan(image, SCALE)
+    assert_walls_on_the_drawing(result, Plan(image, shapely.MultiLineString(walls), [door], []))
+    assert sum(n.startswith("room") for n in result.world.room_names) == 2
+
+
+def test_import_plan_command_writes_the_world_and_a_preview(tmp_path, capsys):
+    plan = three_rooms(0.2, 0.005)
+    path, output = tmp_path / "flat.png", tmp_path / "flat.usda"
+    cv2.imwrite(str(path), plan.image)
+    assert main(["import-plan", str(path), "--scale", str(SCALE), "-o", str(output)]) == 0
+    out = capsys.readouterr().out
+    assert "3 rooms, 2 doorways" in out
+    world = load_world(output)
+    assert len(world.rooms) == 5
+    preview = cv2.imread(str(tmp_path / "flat.preview.png"))
+    assert preview.shape[:2] == plan.image.shape
+    # The walls found are drawn red over the plan: sample along the drawn centrelines.
+    points = shapely.line_interpolate_point(plan.walls, np.arange(0.2, plan.walls.length, 0.5))
+    xy = shapely.get_coordinates(points) * SCALE
+    pixels = preview[(preview.shape[0] - xy[:, 1]).astype(int), xy[:, 0].astype(int)]
+    red = (pixels[:, 2] > 180) & (pixels[:, 1] < 80) & (pixels[:, 0] < 80)
+    assert red.mean() > 0.9
+
+
+def test_progress_is_reported_for_each_step():
+    steps = []
+    plan_import.import_plan(three_rooms().image, SCALE, progress=lambda s, d, t: steps.append(s))
+    assert steps == ["finding walls", "finding rooms", "building the world"]
+
+
+def test_bad_plans_exit_2_with_one_line(tmp_path, capsys):
+    junk, blank = tmp_path / "junk.png", tmp_path / "blank.png"
+    junk.write_bytes(b"\x89PNG not really")
+    cv2.imwrite(str(blank), np.full((200, 300), 255, np.uint8))
+    out = str(tmp_path / "w.usda")
+    assert main(["import-plan", str(junk), "--scale", "50", "-o", out]) == 2
+    assert main(["import-plan", str(blank), "--scale", "50", "-o", out]) == 2
+    assert main(["import-plan", str(tmp_path / "none.png"), "--scale", "50", "-o", out]) == 2
+    assert main(["import-plan", str(blank), "--scale", "-1", "-o", out]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 4
+    assert "junk.png" in lines[0] and "no enclosed room" in lines[1] and "none.png" in lines[2]
+    assert "scale" in lines[3]

@@ -1,0 +1,93 @@
+"""`cuvr-world import-plan plan.png --scale PX_PER_M -o world.usda`: a floor-plan drawing
+read into rooms, walls and doorways, with a preview of what was found."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+from pathlib import Path
+
+import cv2
+
+from tools.progress import progress_bar
+from worlds import plan_import
+from worlds.errors import WorldError
+from worlds.model import NO_INDEX
+from worlds.usd_store import FORMATS, save_world
+from worlds.validate import has_errors
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "import-plan",
+        help="import a floor-plan image (dark walls on a light ground)",
+        description="Find the walls of a floor plan (threshold, morphology, line detection, "
+        "snapping to angles and a grid), the rooms they enclose and the doorways in them. "
+        "A preview PNG shows the walls found over the plan. Every repair is listed.",
+    )
+    parser.add_argument("plan", type=Path, help="plan image (.png, .jpg, ...)")
+    parser.add_argument(
+        "--scale", type=float, required=True, metavar="PX_PER_M", help="pixels per metre"
+    )
+    parser.add_argument("-o", "--output", type=Path, required=True, help="world file (.usda)")
+    parser.add_argument(
+        "--grid",
+        type=float,
+        default=plan_import.GRID,
+        help=f"metres walls snap to (default {plan_import.GRID:g})",
+    )
+    parser.add_argument(
+        "--ceiling",
+        type=float,
+        default=plan_import.CEILING,
+        help=f"room height in metres (default {plan_import.CEILING:g})",
+    )
+    parser.add_argument(
+        "--preview", type=Path, help="preview image (default: OUTPUT with .preview.png)"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="list every note")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.output.suffix not in FORMATS:
+        raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
+    preview_path = args.preview or args.output.with_suffix(".preview.png")
+    with progress_bar() as progress:
+        task = progress.add_task(f"reading {args.plan.name}", total=None)
+
+        def report(step: str, done: int, total: int) -> None:
+            progress.update(task, description=step, completed=done, total=total)
+
+        grey = plan_import.read_plan(args.plan)
+        result = plan_import.import_plan(
+            grey, args.scale, args.plan.stem, args.grid, args.ceiling, report
+        )
+        report(f"saving {args.output.name}", 3, 3)
+        save_world(result.world, args.output)
+        if not cv2.imwrite(str(preview_path), plan_import.preview(grey, result, args.scale)):
+            raise WorldError(str(preview_path), "could not be written", "name it .png")
+    _print_summary(result, args.output, preview_path, args.verbose)
+    return 1 if has_errors(result.findings) else 0
+
+
+def _print_summary(
+    result: plan_import.PlanImport, output: Path, preview: Path, verbose: bool
+) -> None:
+    world = result.world
+    portals = int((world.walls["back"] != NO_INDEX).sum())
+    doorways = sum(name.startswith("door") for name in world.room_names)
+    print(
+        f"{output}: {len(result.walls)} walls found ({result.thickness:.2f} m thick), "
+        f"{len(world.rooms) - doorways} rooms, {doorways} doorways, {len(world.walls)} world "
+        f"walls ({portals} portals); preview {preview}"
+    )
+    counts: collections.Counter = collections.Counter()
+    for note in result.notes:
+        counts[note.kind] += note.count
+    for kind, count in sorted(counts.items()):
+        print(f"  {count:5d} {kind}")
+    for note in result.notes if verbose else ():
+        print(f"  {note}")
+    for finding in result.findings:
+        print(f"  {finding.severity.value}: {finding.message}")

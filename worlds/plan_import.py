@@ -1,0 +1,490 @@
+"""Import a floor-plan drawing (PNG, JPEG, ...: dark walls on a light ground) as a world.
+
+The steps, each of whose repairs is a `Note`:
+
+1. **Threshold** (Otsu) the grey image into wall ink, then **morphology**: an opening drops
+   specks and a closing fills pinholes in thick walls; ink blobs smaller than a wall's square
+   are dropped as noise.
+2. **Thickness**: twice the median distance-transform value on the ink's skeleton (thinning).
+3. **Segments**: `cv2.ximgproc.createFastLineDetector` fits segments to the skeleton, fed to
+   it as an edge image, so each wall gives its centreline.
+4. **Snapping**: a segment within ANGLE_TOLERANCE of a multiple of ANGLE_STEP is turned to it;
+   segments on one line (same angle, offsets within half a wall) are merged into runs, their
+   offset snapped to `grid`; gaps along a run up to a wall's thickness are joined, gaps of
+   door width become doorways, wider gaps stay open; a run end that stops short of (or
+   overshoots) another run's line by up to a wall thickness is moved onto it.
+5. **Rooms** are the enclosed regions of free space between the walls drawn at their measured
+   thickness, doorways closed; each doorway is a small room of its own between the rooms it
+   joins (as `worlds.mesh_import` does), so its faces become portals.
+
+Image rows run down and world y up: pixel (col, row) is (col, height - row) / px_per_m metres.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+
+from worlds.builder import build_world
+from worlds.errors import WorldError
+from worlds.geometry import room_polygons
+from worlds.mesh_import import (
+    Note,
+    Progress,
+    enclosed_regions,
+    location_of,
+    room_spec,
+    snapped_polygons,
+)
+from worlds.model import World
+from worlds.validate import Finding, validate
+
+ANGLE_STEP = 45.0  # degrees
+ANGLE_TOLERANCE = 4.0  # degrees
+GRID = 0.05  # metres
+DOOR_WIDTHS = (0.5, 1.8)  # metres: a gap in a wall this wide is a doorway
+CEILING = 3.0  # metres
+DOOR_HEAD = 2.1  # metres: a doorway room's ceiling
+MIN_WALL_LENGTH = 0.25  # metres: shorter segments are noise
+INKED = 0.8  # share of a gap's centreline on ink for the gap to be no opening
+
+
+class PlanNoteKind(enum.StrEnum):
+    SPECKS = "ink specks dropped as noise"
+    SHORT = "segments too short for a wall dropped"
+    ANGLE_KEPT = "segment at no snapping angle kept as drawn"
+    MERGED = "segments merged into one wall"
+    GAP_JOINED = "gap in a wall joined"
+    DOORWAY = "gap in a wall made a doorway"
+    WIDE_GAP = "gap in a wall too wide for a door left open"
+    JUNCTION = "wall end moved onto the wall it meets"
+    SPUR = "skeleton branch inside other walls dropped"
+    POCKET = "enclosed region too small for a room dropped"
+    EXTERIOR_DOOR = "doorway to the outside closed at its outer side"
+    LONE_DOORWAY = "doorway touching no room dropped"
+
+
+@dataclass(frozen=True)
+class Run:
+    """A wall centreline in metres: its angle class, its ends, and whether each end was moved
+    onto another wall (there the wall's solid reaches past the end, to fill the corner)."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+    joined: tuple[bool, bool] = (False, False)
+
+    def line(self) -> shapely.LineString:
+        return shapely.LineString([self.start, self.end])
+
+
+@dataclass(frozen=True, eq=False)
+class PlanImport:
+    world: World
+    walls: tuple[Run, ...]
+    doorways: tuple[Run, ...]  # each gap's segment, along its wall
+    thickness: float  # metres
+    notes: tuple[Note, ...]
+    findings: tuple[Finding, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Ink
+
+
+def read_plan(path: Path | str) -> np.ndarray:
+    """The plan as a grey image."""
+    path = Path(path)
+    if not path.is_file():
+        raise WorldError(str(path), "no such file", "is the path right?")
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None or image.size == 0:
+        raise WorldError(str(path), "is not a readable image", "give a PNG or JPEG plan")
+    return image
+
+
+def wall_ink(grey: np.ndarray, notes: list[Note]) -> np.ndarray:
+    """The wall mask (uint8 0/255): Otsu threshold (walls dark), opening, closing, specks out."""
+    blurred = cv2.GaussianBlur(grey, (3, 3), 0)
+    _, raw = cv2.threshold(blurred, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+    ink = cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel)
+    ink = cv2.morphologyEx(ink, cv2.MORPH_CLOSE, kernel)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    small = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] < 4 * wall_thickness_px(ink) ** 2) + 1
+    ink[np.isin(labels, small)] = 0
+    specks = cv2.connectedComponents(raw)[0] - cv2.connectedComponents(ink)[0]
+    if specks > 0:
+        notes.append(Note(PlanNoteKind.SPECKS, 0, "", specks))
+    return ink
+
+
+def skeleton(ink: np.ndarray) -> np.ndarray:
+    return cv2.ximgproc.thinning(ink, thinningType=cv2.ximgproc.THINNING_GUOHALL)
+
+
+def wall_thickness_px(ink: np.ndarray) -> float:
+    """Twice the median distance from the skeleton to the ink's edge: a wall's thickness."""
+    if not ink.any():
+        return 1.0
+    distance = cv2.distanceTransform(ink, cv2.DIST_L2, 5)
+    ridge = skeleton(ink) > 0
+    # A w-pixel wall puts its ridge (w + 1) / 2 from the background pixels either side.
+    return max(1.0, 2.0 * float(np.median(distance[ridge])) - 1.0) if ridge.any() else 1.0
+
+
+def detect_segments(ink: np.ndarray, min_length_px: float) -> np.ndarray:
+    """(n, 2, 2) centreline segments in pixels (col, row), from the skeleton."""
+    detector = cv2.ximgproc.createFastLineDetector(
+        length_threshold=max(2, int(min_length_px / 2)),
+        distance_threshold=1.5,
+        canny_aperture_size=0,  # the skeleton is the edge image
+        do_merge=True,
+    )
+    lines = detector.detect(skeleton(ink))
+    return np.zeros((0, 2, 2)) if lines is None else lines.reshape(-1, 2, 2).astype(float)
+
+
+# ---------------------------------------------------------------------------------------------
+# Snapping and merging
+
+
+@dataclass(frozen=True)
+class _Line:
+    angle: float  # radians in [0, pi)
+    offset: float  # signed distance of the line from the origin, metres
+    weight: float  # metres of segment on it
+    intervals: tuple[tuple[float, float], ...]  # along the direction, metres
+
+
+def _direction(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle), np.sin(angle)])
+
+
+def _normal(angle: float) -> np.ndarray:
+    return np.array([-np.sin(angle), np.cos(angle)])
+
+
+def snapped_angles(segments: np.ndarray, notes: list[Note]) -> np.ndarray:
+    """Each segment's angle in [0, pi), turned to a multiple of ANGLE_STEP where near one."""
+    d = segments[:, 1] - segments[:, 0]
+    angle = np.mod(np.arctan2(d[:, 1], d[:, 0]), np.pi)
+    step = np.radians(ANGLE_STEP)
+    nearest = np.round(angle / step) * step
+    near = np.abs(angle - nearest) <= np.radians(ANGLE_TOLERANCE)
+    kept = int((~near).sum())
+    if kept:
+        notes.append(Note(PlanNoteKind.ANGLE_KEPT, 0, "", kept))
+    return np.where(near, np.mod(nearest, np.pi), angle)
+
+
+def _group(segments: np.ndarray, angles: np.ndarray, tolerance: float) -> list[list[int]]:
+    """Segments on one line: same angle and offsets within `tolerance` of the group's first."""
+    offsets = np.einsum("ij,ij->i", segments.mean(axis=1), np.stack([_normal(a) for a in angles]))
+    groups: list[list[int]] = []
+    keys: list[tuple[float, float]] = []
+    for i in np.argsort(-np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)):
+        for group, (angle, offset) in zip(groups, keys, strict=True):
+            same_angle = abs(np.angle(np.exp(2j * (angles[i] - angle)))) < 1e-6
+            if same_angle and abs(offsets[i] - offset) <= tolerance:
+                group.append(int(i))
+                break
+        else:
+            groups.append([int(i)])
+            keys.append((float(angles[i]), float(offsets[i])))
+    return groups
+
+
+def merge_lines(
+    segments: np.ndarray, angles: np.ndarray, thickness: float, grid: float, notes: list[Note]
+) -> list[_Line]:
+    """Segments grouped into lines, each with its length-weighted offset snapped to `grid`
+    (on axis-aligned lines) and its covered intervals."""
+    lines = []
+    for group in _group(segments, angles, thickness / 2):
+        angle = float(angles[group[0]])
+        normal, direction = _normal(angle), _direction(angle)
+        parts = segments[group]
+        lengths = np.linalg.norm(parts[:, 1] - parts[:, 0], axis=1)
+        offset = float(np.average(parts.mean(axis=1) @ normal, weights=lengths))
+        if _axis_aligned(angle):
+            offset = round(offset / grid) * grid
+        along = np.sort(parts @ direction, axis=1)
+        intervals = tuple(sorted((float(a), float(b)) for a, b in along))
+        if len(group) > 1:
+            notes.append(Note(PlanNoteKind.MERGED, 0, "", len(group)))
+        lines.append(_Line(angle, offset, float(lengths.sum()), intervals))
+    return lines
+
+
+def _axis_aligned(angle: float) -> bool:
+    return abs(np.sin(2 * angle)) < 1e-9
+
+
+@dataclass(frozen=True)
+class _Split:
+    runs: list[tuple[float, float]]
+    doors: list[tuple[float, float]]
+
+
+Inked = Callable[[tuple[float, float], tuple[float, float]], float]
+
+
+def split_runs(
+    line: _Line, thickness: float, grid: float, inked: Inked, notes: list[Note]
+) -> _Split:
+    """The line's covered intervals as runs: gaps up to a wall thickness, or over ink (where
+    the skeleton bends into a junction), joined; door-wide gaps made doorways (closed for the
+    rooms, open between them), wider gaps left open; ends on the grid."""
+    runs: list[list[float]] = []
+    doors: list[tuple[float, float]] = []
+    for a, b in line.intervals:
+        over_ink = bool(runs) and inked(_point(line, runs[-1][1]), _point(line, a)) > INKED
+        if not runs or (a - runs[-1][1] > thickness and not over_ink):
+            if runs and DOOR_WIDTHS[0] <= a - runs[-1][1] <= DOOR_WIDTHS[1]:
+                doors.append((runs[-1][1], a))
+            elif runs:
+                where = _point(line, (runs[-1][1] + a) / 2)
+                notes.append(Note(PlanNoteKind.WIDE_GAP, 0, f"{a - runs[-1][1]:.2f} m", 1, where))
+            runs.append([a, b])
+            continue
+        if a > runs[-1][1]:
+            notes.append(Note(PlanNoteKind.GAP_JOINED, 0, "", 1, _point(line, a)))
+        runs[-1][1] = max(runs[-1][1], b)
+    snap = grid if _axis_aligned(line.angle) else 1e-3
+    runs = [[round(a / snap) * snap, round(b / snap) * snap] for a, b in runs]
+    doors = [(round(a / snap) * snap, round(b / snap) * snap) for a, b in doors]
+    return _Split([(a, b) for a, b in runs if b > a], doors)
+
+
+def _point(line: _Line, t: float) -> tuple[float, float]:
+    p = line.offset * _normal(line.angle) + t * _direction(line.angle)
+    return (float(p[0]), float(p[1]))
+
+
+def join_junctions(runs: list[Run], reach: float, notes: list[Note]) -> list[Run]:
+    """Each run end within `reach` of another run's line (where that run is) moved onto it."""
+    joined = []
+    for i, run in enumerate(runs):
+        ends, flags = [run.start, run.end], [False, False]
+        for k, (end, other) in enumerate(((run.start, run.end), (run.end, run.start))):
+            target = _nearest_crossing(runs, i, end, other, reach)
+            if target is not None:
+                moved = float(np.hypot(target[0] - end[0], target[1] - end[1]))
+                ends[k], flags[k] = target, True
+                if moved > 1e-6:
+                    notes.append(Note(PlanNoteKind.JUNCTION, 0, f"{moved:.2f} m", 1, target))
+        joined.append(Run(ends[0], ends[1], (flags[0], flags[1])))
+    return joined
+
+
+def _nearest_crossing(runs, i, end, other, reach) -> tuple[float, float] | None:
+    """The nearest point within `reach` of `end` where run i's line, extended or cut there,
+    crosses another run (within reach of that run's extent)."""
+    end_xy = np.asarray(end)
+    direction = (end_xy - np.asarray(other)) / np.linalg.norm(end_xy - np.asarray(other))
+    best, best_distance = None, np.inf
+    for j, run in enumerate(runs):
+        if j == i or abs(_cross(direction, _unit(run))) < 0.1:
+            continue  # itself, or (nearly) parallel
+        point = _line_crossing(end_xy, direction, run)
+        distance = float(np.linalg.norm(point - end_xy))
+        on_run = shapely.Point(point).distance(run.line()) <= reach
+        if on_run and distance <= reach and distance < best_distance:
+            best, best_distance = (float(point[0]), float(point[1])), distance
+    return best
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _unit(run: Run) -> np.ndarray:
+    d = np.subtract(run.end, run.start)
+    return d / np.linalg.norm(d)
+
+
+def _line_crossing(origin: np.ndarray, direction: np.ndarray, run: Run) -> np.ndarray:
+    """Where the line through `origin` along `direction` meets the run's (infinite) line."""
+    p, d = np.asarray(run.start), _unit(run)
+    t = _cross(p - origin, d) / _cross(direction, d)
+    return origin + t * direction
+
+
+# ---------------------------------------------------------------------------------------------
+# Rooms
+
+
+def _solid(run: Run, thickness: float) -> shapely.Polygon:
+    """A wall's footprint: its centreline at its thickness, reaching past joined ends."""
+    a, b, d = np.asarray(run.start), np.asarray(run.end), _unit(run)
+    a = a - d * thickness / 2 if run.joined[0] else a
+    b = b + d * thickness / 2 if run.joined[1] else b
+    return shapely.LineString([a, b]).buffer(thickness / 2, cap_style="flat", join_style="mitre")
+
+
+@dataclass(frozen=True, eq=False)
+class _Rooms:
+    rooms: list[shapely.Polygon]
+    doorways: list[tuple[shapely.Polygon, int]]  # the doorway and how many rooms it touches
+
+
+def find_rooms(walls: list[Run], doors: list[Run], thickness: float, notes: list[Note]) -> _Rooms:
+    """Enclosed free regions between the walls (doors closed) and the doorways beside them."""
+    solids = [_solid(r, thickness) for r in walls]
+    openings = [_solid(d, thickness) for d in doors]
+    ink = shapely.union_all([*solids, *openings])
+    frame = shapely.box(*ink.bounds).buffer(1.0, join_style="mitre")
+    rooms, pockets = enclosed_regions(frame, ink)
+    for pocket in pockets:
+        notes.append(Note(PlanNoteKind.POCKET, 0, f"{pocket.area:.3f} m²", 1, location_of(pocket)))
+    doorways = []
+    for opening in openings:
+        free = opening.difference(shapely.union_all(solids))
+        if free.is_empty:
+            continue
+        free = max(shapely.get_parts(free), key=lambda p: p.area)
+        touching = sum(free.boundary.intersection(r.boundary).length > GRID / 2 for r in rooms)
+        if not touching:
+            notes.append(Note(PlanNoteKind.LONE_DOORWAY, 0, "", 1, location_of(free)))
+            continue
+        if touching == 1:
+            notes.append(Note(PlanNoteKind.EXTERIOR_DOOR, 0, "", 1, location_of(free)))
+        doorways.append((free, touching))
+    return _Rooms(rooms, doorways)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole import
+
+
+def _to_metres(segments_px: np.ndarray, height_px: int, px_per_m: float) -> np.ndarray:
+    metres = segments_px / px_per_m
+    metres[..., 1] = height_px / px_per_m - metres[..., 1]
+    return metres
+
+
+def plan_walls(
+    grey: np.ndarray, px_per_m: float, grid: float, notes: list[Note]
+) -> tuple[list[Run], list[Run], float]:
+    """The wall runs, the doorway gaps (as runs) and the wall thickness in metres."""
+    ink = wall_ink(grey, notes)
+    thickness_px = wall_thickness_px(ink)
+    thickness = thickness_px / px_per_m
+    raw = detect_segments(ink, MIN_WALL_LENGTH * px_per_m)
+    segments = _to_metres(raw, grey.shape[0], px_per_m)
+    long = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1) >= MIN_WALL_LENGTH
+    if (~long).any():
+        notes.append(Note(PlanNoteKind.SHORT, 0, "", int((~long).sum())))
+    segments = segments[long]
+    if not len(segments):
+        return [], [], thickness
+    angles = snapped_angles(segments, notes)
+    inked = _ink_sampler(ink, px_per_m)
+    walls, doors = [], []
+    for line in merge_lines(segments, angles, max(thickness, 2 * grid), grid, notes):
+        split = split_runs(line, thickness, grid, inked, notes)
+        walls += [Run(_point(line, a), _point(line, b)) for a, b in split.runs]
+        doors += [Run(_point(line, a), _point(line, b)) for a, b in split.doors]
+    reach = thickness + 2 * grid
+    # Spurs show once the walls reach their junctions; the rest then join without them.
+    spurs = spur_runs(join_junctions(walls, reach, []), thickness, notes)
+    kept = [w for i, w in enumerate(walls) if i not in spurs]
+    return join_junctions(kept, reach, notes), doors, thickness
+
+
+def _ink_sampler(ink: np.ndarray, px_per_m: float) -> Inked:
+    """The share of points along a segment (metres) that lie on ink (or next to it)."""
+    near = cv2.dilate(ink, np.ones((3, 3), np.uint8)) > 0
+    rows, cols = ink.shape
+
+    def inked(a: tuple[float, float], b: tuple[float, float]) -> float:
+        count = max(2, int(np.hypot(b[0] - a[0], b[1] - a[1]) * px_per_m))
+        xy = np.linspace(a, b, count) * px_per_m
+        col = np.clip(xy[:, 0].round().astype(int), 0, cols - 1)
+        row = np.clip((rows - xy[:, 1]).round().astype(int), 0, rows - 1)
+        return float(near[row, col].mean())
+
+    return inked
+
+
+def spur_runs(runs: list[Run], thickness: float, notes: list[Note]) -> set[int]:
+    """Runs lying wholly inside other walls' solids (skeleton branches at thick corners and
+    junctions), shortest first."""
+    solids = [_solid(r, thickness).buffer(1e-6) for r in runs]
+    tree = shapely.STRtree(solids)
+    spurs: set[int] = set()
+    for i in sorted(range(len(runs)), key=lambda k: runs[k].line().length):
+        line = runs[i].line()
+        others = [solids[k] for k in tree.query(line) if k != i and k not in spurs]
+        if others and shapely.union_all(others).covers(line):
+            spurs.add(i)
+            notes.append(Note(PlanNoteKind.SPUR, 0, "", 1, runs[i].start))
+    return spurs
+
+
+def import_plan(
+    grey: np.ndarray,
+    px_per_m: float,
+    name: str = "plan",
+    grid: float = GRID,
+    ceiling: float = CEILING,
+    progress: Progress | None = None,
+) -> PlanImport:
+    """Walls, rooms and doorways of a grey floor-plan image (see the module notes)."""
+    if not px_per_m > 0:
+        raise WorldError(name, f"scale {px_per_m} is not positive", "give pixels per metre")
+    if not (grid > 0 and ceiling > DOOR_HEAD):
+        raise WorldError(name, "grid must be positive and the ceiling above the door head")
+    notes: list[Note] = []
+    if progress:
+        progress("finding walls", 0, 3)
+    walls, doors, thickness = plan_walls(grey, px_per_m, grid, notes)
+    if progress:
+        progress("finding rooms", 1, 3)
+    found = find_rooms(walls, doors, thickness, notes) if walls else _Rooms([], [])
+    if not found.rooms:
+        raise WorldError(
+            name, "no enclosed room was found", "check --scale, and that walls are dark lines"
+        )
+    if progress:
+        progress("building the world", 2, 3)
+    polygons, _ = snapped_polygons(found.rooms + [d for d, _ in found.doorways])
+    rooms, doorways = polygons[: len(found.rooms)], polygons[len(found.rooms) :]
+    specs = [room_spec(f"room{i}", p, 0.0, ceiling) for i, p in enumerate(rooms)]
+    specs += [room_spec(f"door{i}", p, 0.0, DOOR_HEAD) for i, p in enumerate(doorways)]
+    world = build_world(specs, name=name)
+    return PlanImport(world, tuple(walls), tuple(doors), thickness, tuple(notes), validate(world))
+
+
+# ---------------------------------------------------------------------------------------------
+# Preview
+
+
+def preview(grey: np.ndarray, result: PlanImport, px_per_m: float) -> np.ndarray:
+    """The plan (dimmed) with the rooms tinted, the walls' centrelines in red and the
+    doorways in blue, as a BGR image."""
+    height = grey.shape[0]
+    image = cv2.cvtColor((128 + grey // 2).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+    def pixels(points) -> np.ndarray:
+        xy = np.asarray(points, dtype=float) * px_per_m
+        return np.column_stack([xy[:, 0], height - xy[:, 1]]).round().astype(np.int32)
+
+    tint = image.copy()
+    for room, polygon in zip(result.world.room_names, room_polygons(result.world), strict=True):
+        colour = (255, 200, 120) if room.startswith("door") else (140, 230, 140)
+        for part in shapely.get_parts(polygon):
+            cv2.fillPoly(tint, [pixels(part.exterior.coords)], colour)
+    image = cv2.addWeighted(tint, 0.5, image, 0.5, 0)
+    width = max(1, round(px_per_m * 0.03))
+    for run in result.walls:
+        cv2.line(image, *map(tuple, pixels([run.start, run.end])), (0, 0, 220), width)
+    for door in result.doorways:
+        cv2.line(image, *map(tuple, pixels([door.start, door.end])), (220, 60, 0), width)
+    return image
