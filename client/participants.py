@@ -21,7 +21,7 @@ import numpy as np
 
 from client.audio.jitter import JitterBuffer
 from client.net.media import AUDIO, POSE, VIDEO, Datagram
-from client.video.capture import FrameSize, fit_to_size, grey4_from_luma, luma_from_bgr
+from client.video.capture import FrameSize, fit_to_size, luma_from_bgr
 from protocol import cuseeme, jpeg, mulaw, pose, rtp
 from protocol.chat import is_chat
 from protocol.errors import ProtocolError
@@ -121,7 +121,7 @@ class _Spoofed(Exception):
 
 
 def _grey4(bgr: np.ndarray) -> np.ndarray:
-    return grey4_from_luma(luma_from_bgr(fit_to_size(bgr, FrameSize.SMALL)))
+    return cuseeme.from_luma(luma_from_bgr(fit_to_size(bgr, FrameSize.SMALL)))
 
 
 class ParticipantTable:
@@ -236,7 +236,7 @@ class ParticipantTable:
         statistics.update(packet.sequence, packet.timestamp, int(now * 1000))
         if datagram.offset == AUDIO and packet.payload_type == mulaw.PAYLOAD_TYPE:
             samples = mulaw.decode(packet.payload).astype(np.float32) / 32768
-            who.jitter.push(packet.sequence, packet.timestamp, samples, now)
+            who.jitter.push(packet.timestamp, samples, now)
             who.heard_audio = now
         elif datagram.offset == VIDEO:
             self._on_video(who, packet)

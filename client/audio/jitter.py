@@ -88,10 +88,9 @@ class JitterBuffer:
             len(self._frames), self.target_delay, self._jitter,
         )  # fmt: skip
 
-    def push(self, sequence: int, timestamp: int, samples: np.ndarray, arrival: float) -> None:
-        """Accept one packet: its 16-bit RTP sequence number (playout follows the timestamp,
-        so it is not needed), its RTP timestamp (8 kHz units), its decoded samples (floats in
-        [-1, 1]) and when it arrived (seconds)."""
+    def push(self, timestamp: int, samples: np.ndarray, arrival: float) -> None:
+        """Accept one packet: its RTP timestamp (8 kHz units), its decoded samples (floats in
+        [-1, 1]) and when it arrived (seconds). The timestamp alone orders and places it."""
         size = self.config.frame_samples
         samples = samples[: self.config.capacity_frames * size]
         if len(samples) == 0:

@@ -14,8 +14,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-# The codec owns the 4-bit grey scale (0 white, 15 black); the name is the receivers'.
-from protocol.cuseeme import from_luma as grey4_from_luma
+from protocol.cuseeme import from_luma
 
 
 class FrameSize(Enum):
@@ -50,7 +49,7 @@ class CapturedFrame:
     grey4: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "grey4", grey4_from_luma(luma_from_bgr(self.bgr)))
+        object.__setattr__(self, "grey4", from_luma(luma_from_bgr(self.bgr)))
 
 
 class FrameSource(Protocol):

@@ -180,7 +180,7 @@ def test_jitter_buffer_survives_loss_and_reordering_without_clicks():
     while clock < 500 * 0.02 + 0.5:
         while pending and pending[0][0] <= clock:
             when, seq, samples = pending.pop(0)
-            buffer.push(seq & 0xFFFF, seq * FRAME, samples, when)
+            buffer.push(seq * FRAME, samples, when)
         output.append(buffer.pop(clock))
         clock += 0.02
     signal = np.concatenate(output)
@@ -199,7 +199,7 @@ def play(buffer: JitterBuffer, arrivals: list[tuple[float, int, np.ndarray]], se
     while clock < seconds:
         while pending and pending[0][0] <= clock:
             when, timestamp, samples = pending.pop(0)
-            buffer.push(0, timestamp & 0xFFFFFFFF, samples, when)
+            buffer.push(timestamp & 0xFFFFFFFF, samples, when)
         output.append(buffer.pop(clock))
         clock += 0.02
     return np.concatenate(output)
@@ -226,8 +226,8 @@ def test_jitter_buffer_reports_depth_and_adapts_its_delay():
     calm, jumpy = JitterBuffer(), JitterBuffer()
     rng = np.random.default_rng(3)
     for seq, samples in enumerate(packets):
-        calm.push(seq, seq * FRAME, samples, seq * 0.02)
-        jumpy.push(seq, seq * FRAME, samples, seq * 0.02 + rng.uniform(0, 0.08))
+        calm.push(seq * FRAME, samples, seq * 0.02)
+        jumpy.push(seq * FRAME, samples, seq * 0.02 + rng.uniform(0, 0.08))
     assert jumpy.stats().target_delay > calm.stats().target_delay
     assert calm.stats().depth_frames == 100
 
