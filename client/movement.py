@@ -67,7 +67,24 @@ def _try(compiled: CompiledWorld, x: float, y: float, dx: float, dy: float) -> S
         room = back if room == front else front
     nx, ny = x + dx, y + dy
     landed = compiled.room_at(nx, ny)
-    return Step(nx, ny, landed) if landed != NO_INDEX else None
+    if landed == NO_INDEX or not all(_clear(compiled, landed, nx, ny, *p) for p in _PROBES):
+        return None
+    return Step(nx, ny, landed)
+
+
+# The body's extent around where it lands: a wall nearer than BODY_RADIUS on either axis
+# blocks, so approaching a wall at a slant stops as far from it as walking straight at it.
+_PROBES = ((BODY_RADIUS, 0.0), (-BODY_RADIUS, 0.0), (0.0, BODY_RADIUS), (0.0, -BODY_RADIUS))
+
+
+def _clear(compiled: CompiledWorld, room: int, x: float, y: float, dx: float, dy: float) -> bool:
+    """Can a body in `room` at (x, y) reach out by (dx, dy) through passable walls only?"""
+    for wall in compiled.walls_between(x, y, x + dx, y + dy).tolist():
+        if room == NO_INDEX or not passable(compiled, wall, room):
+            return False
+        front, back = int(compiled.front[wall]), int(compiled.back[wall])
+        room = back if room == front else front
+    return True
 
 
 def walk(compiled: CompiledWorld, x: float, y: float, dx: float, dy: float) -> Step:

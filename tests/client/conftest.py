@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 
 from tools.demo import free_port, wait_for_server
-from worlds.builder import RoomSpec, build_world, cylinder, spawn
-from worlds.model import World
+from worlds.builder import RoomSpec, WallOverride, build_world, cylinder, spawn
+from worlds.model import WallFlag, World
 from worlds.usd_store import save_world
 
 REPO = Path(__file__).resolve().parents[2]
@@ -76,10 +76,18 @@ def stop(process: subprocess.Popen) -> None:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    folder = tmp_path_factory.mktemp("client-worlds")
-    for block, name in enumerate(WORLDS):
-        save_world(two_rooms(name, block), folder / "worlds" / f"{name}.usda")
-    port = free_port()
+    worlds = {name: two_rooms(name, block) for block, name in enumerate(WORLDS)}
+    started = start_server(tmp_path_factory.mktemp("client-worlds"), worlds)
+    try:
+        yield started
+    finally:
+        stop(started.process)
+
+
+def start_server(folder: Path, worlds: dict[str, World], port: int | None = None) -> Server:
+    for name, world in worlds.items():
+        save_world(world, folder / "worlds" / f"{name}.usda")
+    port = port or free_port()
     log = folder / "server.log"
     with log.open("wb") as out:
         process = subprocess.Popen(server_command(folder / "worlds", folder / "state.sqlite", port),
@@ -88,9 +96,32 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     url = f"http://127.0.0.1:{port}"
     try:
         wait_for_server(url, process, log)
-        yield Server(process, url)
-    finally:
+    except RuntimeError:
         stop(process)
+        raise
+    return Server(process, url)
+
+
+@pytest.fixture(scope="module")
+def linked(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Server]]:
+    """Two scene servers: `near` (0..10 x 0..6) has its east wall linked to `far` on the
+    other server, whose `lobby` (10..20 x 0..6) has its spawn at (15, 3)."""
+    far_port = free_port()
+    link = f"http://127.0.0.1:{far_port}/worlds/far"
+    near = build_world([RoomSpec("hall", [(0, 0), (10, 0), (10, 6), (0, 6)])], [spawn(5, 3, 0.0)],
+                       [WallOverride((10, 3), WallFlag.LINK, link=link)], name="near",
+                       base_group="239.255.236.0")  # fmt: skip
+    far = build_world([RoomSpec("lobby", [(10, 0), (20, 0), (20, 6), (10, 6)])],
+                      [spawn(15, 3, math.pi)], name="far", base_group="239.255.237.0")  # fmt: skip
+    far_server = start_server(tmp_path_factory.mktemp("far"), {"far": far}, far_port)
+    try:
+        near_server = start_server(tmp_path_factory.mktemp("near"), {"near": near})
+        try:
+            yield near_server, far_server
+        finally:
+            stop(near_server.process)
+    finally:
+        stop(far_server.process)
 
 
 @dataclass

@@ -232,3 +232,20 @@ def test_an_ffmpeg_sender_rides_the_cylinder(server) -> None:
         sender.terminate()
         sender.wait(timeout=10)
         bob.close(time.monotonic())
+
+
+def test_walking_through_a_federation_link_hops_to_the_other_server(linked, client) -> None:
+    near, far = linked
+    hall = near.manifest("near")["rooms"][0]["channel"]["group"]
+    lobby = far.manifest("far")["rooms"][0]["channel"]["group"]
+    # (12, 3) lies past near's linked east wall; in far's lobby it is a spot 3 m from the spawn.
+    carl = client(near.url, "near", "carl", [{"goto": [12, 3]}, {"wait": 1}], "--no-video",
+                  "--no-audio")  # fmt: skip
+    output = carl.finish()
+    events = carl.read_events()
+    hopped = _kinds(events, "hopped")
+    assert [e["text"] for e in hopped] == [f"{far.url}/worlds/far"]
+    at = hopped[0]["time"]
+    assert [e["group"] for e in _kinds(events, "left-group") if e["time"] <= at] == [hall]
+    assert [e["group"] for e in _kinds(events, "joined-group") if e["time"] >= at] == [lobby]
+    assert "carl (you): lobby at (12." in output, output
