@@ -1,6 +1,6 @@
 """Scene server: progressive vs plain download, edit fan-out to 1,000 streams, chunk GETs vs nginx.
 
-    .venv/bin/python benchmarks/scene_server.py [--throttle BYTES_PER_S] [--clients N]
+    .venv/bin/python benchmarks/scene_server.py [--throttle BYTES_PER_S] [--clients N] [--rounds R]
 
 1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
    in-app throttled link (`--throttle` paces every stream frame and HTTP body):
@@ -12,7 +12,10 @@
    edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
    and edits; the server's resident memory per connected client.
 3. Chunk GET throughput over loopback with 32 concurrent keep-alive connections: our server
-   against Debian's nginx serving the same chunk files statically (one worker each).
+   against Debian's nginx serving the same chunk files statically (one worker each), both up
+   side by side, rounds alternating. The load generator is aiohttp in this process, so on a
+   small machine it may be what limits the faster server.
+Medians over `--rounds` repetitions where a measurement is repeated.
 """
 
 from __future__ import annotations
@@ -158,7 +161,7 @@ async def plain_view(url: str, world: str) -> tuple[float, int]:
     return time.perf_counter() - start, received
 
 
-def first_view(folder: Path, worlds: Path, rate: float) -> dict[str, float]:
+def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str, float]:
     process, url = start_server(folder, worlds, "--throttle", str(rate))
     try:
         with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
@@ -167,20 +170,25 @@ def first_view(folder: Path, worlds: Path, rate: float) -> dict[str, float]:
         wanted, floor_bytes = visible_set(manifest, worlds / "map12.usdc")
         s = manifest.spawns[0]
         pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(90), s.room)
-        progressive, progressive_bytes = asyncio.run(progressive_view(url, "map12", pose, wanted))
-        plain, plain_bytes = asyncio.run(plain_view(url, "map12"))
+        progressive, plain = [], []
+        for _ in range(rounds):
+            progressive.append(asyncio.run(progressive_view(url, "map12", pose, wanted)))
+            plain.append(asyncio.run(plain_view(url, "map12")))
     finally:
         stop(process)
     floor = floor_bytes / rate
-    print(f"MAP12 at {rate / 1e6:.2f} MB/s: visible set {len(wanted)} chunks, "
-          f"{floor_bytes / 1e6:.2f} MB; floor {floor:.2f} s")  # fmt: skip
-    print(
-        f"  progressive first complete view {progressive:.2f} s ({progressive_bytes / 1e6:.2f} MB)"
-    )
-    print(
-        f"  plain download (usdc + full-size textures) {plain:.2f} s ({plain_bytes / 1e6:.2f} MB)"
-    )
-    return {"progressive": progressive, "plain": plain, "floor": floor}
+    (fast, fast_bytes), (slow, slow_bytes) = (_median(times) for times in (progressive, plain))
+    total = sum(c.size for c in manifest.chunks)
+    print(f"MAP12 at {rate / 1e6:.2f} MB/s: {len(manifest.rooms)} rooms, {len(manifest.chunks)} "
+          f"chunks ({total / 1e6:.2f} MB); visible from the spawn {len(wanted)} chunks, "
+          f"{floor_bytes / 1e6:.2f} MB; floor {floor:.2f} s; medians of {rounds}")  # fmt: skip
+    print(f"  progressive first complete view {fast:.2f} s ({fast_bytes / 1e6:.2f} MB)")
+    print(f"  plain download (usdc + full-size textures) {slow:.2f} s ({slow_bytes / 1e6:.2f} MB)")
+    return {"progressive": fast, "plain": slow, "floor": floor}
+
+
+def _median(samples: list[tuple[float, int]]) -> tuple[float, int]:
+    return sorted(samples)[len(samples) // 2]
 
 
 # -- 2. edit fan-out -------------------------------------------------------------------------
@@ -198,12 +206,18 @@ def fan_out_world(folder: Path) -> Path:
 
 
 class Listener:
+    """One stream client: when each update frame arrived (verified afterwards, so one
+    process playing a thousand clients does not count its own signature checks)."""
+
     def __init__(self) -> None:
         self.loaded = asyncio.Event()
-        self.arrivals: dict[int, float] = {}
+        self.frames: list[tuple[float, bytes]] = []
+
+    def arrivals(self, key) -> dict[int, float]:
+        return {scene.decode_update(data, key).seq: at for at, data in self.frames}
 
 
-async def listen(session, url: str, listener: Listener, key) -> None:
+async def listen(session, url: str, listener: Listener) -> None:
     async with session.ws_connect(f"{url}/worlds/grid/stream", max_msg_size=0) as ws:
         await ws.send_str(scene.encode_text_frame(scene.Hello("grid")))
         await ws.send_str(scene.encode_text_frame(scene.PoseUpdate(2.0, 2.0, 0.0, 0.0, 1.5)))
@@ -211,9 +225,8 @@ async def listen(session, url: str, listener: Listener, key) -> None:
             if message.type != aiohttp.WSMsgType.BINARY:
                 listener.loaded.set()
                 continue
-            if message.data[0] == 2:  # an update frame: verify it as a client would
-                update = scene.decode_update(message.data[1:], key)
-                listener.arrivals[update.seq] = time.perf_counter()
+            if message.data[0] == 2:  # an update frame
+                listener.frames.append((time.perf_counter(), message.data[1:]))
 
 
 async def fan_out(url: str, clients: int, edits: int, pid: int) -> dict[str, float]:
@@ -226,31 +239,35 @@ async def fan_out(url: str, clients: int, edits: int, pid: int) -> dict[str, flo
         listeners = [Listener() for _ in range(clients)]
         tasks = []
         for listener in listeners:
-            tasks.append(asyncio.create_task(listen(session, url, listener, key)))
+            tasks.append(asyncio.create_task(listen(session, url, listener)))
             await asyncio.sleep(0.002)
         await asyncio.wait_for(asyncio.gather(*(w.loaded.wait() for w in listeners)), 300)
         per_client = (rss_bytes(pid) - before) / clients
-        latencies = []
+        sent, acked = {}, []
         for seq in range(1, edits + 1):
-            sent = time.perf_counter()
+            sent[seq] = time.perf_counter()
             body = encode_batch([scene.SetHeights(0, 0.0, 3.0 + seq / 100)])
             headers = {"Authorization": f"Bearer {TOKEN}"}
             async with session.post(
                 f"{url}/worlds/grid/edits", data=body, headers=headers
             ) as reply:
                 assert reply.status == 200, await reply.text()
+            acked.append(time.perf_counter() - sent[seq])
             deadline = time.perf_counter() + 30
-            while any(seq not in w.arrivals for w in listeners) and time.perf_counter() < deadline:
+            while any(len(w.frames) < seq for w in listeners) and time.perf_counter() < deadline:
                 await asyncio.sleep(0.005)
-            latencies += [w.arrivals[seq] - sent for w in listeners if seq in w.arrivals]
             await asyncio.sleep(0.2)
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+    arrivals = [w.arrivals(key) for w in listeners]
+    latencies = [got[seq] - at for got in arrivals for seq, at in sent.items() if seq in got]
     lost = clients * edits - len(latencies)
     p50, p99 = np.percentile(latencies, [50, 99]) * 1000
-    print(f"{clients} streams, {edits} edits: fan-out p50 {p50:.1f} ms, p99 {p99:.1f} ms, "
-          f"{lost} missed; server memory {per_client / 1024:.1f} KiB per client")  # fmt: skip
+    ack = np.median(acked) * 1000
+    print(f"{clients} streams, {edits} edits: edit acknowledged p50 {ack:.1f} ms; fan-out "
+          f"(POST to receipt) p50 {p50:.1f} ms, p99 {p99:.1f} ms, {lost} missed; "
+          f"server memory {per_client / 1024:.1f} KiB per client")  # fmt: skip
     return {"p50": p50, "p99": p99, "per_client": per_client}
 
 
@@ -300,8 +317,10 @@ async def hammer(base: str, ids: list[str], seconds: float) -> tuple[float, floa
     return done / elapsed, received / elapsed
 
 
-def chunk_gets(folder: Path, worlds: Path) -> dict[str, float]:
+def chunk_gets(folder: Path, worlds: Path, rounds: int) -> dict[str, float]:
+    """Both servers up side by side; rounds alternate between them; medians."""
     process, url = start_server(folder, worlds)
+    nginx = None
     try:
         with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
             manifest = scene.decode_manifest(reply.read())
@@ -311,23 +330,28 @@ def chunk_gets(folder: Path, worlds: Path) -> dict[str, float]:
             with urllib.request.urlopen(f"{url}/chunks/{ref.id}") as reply:
                 (chunks / ref.id).write_bytes(reply.read())
         ids = [ref.id for ref in manifest.chunks]
-        ours = asyncio.run(hammer(url, ids, GET_SECONDS))
+        port = free_port()
+        conf = folder / "nginx.conf"
+        conf.write_text(NGINX_CONF.format(folder=folder, port=port, chunks=chunks))
+        nginx = subprocess.Popen([shutil.which("nginx") or "/usr/sbin/nginx", "-c", str(conf)])
+        peer = f"http://127.0.0.1:{port}"
+        wait_until_up(f"{peer}/chunks/{ids[0]}", nginx)
+        ours, theirs = [], []
+        for _ in range(rounds):
+            ours.append(asyncio.run(hammer(url, ids, GET_SECONDS)))
+            theirs.append(asyncio.run(hammer(peer, ids, GET_SECONDS)))
     finally:
         stop(process)
-    port = free_port()
-    conf = folder / "nginx.conf"
-    conf.write_text(NGINX_CONF.format(folder=folder, port=port, chunks=chunks))
-    nginx = subprocess.Popen([shutil.which("nginx") or "/usr/sbin/nginx", "-c", str(conf)])
-    try:
-        wait_until_up(f"http://127.0.0.1:{port}/chunks/{ids[0]}", nginx)
-        theirs = asyncio.run(hammer(f"http://127.0.0.1:{port}", ids, GET_SECONDS))
-    finally:
-        stop(nginx)
+        if nginx is not None:
+            stop(nginx)
+    (ours_rate, ours_bytes), (nginx_rate, nginx_bytes) = (sorted(r)[len(r) // 2] for r in
+                                                          (ours, theirs))  # fmt: skip
     print(
-        f"chunk GETs, {GET_CONCURRENCY} connections: ours {ours[0]:.0f} req/s "
-        f"({ours[1] / 1e6:.1f} MB/s), nginx {theirs[0]:.0f} req/s ({theirs[1] / 1e6:.1f} MB/s)"
+        f"chunk GETs, {GET_CONCURRENCY} connections, medians of {rounds} x {GET_SECONDS:.0f} s: "
+        f"ours {ours_rate:.0f} req/s ({ours_bytes / 1e6:.1f} MB/s), "
+        f"nginx {nginx_rate:.0f} req/s ({nginx_bytes / 1e6:.1f} MB/s)"
     )
-    return {"ours": ours[0], "nginx": theirs[0]}
+    return {"ours": ours_rate, "nginx": nginx_rate}
 
 
 def main() -> None:
@@ -335,6 +359,7 @@ def main() -> None:
     parser.add_argument("--throttle", type=float, default=1_000_000.0, help="link bytes/s")
     parser.add_argument("--clients", type=int, default=1000)
     parser.add_argument("--edits", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3, help="repetitions for the medians")
     args = parser.parse_args()
     _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
@@ -342,16 +367,18 @@ def main() -> None:
         folder = Path(name)
         folder.chmod(0o755)  # nginx workers run as www-data
         doom = import_map12(folder)
-        view = first_view(folder, doom, args.throttle)
+        view = first_view(folder, doom, args.throttle, args.rounds)
         process, url = start_server(folder, fan_out_world(folder))
         try:
             fan = asyncio.run(fan_out(url, args.clients, args.edits, process.pid))
         finally:
             stop(process)
-        gets = chunk_gets(folder, doom)
+        gets = chunk_gets(folder, doom, args.rounds)
+    ratio = view["progressive"] / view["plain"]
     print(
-        f"summary: first view progressive/plain {view['progressive'] / view['plain']:.3f} "
-        f"(target <= 0.2), progressive/floor {view['progressive'] / view['floor']:.2f}; "
+        f"summary: first view progressive/plain {ratio:.3f} "
+        f"(target <= 0.2: {'met' if ratio <= 0.2 else 'NOT met'}), "
+        f"progressive/floor {view['progressive'] / view['floor']:.2f}; "
         f"{args.clients} streams fan-out p50 {fan['p50']:.1f} ms p99 {fan['p99']:.1f} ms, "
         f"{fan['per_client'] / 1024:.0f} KiB/client; chunk GETs ours/nginx "
         f"{gets['ours'] / gets['nginx']:.2f}"

@@ -20,10 +20,15 @@ from worlds.model import World
 
 @dataclass(frozen=True, eq=False)
 class WorldState:
+    """One version of a world. The caches hold what streams derive from it (chunk orders by
+    pose, encoded chunk frames), so they go when the version does."""
+
     world: World
     compiled: CompiledWorld
     packed: PackedWorld
     version: int
+    orders: dict = field(default_factory=dict, repr=False)
+    frames: dict[str, bytes] = field(default_factory=dict, repr=False)
 
 
 def build_state(world: World, images: Mapping[str, np.ndarray], version: int) -> WorldState:

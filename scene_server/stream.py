@@ -10,7 +10,6 @@ scheduler for whatever chunks the edit created.
 from __future__ import annotations
 
 import asyncio
-import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from scene_server.telemetry import Metrics
 UPDATE_QUEUE_DEPTH = 256
 POSE_STEP = 0.25
 YAW_STEPS = 64
+ORDERS_PER_STATE = 4096  # distinct quantised poses whose chunk order a version keeps
 RESYNC = "resync: you fell behind the world's updates; fetch the manifest again"
 
 
@@ -79,11 +79,26 @@ def view_pose(pose: scene.PoseUpdate) -> ViewPose:
     return ViewPose(x, y, math.cos(yaw), math.sin(yaw), pose.fov / 2)
 
 
-@functools.lru_cache(maxsize=4096)
 def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
     """Every chunk of `state` in the order `pose` wants them; a client's own order is this
     less what it holds (the scheduler's contract), so thousands of clients share the work."""
-    return tuple(schedule(pose, state.compiled, state.packed))
+    order = state.orders.get(pose)
+    if order is None:
+        if len(state.orders) >= ORDERS_PER_STATE:
+            del state.orders[next(iter(state.orders))]  # the oldest pose
+        order = state.orders[pose] = tuple(schedule(pose, state.compiled, state.packed))
+    return order
+
+
+def chunk_frame(state: WorldState, chunk_id: str) -> bytes:
+    """The binary stream frame carrying a chunk, encoded once per version however many
+    clients it goes to."""
+    frame = state.frames.get(chunk_id)
+    if frame is None:
+        chunk = state.packed.chunks[chunk_id]
+        message = scene.Chunk(chunk_ref(state.world, chunk), chunk.data)
+        frame = state.frames[chunk_id] = scene.encode_binary_frame(message)
+    return frame
 
 
 class StreamSession:
@@ -174,9 +189,7 @@ class StreamSession:
         await self._send(scene.encode_binary_frame(scene.UpdateFrame(update)))
 
     async def _send_chunk(self, state: WorldState, chunk_id: str) -> None:
-        chunk = state.packed.chunks[chunk_id]
-        frame = scene.Chunk(chunk_ref(state.world, chunk), chunk.data)
-        await self._send(scene.encode_binary_frame(frame))
+        await self._send(chunk_frame(state, chunk_id))
         self.have.add(chunk_id)
         self.metrics.chunks_served += 1
 
