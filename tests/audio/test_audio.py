@@ -2,7 +2,9 @@
 
 import itertools
 import shutil
+import socket
 import subprocess
+import time
 import wave
 
 import numpy as np
@@ -13,6 +15,7 @@ from client.audio.jitter import JitterBuffer
 from client.audio.mixer import Sources, SpatialMixer
 from client.audio.reverb import Reverb, RoomAcoustics
 from client.audio.spatial import Directivity, Distance, Listener, Pan, SpatialModel
+from protocol import mulaw, rtp
 from worlds.builder import RoomSpec, WallOverride, build_world
 from worlds.compiled import compile_world
 from worlds.model import WallFlag
@@ -219,6 +222,40 @@ def test_jitter_buffer_plays_long_packets_whole_across_a_timestamp_wrap():
     stats = buffer.stats()
     assert (stats.received, stats.late, stats.dropped_for_latency) == (len(arrivals), 0, 0)
     assert begin / RATE < 0.128 + 0.2  # about one packet of delay, not more
+
+
+def ffmpeg_pcmu_arrivals(seconds: int) -> list[tuple[float, int, np.ndarray]]:
+    """(arrival, timestamp, samples) of a real `ffmpeg -re ... -f rtp` PCMU stream on loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(3.0)
+        url = f"rtp://127.0.0.1:{sock.getsockname()[1]}?rtcpport=9"  # RTCP to the discard port
+        sender = subprocess.Popen(
+            ["ffmpeg", "-loglevel", "error", "-re", "-f", "lavfi", "-i",
+             f"sine=frequency=300:sample_rate=8000:duration={seconds}", "-c:a", "pcm_mulaw",
+             "-f", "rtp", url], stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        arrivals = []
+        try:
+            while len(arrivals) < seconds * RATE // 1024:
+                packet = rtp.decode_rtp(sock.recv(65536))
+                samples = mulaw.decode(packet.payload).astype(np.float32) / 32768
+                arrivals.append((time.monotonic(), packet.timestamp, samples))
+        finally:
+            sender.wait(timeout=30)
+    start = arrivals[0][0]
+    return [(when - start, timestamp, samples) for when, timestamp, samples in arrivals]
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_jitter_buffer_plays_a_real_ffmpeg_stream_whole():
+    arrivals = ffmpeg_pcmu_arrivals(2)
+    assert {len(samples) for _, _, samples in arrivals} == {1024}  # ffmpeg's packet size
+    sent = np.concatenate([samples for _, _, samples in arrivals])
+    output = play(JitterBuffer(), arrivals, arrivals[-1][0] + 0.5)
+    begin = int(np.argmax(np.all(np.lib.stride_tricks.sliding_window_view(output, 8) == sent[:8],
+                                 axis=1)))  # fmt: skip
+    np.testing.assert_array_equal(output[begin : begin + len(sent)], sent)
 
 
 def test_jitter_buffer_reports_depth_and_adapts_its_delay():
