@@ -11,13 +11,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 import trimesh
 from PIL import Image
 
 from tools.world_cli import main
 from worlds import export
 from worlds.builder import RoomSpec, WallOverride, build_world
-from worlds.model import WallFlag
+from worlds.geometry import room_polygons
+from worlds.model import NO_INDEX, WallFlag
 from worlds.usd_store import load_world, open_stage, room_prim_names, save_world
 
 SAMPLES = Path(__file__).parents[2] / "worlds" / "samples"
@@ -174,3 +176,56 @@ def test_bad_requests_exit_2_with_one_line(tmp_path, capsys):
     assert main(["export", str(path), "-o", str(tmp_path / "x.glb"), "--wall-thickness", "0"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and "fbx" in lines[0] and "missing.usda" in lines[1]
+
+
+def room_facing_triangles(mesh: trimesh.Trimesh, room, floor, ceiling, wall=None) -> np.ndarray:
+    """The mesh's triangles on the surface of the room's space that face into it: on the
+    wall's line (a segment) between floor and ceiling, or, with no wall, on the floor or the
+    ceiling inside the room's plan."""
+    centres, normals = mesh.triangles_center, mesh.face_normals
+    x, y, z = centres.T
+    if wall is not None:
+        on = (shapely.distance(wall, shapely.points(x, y)) < 1e-6) & (z > floor) & (z < ceiling)
+    else:
+        flat = np.isclose(z, floor, atol=1e-6) | np.isclose(z, ceiling, atol=1e-6)
+        on = shapely.contains_xy(room, x, y) & flat
+    ahead = centres + 1e-3 * normals
+    into = shapely.contains_xy(room, ahead[:, 0], ahead[:, 1])
+    return on & into & (ahead[:, 2] > floor) & (ahead[:, 2] < ceiling)
+
+
+@pytest.mark.parametrize("sample", [*SAMPLE_WORLDS, None], ids=lambda p: p.stem if p else "doors")
+def test_glb_room_surfaces_have_the_usd_layers_triangles(sample, tmp_path):
+    """Per room: the GLB's triangles that face into the room are the USD geometry layer's
+    (a quad counts two), plus what an opening adds to its wall's face: a door's U-shaped face
+    (8 corners) takes 6 triangles instead of 2, a window's face with its hole 8."""
+    if sample is None:  # the samples' doors are all portals: a world with a cut door too
+        sample = tmp_path / "two.usda"
+        save_world(two_rooms(), sample)
+    output = tmp_path / f"{sample.stem}.glb"
+    assert main(["export", str(sample), "-o", str(output)]) == 0
+    world, stage = load_world(sample), open_stage(sample)
+    scene = export.load_export(output.read_bytes(), "glb")
+    not_cut = [s.wall for s in export.world_solids(world).skipped]
+    flags = world.walls["flags"]
+    solid = (world.walls["back"] == NO_INDEX) & ~np.isin(np.arange(len(flags)), not_cut)
+    start, end = world.wall_points()
+    polygons = room_polygons(world)
+    for room, prim in enumerate(room_prim_names(world.room_names)):
+        geometry = stage.GetPrimAtPath(f"/World/Rooms/{prim}/Geometry")
+        counts = [geometry.GetChild(p).GetAttribute("faceVertexCounts").Get() for p in
+                  ("Walls", "Floor", "Ceiling")]  # fmt: skip
+        usd = int(sum((np.asarray(c) - 2).sum() for c in counts))
+        mine = solid & (world.walls["front"] == room)
+        doors = int((mine & (flags & WallFlag.DOOR != 0)).sum())
+        windows = int((mine & (flags & WallFlag.WINDOW != 0) & (flags & WallFlag.DOOR == 0)).sum())
+        floor, ceiling = (float(world.rooms[c][room]) for c in ("floor", "ceiling"))
+        glb = 0
+        for node in (n for n in scene.graph.nodes_geometry if n.startswith(f"{prim}/")):
+            mesh, part = scene.geometry[scene.graph[node][1]], node.split("/")[1]
+            wall = None
+            if part.startswith("wall"):
+                w = int(part[4:].split("_")[0])
+                wall = shapely.LineString([start[w], end[w]])
+            glb += int(room_facing_triangles(mesh, polygons[room], floor, ceiling, wall).sum())
+        assert glb == usd + 4 * doors + 6 * windows, prim
