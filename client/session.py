@@ -42,6 +42,7 @@ PLANE_BELOW_EYE = 0.55
 REBUILD_INTERVAL_S = 0.5  # progressive loading: re-assemble at most this often
 WORLD_WAIT_S = 15.0
 STATS_INTERVAL_S = 1.0
+CATCH_UP_INTERVAL_S = 2.0  # a peer claiming a newer world is believed at most this often
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,8 @@ class Event:
 
     time: float
     kind: str  # joined-group, left-group, entered-room, participant-seen, participant-left,
-    # participant-named, first-frame, chat, chat-sent, world-updated, hopped, scene-lost,
-    # scene-reconnected, stats
+    # participant-named, first-frame, chat, chat-sent, world-updated, world-behind, hopped,
+    # scene-lost, scene-reconnected, stats
     room: int = NO_INDEX
     group: str = ""
     ssrc: int = 0
@@ -156,6 +157,7 @@ class Session:
         self._last_step: float | None = None
         self._exhibits: list[Sprite] = []
         self._stats_due = 0.0
+        self._catch_up_due = 0.0
         self._connected = True
         self.world_digest = ""
 
@@ -214,6 +216,7 @@ class Session:
         dt = 0.0 if self._last_step is None else min(now - self._last_step, 0.25)
         self._last_step = now
         self._receive(now)
+        self._catch_up(now)
         self._follow_world(now)
         link = self._walk(dt, now)
         if link is not None and now_fn is not None:
@@ -264,6 +267,17 @@ class Session:
         self.compiled = compile_world(assembled.world, assembled.textures)
         self.mixer.set_world(self.compiled)
         self._exhibits = self._exhibit_sprites()
+
+    def _catch_up(self, now: float) -> None:
+        """Poses carry their sender's world version: one newer than ours means we are behind."""
+        if self.assembled is None or now < self._catch_up_due:
+            return
+        people = self.table.participants.values()
+        newest = max((p.remote_pose.pose.world_version for p in people if p.remote_pose), default=0)
+        if newest > self.assembled.version:
+            self._catch_up_due = now + CATCH_UP_INTERVAL_S
+            self._log(now, "world-behind", version=newest)
+            self.link.catch_up(newest)
 
     def _exhibit_sprites(self) -> list[Sprite]:
         compiled = self.compiled

@@ -111,6 +111,12 @@ class SceneLink:
         if self._ready.is_set():
             self._loop.call_soon_threadsafe(self._pose_changed.set)
 
+    def catch_up(self, version: int) -> None:
+        """A peer's pose names world `version`, newer than ours: we missed its updates, so
+        repair from the journal and fetch the manifest again."""
+        if version > self.shared.version and self._ready.is_set():
+            self._loop.call_soon_threadsafe(lambda: self._loop.create_task(self._catch_up()))
+
     def close(self) -> None:
         if self._ready.is_set():
             self._loop.call_soon_threadsafe(self._stop.set)
@@ -259,6 +265,11 @@ class SceneLink:
             await self._repair(self.shared.version)
         self.shared.updates_seen.append(update.seq)
         await self._refresh()
+
+    async def _catch_up(self) -> None:
+        with contextlib.suppress(*UNREACHABLE):  # the next peer's pose asks again
+            await self._repair(self.shared.version)
+            await self._refresh()
 
     async def _repair(self, since: int) -> None:
         """SRM-style repair of missed updates from the server's journal."""

@@ -178,6 +178,27 @@ def test_an_edit_appears_in_the_view_within_a_second(server) -> None:
         bob.close(time.monotonic())
 
 
+def test_a_client_behind_the_world_version_catches_up_when_a_pose_says_so(server, client):
+    bob = _in_process(server.url, "behind")
+    try:
+
+        async def lost(signed: bytes) -> None:
+            """The update's stream frame and its multicast datagram both go missing."""
+
+        bob.link._on_update = lost
+        version = bob.assembled.version
+        server.post_edit("behind", encode_batch([SetHeights(0, 0.0, 4.5)]))
+        _run_until(bob, lambda: False, 1.5)
+        assert bob.assembled.version == version, "bob missed the edit"
+        # ada arrives after the edit: her poses carry the new version.
+        client(server.url, "behind", "ada", [{"wait": 8}], "--no-video", "--no-audio")
+        assert _run_until(bob, lambda: bob.assembled.version > version, 20), "bob stayed behind"
+        assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.5)
+        assert [e.version for e in bob.events if e.kind == "world-behind"][:1] == [version + 1]
+    finally:
+        bob.close(time.monotonic())
+
+
 def _ffmpeg_into(group: str, port: int, seconds: int) -> subprocess.Popen:
     """Stock ffmpeg as a participant: MJPEG on the video port, PCMU on the audio port. Bound to
     127.0.0.1, its multicast leaves by loopback (Linux routes a bound source's multicast so)."""
