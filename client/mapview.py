@@ -43,6 +43,12 @@ class MapTransform:
         return (round(MARGIN + (x - self.min_x) * self.scale),
                 round(MARGIN + (self.max_y - y) * self.scale))  # fmt: skip
 
+    def points(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Many points at once: (N, 2) int32 pixels, rounded as one point is."""
+        px = np.round(MARGIN + (x - self.min_x) * self.scale)
+        py = np.round(MARGIN + (self.max_y - y) * self.scale)
+        return np.stack([px, py], axis=-1).astype(np.int32)
+
 
 def fit(compiled: CompiledWorld, width: int, height: int) -> MapTransform:
     bounds = compiled.room_bounds[np.isfinite(compiled.room_bounds).all(axis=1)]
@@ -86,12 +92,15 @@ def draw_map(
     image[:] = BACKGROUND
     to_px = fit(compiled, width, height)
     _fill_rooms(image, compiled, sorted(joined_rooms), to_px)
-    for wall in range(len(compiled.x0)):
-        if compiled.front[wall] == NO_INDEX and compiled.back[wall] == NO_INDEX:
-            continue  # not arrived yet
-        a = to_px(compiled.x0[wall], compiled.y0[wall])
-        b = to_px(compiled.x1[wall], compiled.y1[wall])
-        cv2.line(image, a, b, PORTAL if compiled.back[wall] != NO_INDEX else WALL, 1)
+    # Walls of rooms not yet arrived have neither side; one polylines call per colour keeps
+    # 10k-wall maps cheap enough to redraw every frame.
+    portal = compiled.back != NO_INDEX
+    present = portal | (compiled.front != NO_INDEX)
+    ends = np.stack([to_px.points(compiled.x0, compiled.y0),
+                     to_px.points(compiled.x1, compiled.y1)], axis=1)  # fmt: skip
+    for chosen, colour in ((present & ~portal, WALL), (portal, PORTAL)):
+        if chosen.any():
+            cv2.polylines(image, list(ends[chosen]), False, colour, 1)
     cv2.circle(image, to_px(viewer.x, viewer.y), max(1, round(radius * to_px.scale)), RADIUS, 1)
     for other in others:
         _marker(image, to_px, other, OTHER, label=True)
