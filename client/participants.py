@@ -178,6 +178,8 @@ class ParticipantTable:
             found = self.participants[ssrc] = Participant(ssrc, slot, now, now,
                                                           address=datagram.sender[0])  # fmt: skip
             self._events.append(Joined(ssrc))
+            if self.decode_video is not None:
+                self.decode_video.add(ssrc)  # until the budget has ranked them: join lag
         elif found.address != datagram.sender[0]:
             raise _Spoofed
         found.last_heard = now

@@ -71,3 +71,11 @@ def test_a_claimed_ssrc_from_another_address_is_dropped_and_counted() -> None:
     assert table.spoofed == 2
     table.handle(_datagram(ada.goodbye(), POSE + 1), 0.4)  # from ada herself: she leaves
     assert ada.ssrc not in table.participants
+
+
+def test_a_newcomer_is_decoded_before_the_budget_has_ranked_them() -> None:
+    ada, table = Outgoing("ada"), ParticipantTable(own_ssrc=1)
+    table.decode_video = {12345}  # the budget's last choice, made before ada arrived
+    for step, packet in enumerate(_video(ada, 0.0) + _video(ada, 0.1)):
+        table.handle(_datagram(packet, VIDEO), step / 100)
+    assert table.participants[ada.ssrc].frame_serial > 0
