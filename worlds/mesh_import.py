@@ -76,6 +76,20 @@ class NoteKind(enum.StrEnum):
     STOREY_OFFSET = "storey laid beside the others"
 
 
+# The kinds of note that say a part of the model was left out.
+DROPPED = frozenset(
+    {
+        NoteKind.OPEN_CUT,
+        NoteKind.POCKET,
+        NoteKind.WINDOW,
+        NoteKind.LONE_DOORWAY,
+        NoteKind.NO_FLOOR,
+        NoteKind.TALL_ROOM,
+        NoteKind.STOREY_EMPTY,
+    }
+)
+
+
 @dataclass(frozen=True)
 class Note:
     """One repair or ambiguity: what, on which storey (-1: all), how many, and where (in the
@@ -365,7 +379,8 @@ def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Reg
     """The region with its heights, or None (noted) where there is no floor below it."""
     heights, where = _heights(model, polygon, z), location_of(polygon)
     if heights.floor is None:
-        cut.notes.append(Note(NoteKind.NO_FLOOR, cut.storey, name, 1, where))
+        detail = f"{polygon.area:.2f} m² free"
+        cut.notes.append(Note(NoteKind.NO_FLOOR, cut.storey, detail, 1, where))
         return None
     if heights.spread > HEIGHT_AGREEMENT:
         detail = f"{name}: samples span {heights.spread:.2f} m, the median is used"

@@ -70,6 +70,19 @@ class PlanNoteKind(enum.StrEnum):
     LONE_DOORWAY = "doorway touching no room dropped"
 
 
+# The kinds of note that say a part of the drawing was left out.
+DROPPED = frozenset(
+    {
+        PlanNoteKind.SPECKS,
+        PlanNoteKind.SHORT,
+        PlanNoteKind.SPUR,
+        PlanNoteKind.WIDE_GAP,
+        PlanNoteKind.POCKET,
+        PlanNoteKind.LONE_DOORWAY,
+    }
+)
+
+
 @dataclass(frozen=True)
 class Run:
     """A wall centreline in metres: its angle class, its ends, and whether each end was moved

@@ -4,6 +4,10 @@ made."""
 
 from __future__ import annotations
 
+import os
+import pty
+import subprocess
+import sys
 from pathlib import Path
 
 import manifold3d
@@ -22,6 +26,7 @@ from worlds.model import NO_INDEX, World
 from worlds.usd_store import load_world
 from worlds.validate import has_errors
 
+REPO = Path(__file__).parents[2]
 WALL = 0.2  # metres of wall between and around rooms
 SLAB = 0.3  # metres of floor between storeys
 HEIGHT = 3.0  # metres from floor to ceiling
@@ -243,7 +248,7 @@ def test_a_real_open_scan_imports_as_far_as_it_can_and_says_what_it_dropped(tmp_
     assert code == 0, out
     world = load_world(output)
     assert len(world.rooms) >= 1
-    notes = [line for line in out.splitlines() if line.startswith("  storey 0: ")]
+    notes = [line for line in out.splitlines() if line.strip().startswith("storey 0: ")]
     dropped = [line for line in notes if str(NoteKind.OPEN_CUT) in line]
     assert dropped and all(" at (" in line for line in dropped)
     assert str(NoteKind.STOREY_EMPTY) in out
@@ -254,3 +259,57 @@ def test_a_real_model_that_is_no_building_is_refused_in_one_line(tmp_path, capsy
     assert main(["import-mesh", str(BUNNY), "-o", str(tmp_path / "bunny.usda")]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "bunny" in line and "no enclosed room" in line and "levels tried" in line
+
+
+def run_on_a_terminal(argv: list[str]) -> str:
+    """Run a cuvr-world command with a pseudo-terminal for its output; all it wrote."""
+    leader, follower = pty.openpty()
+    env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": "100"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tools.world_cli", *argv],
+        stdin=subprocess.DEVNULL, stdout=follower, stderr=follower, cwd=REPO, env=env,
+    )  # fmt: skip
+    os.close(follower)
+    chunks = []
+    while True:
+        try:
+            chunk = os.read(leader, 65536)
+        except OSError:  # the other side closed
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    os.close(leader)
+    assert process.wait(timeout=120) == 0, b"".join(chunks).decode(errors="replace")
+    return b"".join(chunks).decode(errors="replace")
+
+
+def test_progress_shows_on_a_terminal_and_not_in_a_pipe(tmp_path):
+    model, output = tmp_path / "house.stl", tmp_path / "house.usda"
+    building([[rect(0, 0, 4, 4)], [rect(0, 0, 4, 4)]], []).export(model)
+    argv = ["import-mesh", str(model), "-o", str(output)]
+    shown = run_on_a_terminal(argv)
+    assert "━" in shown and any(s in shown for s in ("reading", "cutting storey", "saving"))
+    assert "2 storeys" in shown
+    piped = subprocess.run(
+        [sys.executable, "-m", "tools.world_cli", *argv],
+        capture_output=True, text=True, cwd=REPO, timeout=120, check=True,
+    )  # fmt: skip
+    assert piped.stderr == "" and "2 storeys" in piped.stdout
+
+
+def test_the_summary_lists_dropped_parts_with_where_and_why(tmp_path, capsys):
+    room = rect(0, 0, 5, 4)
+    shelves = []
+    for k in range(5):  # five open shelves: three listed, the rest counted
+        shelf = trimesh.creation.box(bounds=[[0.5 + k * 0.8, 2, 0], [1.0 + k * 0.8, 3, 2.5]])
+        shelves.append(
+            trimesh.Trimesh(shelf.vertices, shelf.faces[shelf.face_normals[:, 0] > -0.5])
+        )
+    model = tmp_path / "room.stl"
+    trimesh.util.concatenate([building([[room]], []), *shelves]).export(model)
+    assert main(["import-mesh", str(model), "-o", str(tmp_path / "room.usda")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    listed = [line for line in lines if line.strip().startswith("storey 0: body whose cut")]
+    assert len(listed) == 3 and all(" at (" in line for line in listed)
+    assert any("more (-v lists them)" in line for line in lines)

@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import argparse
 import collections
+from collections.abc import Sequence
 from pathlib import Path
 
 from tools.progress import progress_bar
 from worlds import mesh_import
 from worlds.errors import WorldError
+from worlds.mesh_import import Note
 from worlds.model import NO_INDEX
 from worlds.usd_store import FORMATS, save_world
 from worlds.validate import has_errors
+
+DROPS_SHOWN = 3  # notes of each kind of drop listed without --verbose
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -76,9 +80,26 @@ def _print_summary(result: mesh_import.MeshImport, output: Path, verbose: bool) 
             f"  storey at {storey.level:.2f} m: {storey.rooms} rooms, {storey.doorways} "
             f"doorways, plan offset {storey.offset:.2f} m"
         )
-    for kind, count in sorted(collections.Counter(n.kind for n in result.notes).items()):
-        print(f"  {count:5d} {kind}")
-    for note in result.notes if verbose else ():
-        print(f"  {note}")
+    print_notes(result.notes, mesh_import.DROPPED, verbose)
     for finding in result.findings:
         print(f"  {finding.severity.value}: {finding.message}")
+
+
+def print_notes(notes: Sequence[Note], dropped: frozenset, verbose: bool) -> None:
+    """Totals per kind; every note when verbose, else the first few of each kind of drop, so
+    the report always says what was dropped, where and why."""
+    totals: collections.Counter = collections.Counter()
+    for note in notes:
+        totals[note.kind] += note.count
+    for kind, count in sorted(totals.items()):
+        print(f"  {count:5d} {kind}")
+        shown = [n for n in notes if n.kind == kind]
+        if not verbose and kind in dropped:
+            more = len(shown) - DROPS_SHOWN
+            shown = shown[:DROPS_SHOWN]
+        else:
+            more = 0
+        for note in shown if verbose or kind in dropped else ():
+            print(f"          {note}")
+        if more > 0:
+            print(f"          ... and {more} more (-v lists them)")

@@ -4,12 +4,12 @@ read into rooms, walls and doorways, with a preview of what was found."""
 from __future__ import annotations
 
 import argparse
-import collections
 from pathlib import Path
 
 import cv2
 
 from tools.progress import progress_bar
+from tools.world_commands.import_mesh import print_notes
 from worlds import plan_import
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
@@ -82,12 +82,6 @@ def _print_summary(
         f"{len(world.rooms) - doorways} rooms, {doorways} doorways, {len(world.walls)} world "
         f"walls ({portals} portals); preview {preview}"
     )
-    counts: collections.Counter = collections.Counter()
-    for note in result.notes:
-        counts[note.kind] += note.count
-    for kind, count in sorted(counts.items()):
-        print(f"  {count:5d} {kind}")
-    for note in result.notes if verbose else ():
-        print(f"  {note}")
+    print_notes(result.notes, plan_import.DROPPED, verbose)
     for finding in result.findings:
         print(f"  {finding.severity.value}: {finding.message}")
