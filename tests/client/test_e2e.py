@@ -12,11 +12,13 @@ import shutil
 import subprocess
 import time
 import wave
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from client.audio.devices import read_wav
+from client.render.sprites import SpriteKind, default_bitmap
 from client.session import Session, SessionConfig
 from protocol import rtp
 from protocol.chat import is_chat
@@ -77,6 +79,16 @@ def test_walking_into_the_next_room_hops_groups(server, client) -> None:
     assert not [t for t in heard if t > crossed + 0.5], "ada still sends to west's group"
 
 
+def _standing_at(session: Session, place: tuple[float, float]) -> bool:
+    """Someone who sends a pose has stopped at `place` in `session`'s view of the world."""
+    people = [p for p in session.table.participants.values() if p.has_pose]
+    return (
+        bool(people)
+        and people[0].remote_pose.pose.velocity == (0.0, 0.0, 0.0)
+        and (math.dist(people[0].position(time.monotonic())[:2], place) < 0.35)
+    )
+
+
 def _pinhole_column(session: Session, x: float, y: float) -> float:
     """Column of a point for a 90-degree camera: right = forward rotated clockwise."""
     fx, fy = math.cos(session.yaw), math.sin(session.yaw)
@@ -94,10 +106,7 @@ def test_video_plane_is_drawn_where_the_pose_says_and_cut_out(server, client) ->
 
         def ada_still() -> bool:
             people = list(bob.table.participants.values())
-            return bool(people) and people[0].frame is not None and people[0].has_pose and (
-                math.dist(people[0].position(time.monotonic())[:2], (7, 4)) < 0.35
-                and people[0].remote_pose.pose.velocity == (0.0, 0.0, 0.0)
-            )  # fmt: skip
+            return _standing_at(bob, (7, 4)) and people[0].frame is not None
 
         assert _run_until(bob, ada_still, 40), "ada never arrived in bob's view"
         now = time.monotonic()
@@ -121,6 +130,28 @@ def test_video_plane_is_drawn_where_the_pose_says_and_cut_out(server, client) ->
         plane = inside[rows.min() : rows.max() + 1]
         # Segmented: the figure is drawn, the background around it is transparent.
         assert 0.05 < plane.mean() < 0.9
+    finally:
+        bob.close(time.monotonic())
+
+
+def test_a_lurker_shows_the_default_bitmap(server, client) -> None:
+    client(server.url, "lurker", "lou", [{"goto": [7, 4]}, {"face": 180}, {"wait": 30}],
+           "--spawn", "1", "--no-video", "--no-audio")  # fmt: skip
+    bob = _in_process(server.url, "lurker")
+    try:
+        assert _run_until(bob, lambda: _standing_at(bob, (7, 4)), 40), "lou never arrived"
+        now = time.monotonic()
+        (lou,) = [s for s in bob.sprites(now) if s.kind == SpriteKind.PARTICIPANT]
+        assert lou.frame is None, "a lurker sends no video"
+        seen = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        bob.render(seen, now)
+        # The same plane carrying the default bitmap as its (segmented) video looks the same.
+        shown = replace(lou, frame=default_bitmap(), segmented=True)
+        expected = np.zeros_like(seen)
+        bob.renderer.render(bob.compiled, bob.camera(), [shown], out=expected)
+        empty = np.zeros_like(seen)
+        bob.renderer.render(bob.compiled, bob.camera(), [], out=empty)
+        assert np.any(seen != empty) and np.array_equal(seen, expected)
     finally:
         bob.close(time.monotonic())
 
