@@ -3,9 +3,11 @@
     .venv/bin/python benchmarks/render.py [--quick]
 
 Frames are timed along a fixed camera path per world (a full turn at the first player
-start, then seeded random poses in rooms), medians over the path. Peers: Embree (trimesh)
-casting one primary ray per pixel of the same view, `np.copyto` of a frame, Chocolate Doom's
-`-timedemo demo1` under Xvfb. Single thread first; then two threads (numba prange).
+start, then seeded random poses in rooms): per frame size, every configuration's pose i is
+timed back to back, best of three, so that the machine's load falls on all alike; medians
+over the path. Peers: Embree (trimesh) casting one primary ray per pixel of the same view,
+`np.copyto` of a frame, Chocolate Doom's `-timedemo demo1` under Xvfb. One thread, and two
+(numba prange over columns).
 """
 
 from __future__ import annotations
@@ -76,19 +78,39 @@ def camera_path(compiled: CompiledWorld, frames: int, eye: float) -> list[Camera
     return turn + wander
 
 
-def frame_times(renderer: Renderer, compiled, cameras, sprites_for=None, **options) -> np.ndarray:
-    """Seconds per frame along the path (the best of two passes per pose, so that a pass
-    another process preempts does not count)."""
-    out = np.zeros((renderer.height, renderer.width, 3), np.uint8)
-    renderer.render(compiled, cameras[0], out=out)  # warm: tables, caches
-    best = np.full(len(cameras), np.inf)
-    for _ in range(2):
-        for i, camera in enumerate(cameras):
-            sprites = sprites_for(camera) if sprites_for else ()
-            start = time.perf_counter()
-            renderer.render(compiled, camera, sprites, out=out, **options)
-            best[i] = min(best[i], time.perf_counter() - start)
-    return best
+@dataclass(frozen=True, eq=False)
+class Variant:
+    """One measured configuration: a renderer drawing a world along a path."""
+
+    renderer: Renderer
+    world: CompiledWorld
+    path: list[Camera]
+    sprites_for: Callable[[Camera], list[Sprite]] | None = None
+    painter: bool = False
+    interlace_phase: int = -1
+
+
+def interleaved_ms(variants: dict[str, Variant], passes: int = 3) -> dict[str, float]:
+    """Median ms per frame of each variant. Pose i of every variant is timed back to back,
+    `passes` times, keeping the best: other jobs' load falls on all variants alike, and a
+    pass another process preempts does not count."""
+    outs = {name: np.zeros((v.renderer.height, v.renderer.width, 3), np.uint8)
+            for name, v in variants.items()}  # fmt: skip
+    for name, v in variants.items():  # warm: tables, caches, compiled kernels
+        v.renderer.render(v.world, v.path[0], out=outs[name])
+    frames = min(len(v.path) for v in variants.values())
+    best = {name: np.full(frames, np.inf) for name in variants}
+    for i in range(frames):
+        poses = {name: (v.path[i], v.sprites_for(v.path[i]) if v.sprites_for else ())
+                 for name, v in variants.items()}  # fmt: skip
+        for _ in range(passes):
+            for name, v in variants.items():
+                camera, sprites = poses[name]
+                start = time.perf_counter()
+                v.renderer.render(v.world, camera, sprites, out=outs[name], painter=v.painter,
+                                  interlace_phase=v.interlace_phase)  # fmt: skip
+                best[name][i] = min(best[name][i], time.perf_counter() - start)
+    return {name: float(np.median(seconds) * 1000) for name, seconds in best.items()}
 
 
 def participants(count: int) -> Callable[[Camera], list[Sprite]]:
@@ -166,10 +188,6 @@ def chocolate_doom_fps(timeout: float = 180.0) -> tuple[float, str]:
         process.wait(timeout=10)
 
 
-def median_ms(seconds: np.ndarray) -> float:
-    return float(np.median(seconds) * 1000)
-
-
 def walls_crossed(compiled: CompiledWorld, renderer: Renderer, cameras: list[Camera]) -> float:
     """Mean walls each column's eye ray crosses up to its depth: how much a view sees."""
     out = np.zeros((renderer.height, renderer.width, 3), np.uint8)
@@ -205,6 +223,7 @@ class SizeFigures:
     height: int
     map01: float
     map12: float
+    one_thread_beside_two: float  # MAP01, timed alongside two_threads
     two_threads: float
     people: float
     lattice: float
@@ -220,27 +239,27 @@ class SizeFigures:
 
 
 def measure_size(worlds, paths, width: int, height: int) -> SizeFigures:
-    single, two = Renderer(width, height), Renderer(width, height, threads=2)
-
-    def along(name: str, renderer: Renderer = single, sprites_for=None, **options) -> float:
-        return median_ms(frame_times(renderer, worlds[name], paths[name], sprites_for, **options))
+    def along(name: str, threads: int = 1, **options) -> Variant:
+        # A renderer per variant: a renderer keeps one world's tables at a time.
+        return Variant(Renderer(width, height, threads), worlds[name], paths[name], **options)
 
     start = paths["MAP01"][0]
     embree_s, _, _ = embree_frame_seconds(worlds["MAP01"], start, width, height)
-    return SizeFigures(
-        width,
-        height,
-        map01=along("MAP01"),
-        map12=along("MAP12"),
-        two_threads=along("MAP01", two),
-        people=along("MAP01", sprites_for=participants(20)),
-        lattice=along("lattice100k"),
-        painter=along("MAP01", painter=True),
-        interlaced=along("MAP01", interlace_phase=0),
-        embree=embree_s * 1000,
-        ours_same_view=median_ms(frame_times(single, worlds["MAP01"], [start] * 5)),
-        copy=copy_ms(width, height),
-    )
+    ms = interleaved_ms({
+        "map01": along("MAP01"),
+        "map12": along("MAP12"),
+        "people": along("MAP01", sprites_for=participants(20)),
+        "lattice": along("lattice100k"),
+        "painter": along("MAP01", painter=True),
+        "interlaced": along("MAP01", interlace_phase=0),
+    })  # fmt: skip
+    # Apart from the rest: OpenMP's idle workers spin for a while after each parallel frame.
+    threads = interleaved_ms({"one": along("MAP01"), "two": along("MAP01", threads=2)})
+    same_view = Variant(Renderer(width, height), worlds["MAP01"], [start] * 5)
+    return SizeFigures(width, height, embree=embree_s * 1000,
+                       ours_same_view=interleaved_ms({"ours": same_view})["ours"],
+                       copy=copy_ms(width, height), one_thread_beside_two=threads["one"],
+                       two_threads=threads["two"], **ms)  # fmt: skip
 
 
 def report_size(f: SizeFigures) -> None:
@@ -250,7 +269,8 @@ def report_size(f: SizeFigures) -> None:
     print(f"  MAP12 {f.map12:7.2f} ms {1000 / f.map12:6.0f} fps; MAP12/MAP01 "
           f"{f.map12 / f.map01:.2f}x (target <= 1.5x)")  # fmt: skip
     print(f"  MAP01 2 threads {f.two_threads:7.2f} ms {1000 / f.two_threads:6.0f} fps "
-          f"(speed-up {f.map01 / f.two_threads:.2f}x)")  # fmt: skip
+          f"(speed-up {f.one_thread_beside_two / f.two_threads:.2f}x over 1 thread's "
+          f"{f.one_thread_beside_two:.2f} ms timed alongside)")  # fmt: skip
     print(f"  +20 masked 160x120 participants: {f.people:.2f} ms ({f.people_added * 100:+.0f}%,"
           " target <= +30%)")  # fmt: skip
     print(f"  lattice 100k walls {f.lattice:.2f} ms; lattice/MAP01 {f.lattice / f.map01:.2f}x "
@@ -284,7 +304,7 @@ def main() -> None:
         report_size(f)
 
     probe = Renderer(640, 480)
-    seen = {name: walls_crossed(worlds[name], probe, paths[name][:12])
+    seen = {name: walls_crossed(worlds[name], probe, paths[name])
             for name in ("MAP01", "lattice100k")}  # fmt: skip
     f640 = figures[640, 480]
     per_wall = (f640.lattice / seen["lattice100k"]) / (f640.map01 / seen["MAP01"])
