@@ -10,7 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from client.render.renderer import Camera, Renderer
+from client.render.renderer import Camera, Renderer, render
 from client.render.sprites import Sprite
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.compiled import compile_world
@@ -111,6 +111,21 @@ def test_rendering_allocates_nothing_per_frame(builder_worlds):
         tracemalloc.stop()
     assert sum(stat.size_diff for stat in grown) < 4096
     assert peak < W * H  # nothing frame-sized, not even transiently
+
+
+def test_render_function_draws_into_the_callers_frame(builder_worlds):
+    """The issue's interface: render(compiled_world, camera, sprites, out=frame) -> depth."""
+    compiled = builder_worlds["stepped"]
+    camera = Camera(2.0, 2.0, 1.6, 0.7)
+    frame = np.zeros((H, W, 3), np.uint8)
+    depth = render(compiled, camera, some_sprites(camera), out=frame)
+    reference = Renderer(W, H)
+    expected = np.zeros_like(frame)
+    expected_depth = reference.render(compiled, camera, some_sprites(camera), out=expected)
+    assert np.array_equal(frame, expected) and np.array_equal(depth, expected_depth)
+    assert depth.shape == (W,) and np.isfinite(depth).all()  # a closed hall
+    with pytest.raises(ValueError, match="out"):
+        render(compiled, camera)
 
 
 def test_bad_output_buffer_is_refused(builder_worlds):
