@@ -186,6 +186,10 @@ class Recorder:
         self._events = events.open("w") if events is not None else None
         self._written = 0
 
+    @property
+    def records_video(self) -> bool:
+        return self._video is not None
+
     def audio_block(self, block: np.ndarray) -> None:
         if self._audio is not None:
             self._audio.write(block)
@@ -195,7 +199,7 @@ class Recorder:
             self._video.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
     def flush_events(self, session: Session) -> None:
-        if self._events is None:
+        if self._events is None or self._written == len(session.events):
             return
         for event in session.events[self._written :]:
             self._events.write(json.dumps(event.to_json()) + "\n")
@@ -280,26 +284,29 @@ def run_headless(
     recorder: Recorder,
     sheet: ContactSheet | None = None,
 ) -> None:
-    """Step the session in real time until the duration ends (or the script, if no duration)."""
+    """Step the session in real time until the duration ends (if none, until the script does;
+    with neither, until interrupted). The 3D view is drawn only when something keeps it."""
     runner = ScriptRunner(script) if script else None
     frame = np.zeros((session.config.height, session.config.width, 3), np.uint8)
     start = time.monotonic()
     next_frame = start
+    drawing = recorder.records_video or sheet is not None
     while True:
         now = time.monotonic()
         elapsed = now - start
         if duration > 0 and elapsed >= duration:
             break
-        if duration <= 0 and (runner is None or runner.done):
+        if duration <= 0 and runner is not None and runner.done:
             break
         if runner is not None:
             runner.advance(session, now)
         session.step(now, time.monotonic)
-        if now >= next_frame:
+        if drawing and now >= next_frame:
             next_frame = max(next_frame + 1 / FRAME_FPS, now)
             depth = session.render(frame, now)
             recorder.frame(frame)
             if sheet is not None:
                 sheet.offer(frame, people_in_view(session, depth, now), now)
-            recorder.flush_events(session)
-        time.sleep(max(0.0, min(0.01, next_frame - time.monotonic())))
+        recorder.flush_events(session)
+        wake = next_frame if drawing else now + 0.01
+        time.sleep(max(0.0, min(0.01, wake - time.monotonic())))

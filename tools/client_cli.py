@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration",
         type=float,
         default=0.0,
-        help="seconds to run headless (0: until the script ends)",
+        help="seconds to run headless (0: until the script ends; with no script, until stopped)",
     )
     parser.add_argument("--record", type=Path, help="record the 3D view to this MP4")
     parser.add_argument("--audio-out", type=Path, help="write the spatial mix to this WAV")

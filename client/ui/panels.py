@@ -33,9 +33,13 @@ THUMB = (104, 78)  # the raw camera beside the segmented frame
 
 
 class TextCache:
-    """Rendered strings, kept while they are used: most labels are the same every frame."""
+    """Rendered strings, kept while they are used: most labels are the same every frame.
+
+    Chat lines and names come from anyone: control characters (SDL_ttf refuses NUL) show as
+    '?', and a line is cut at MAX_CHARS, far wider than any window."""
 
     LIMIT = 512
+    MAX_CHARS = 240
 
     def __init__(self, size: int = 18) -> None:
         self.font = pygame.font.Font(None, size)
@@ -47,7 +51,8 @@ class TextCache:
         if found is None:
             if len(self._cache) >= self.LIMIT:
                 self._cache.clear()
-            found = self._cache[key] = self.font.render(text, True, colour)
+            shown = "".join(c if c.isprintable() else "?" for c in text[: self.MAX_CHARS])
+            found = self._cache[key] = self.font.render(shown, True, colour)
         return found
 
 

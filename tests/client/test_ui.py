@@ -20,6 +20,8 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 import numpy as np
 import pygame
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from client import mapview
 from client.outgoing import LocalVideo, WavVoice
@@ -288,16 +290,17 @@ def test_moving_interlaces_and_the_window_resizes(server, window) -> None:
     assert np.array_equal(_crop(shot, view), expected), "the 3D view fills the larger region"
 
 
-def test_cuvr_client_opens_its_window_and_ends_on_sigterm(server, tmp_path) -> None:
-    """The command without --headless: the window's loop sends our pose on the room's group
-    (no camera or sound card here: it says so and joins as a silent lurker)."""
+@pytest.mark.parametrize("mode", [(), ("--headless",)], ids=["window", "headless-unscripted"])
+def test_cuvr_client_runs_until_sigterm(server, tmp_path, mode: tuple[str, ...]) -> None:
+    """The command with no script or duration, windowed or not: its loop sends our pose on the
+    room's group until stopped (no camera or sound card here: it says so, joins as a lurker)."""
     west = server.manifest("ui")["rooms"][0]["channel"]
     watch = open_receiver(west["port"] + 4)
     join(watch, west["group"])
     environment = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy"}
     log = tmp_path / "window.log"
     command = [sys.executable, "-m", "tools.client_cli", "--server", server.url, "--world",
-               "ui", "--name", "carol", "--size", "320x240"]  # fmt: skip
+               "ui", "--name", "carol", "--size", "320x240", *mode]  # fmt: skip
     with log.open("wb") as out:
         process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                    env=environment, start_new_session=True)  # fmt: skip
@@ -308,7 +311,9 @@ def test_cuvr_client_opens_its_window_and_ends_on_sigterm(server, tmp_path) -> N
             if select.select([watch], [], [], 0.2)[0]:
                 data = watch.recv(65536)
                 heard += not is_chat(data) and rtp.decode_rtp(data).payload_type == 97
-        assert heard, f"no pose from the windowed client: {log.read_text()[-1500:]}"
+        assert heard, f"no pose from the client: {log.read_text()[-1500:]}"
+        time.sleep(1.0)
+        assert process.poll() is None, "it runs until stopped"
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=20) == 0, log.read_text()[-1500:]
         assert "Traceback" not in log.read_text()
@@ -317,3 +322,14 @@ def test_cuvr_client_opens_its_window_and_ends_on_sigterm(server, tmp_path) -> N
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+@settings(max_examples=60, deadline=None)
+@given(text=st.text(max_size=3000))
+def test_any_chat_text_or_name_can_be_drawn(text: str) -> None:
+    """Lines and names come from anyone: NUL and control characters and
+    very long lines are drawn, never raised on, and stay a line high and bounded in width."""
+    pygame.font.init()
+    surface = panels.TextCache()(text)
+    assert surface.get_height() <= 2 * panels.LINE
+    assert surface.get_width() <= panels.TextCache.MAX_CHARS * panels.LINE
