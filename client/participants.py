@@ -48,6 +48,8 @@ class Participant:
     jitter: JitterBuffer = field(default_factory=JitterBuffer)
     heard_audio: float = -1.0
     address: str = ""  # where its first packets came from; others claiming it are dropped
+    _missing: np.ndarray | None = field(default=None, repr=False)  # squares not had since loss
+    _video_sequence: int | None = field(default=None, repr=False)
     _canvas: cuseeme.CuSeeMeCanvas | None = field(default=None, repr=False)
     _jpeg: jpeg.JpegDepacketizer | None = field(default=None, repr=False)
     _statistics: dict[int, rtp.SourceStatistics] = field(default_factory=dict, repr=False)
@@ -103,7 +105,23 @@ class FirstFrame:
     ssrc: int
 
 
-TableEvent = Joined | Left | Renamed | FirstFrame
+@dataclass(frozen=True)
+class VideoWhole:
+    """Every square of this participant's picture has arrived since the last lost packet (or
+    since the start): the picture is whole again, which conditional replenishment's refresh
+    guarantees within one refresh period."""
+
+    ssrc: int
+
+
+@dataclass(frozen=True)
+class VideoBroken:
+    """A packet of this participant's whole picture was lost: squares may be stale now."""
+
+    ssrc: int
+
+
+TableEvent = Joined | Left | Renamed | FirstFrame | VideoWhole | VideoBroken
 
 
 @dataclass
@@ -254,7 +272,7 @@ class ParticipantTable:
                 return  # replenishment refreshes every square, so a later start catches up
             if who._canvas is None:
                 who._canvas = cuseeme.CuSeeMeCanvas()
-            who._canvas.apply(packet.payload)
+            self._track_squares(who, packet.sequence, who._canvas.apply(packet.payload))
             if packet.marker:
                 self._show(who, who._canvas.image)
         elif packet.payload_type == jpeg.PAYLOAD_TYPE:
@@ -263,6 +281,20 @@ class ParticipantTable:
             whole = who._jpeg.push(packet)
             if whole is not None and wanted:
                 self._show(who, _grey4(jpeg.decode_pixels(whole)))
+
+    def _track_squares(self, who: Participant, sequence: int, squares) -> None:
+        """After a lost packet any square may be stale; each one received is fresh again."""
+        count = cuseeme.square_count(squares.frame_type)
+        previous, who._video_sequence = who._video_sequence, sequence
+        lost = previous is not None and sequence != (previous + 1) & 0xFFFF
+        if lost and who._missing is not None and not who._missing.any():
+            self._events.append(VideoBroken(who.ssrc))
+        if lost or who._missing is None or len(who._missing) != count:
+            who._missing = np.ones(count, bool)
+        was_missing = bool(who._missing.any())
+        who._missing[squares.square_ids] = False
+        if was_missing and not who._missing.any():
+            self._events.append(VideoWhole(who.ssrc))
 
     def _show(self, who: Participant, frame: np.ndarray) -> None:
         if frame.shape != (120, 160):

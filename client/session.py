@@ -26,7 +26,16 @@ from client.net.groups import Reach, wanted_rooms
 from client.net.media import AUDIO, POSE, VIDEO, MediaNet
 from client.net.scene import Assembled, SceneLink, WorldAddress
 from client.outgoing import VIDEO_FPS, LocalVideo, Outgoing
-from client.participants import FirstFrame, Joined, Left, Participant, ParticipantTable, Renamed
+from client.participants import (
+    FirstFrame,
+    Joined,
+    Left,
+    Participant,
+    ParticipantTable,
+    Renamed,
+    VideoBroken,
+    VideoWhole,
+)
 from client.render.renderer import Camera, Renderer
 from client.render.sprites import Sprite, cylinder_sprites, exhibit_sprites
 from protocol import chat, mulaw, pose
@@ -76,6 +85,7 @@ class Stats:
     heard: int  # participants heard now
     concealed: int  # audio frames concealed, over the participants heard now
     updates_rejected: int  # scene updates that failed the server's signature, or did not parse
+    repairs: int  # scene updates missed on the group and fetched from the server's journal
     version: int
     digest: str  # world_digest of the world as assembled now
     connected: bool  # the scene stream is up
@@ -88,8 +98,8 @@ class Event:
 
     time: float
     kind: str  # joined-group, left-group, entered-room, participant-seen, participant-left,
-    # participant-named, first-frame, chat, chat-sent, world-updated, world-behind, hopped,
-    # scene-lost, scene-reconnected, stats
+    # participant-named, first-frame, video-whole, video-broken, chat, chat-sent, world-updated,
+    # world-behind, hopped, scene-lost, scene-reconnected, stats
     room: int = NO_INDEX
     group: str = ""
     ssrc: int = 0
@@ -461,6 +471,10 @@ class Session:
                 self._name_chat(event)
             elif isinstance(event, FirstFrame):
                 self._log(now, "first-frame", room=room, ssrc=event.ssrc)
+            elif isinstance(event, VideoWhole):
+                self._log(now, "video-whole", room=room, ssrc=event.ssrc)
+            elif isinstance(event, VideoBroken):
+                self._log(now, "video-broken", room=room, ssrc=event.ssrc)
             elif isinstance(event, Left):
                 self.mixer.forget(event.slot)
                 self._log(now, "participant-left", ssrc=event.ssrc, name=event.name,
@@ -517,7 +531,7 @@ class Session:
             self.net.received_packets, self.net.received_bytes, table.malformed, table.spoofed,
             table.unvalidated, table.frames_decoded, len(table.decode_video or ()), len(people),
             sum(p.jitter.stats().concealed for p in people), shared.updates_rejected,
-            self.assembled.version if self.assembled else 0, self.world_digest,
+            shared.repairs, self.assembled.version if self.assembled else 0, self.world_digest,
             shared.connected, round(time.process_time(), 3),
         )  # fmt: skip
 
