@@ -217,12 +217,15 @@ def overlay_lines(session: Session, fps: float) -> list[str]:
     decoding = table.decode_video
     decoded = len(table.participants) if decoding is None else len(decoding)
     version = session.assembled.version if session.assembled else 0
+    shared = session.link.shared
+    stream = "up" if shared.connected else "down, retrying"
     return [
         f"{fps:5.1f} fps",
         f"sent {net.sent_packets} packets, {net.sent_bytes / 1024:.0f} KiB",
+        f"received {net.received_packets} packets, {net.received_bytes / 1024:.0f} KiB",
         f"people {len(table.participants)}, decoding {decoded}, malformed {table.malformed}",
         f"groups: {groups or '-'}",
-        f"world version {version}",
+        f"world version {version}, scene stream {stream}, repairs {shared.repairs}",
     ]
 
 
