@@ -85,8 +85,8 @@ DROPPED = frozenset(
 
 @dataclass(frozen=True)
 class Run:
-    """A wall centreline in metres: its angle class, its ends, and whether each end was moved
-    onto another wall (there the wall's solid reaches past the end, to fill the corner)."""
+    """A wall centreline in metres: its ends, and whether each end was moved onto another
+    wall (there the wall's solid reaches past the end, to fill the corner)."""
 
     start: tuple[float, float]
     end: tuple[float, float]
@@ -157,7 +157,7 @@ def detect_segments(ink: np.ndarray, min_length_px: float) -> np.ndarray:
         length_threshold=max(2, int(min_length_px / 2)),
         distance_threshold=1.5,
         canny_aperture_size=0,  # the skeleton is the edge image
-        do_merge=True,
+        do_merge=False,  # merging is ours, so that every join is reported
     )
     lines = detector.detect(skeleton(ink))
     return np.zeros((0, 2, 2)) if lines is None else lines.reshape(-1, 2, 2).astype(float)
@@ -171,7 +171,6 @@ def detect_segments(ink: np.ndarray, min_length_px: float) -> np.ndarray:
 class _Line:
     angle: float  # radians in [0, pi)
     offset: float  # signed distance of the line from the origin, metres
-    weight: float  # metres of segment on it
     intervals: tuple[tuple[float, float], ...]  # along the direction, metres
 
 
@@ -231,7 +230,7 @@ def merge_lines(
         intervals = tuple(sorted((float(a), float(b)) for a, b in along))
         if len(group) > 1:
             notes.append(Note(PlanNoteKind.MERGED, 0, "", len(group)))
-        lines.append(_Line(angle, offset, float(lengths.sum()), intervals))
+        lines.append(_Line(angle, offset, intervals))
     return lines
 
 
@@ -251,24 +250,26 @@ Inked = Callable[[tuple[float, float], tuple[float, float]], float]
 def split_runs(
     line: _Line, thickness: float, grid: float, inked: Inked, notes: list[Note]
 ) -> _Split:
-    """The line's covered intervals as runs: gaps up to a wall thickness, or over ink (where
+    """The line's covered intervals as runs: gaps too narrow for a door, or over ink (where
     the skeleton bends into a junction), joined; door-wide gaps made doorways (closed for the
     rooms, open between them), wider gaps left open; ends on the grid."""
-    runs: list[list[float]] = []
+    runs = [list(line.intervals[0])]
     doors: list[tuple[float, float]] = []
-    for a, b in line.intervals:
-        over_ink = bool(runs) and inked(_point(line, runs[-1][1]), _point(line, a)) > INKED
-        if not runs or (a - runs[-1][1] > thickness and not over_ink):
-            if runs and DOOR_WIDTHS[0] <= a - runs[-1][1] <= DOOR_WIDTHS[1]:
-                doors.append((runs[-1][1], a))
-            elif runs:
-                where = _point(line, (runs[-1][1] + a) / 2)
-                notes.append(Note(PlanNoteKind.WIDE_GAP, 0, f"{a - runs[-1][1]:.2f} m", 1, where))
-            runs.append([a, b])
+    for a, b in line.intervals[1:]:
+        end = runs[-1][1]
+        gap, where = a - end, _point(line, (end + a) / 2)
+        narrow = gap < max(thickness, DOOR_WIDTHS[0])
+        if narrow or inked(_point(line, end), _point(line, a)) > INKED:
+            if gap > 0:
+                notes.append(Note(PlanNoteKind.GAP_JOINED, 0, f"{gap:.2f} m", 1, where))
+            runs[-1][1] = max(end, b)
             continue
-        if a > runs[-1][1]:
-            notes.append(Note(PlanNoteKind.GAP_JOINED, 0, "", 1, _point(line, a)))
-        runs[-1][1] = max(runs[-1][1], b)
+        if gap <= DOOR_WIDTHS[1]:
+            doors.append((end, a))
+            notes.append(Note(PlanNoteKind.DOORWAY, 0, f"{gap:.2f} m wide", 1, where))
+        else:
+            notes.append(Note(PlanNoteKind.WIDE_GAP, 0, f"{gap:.2f} m", 1, where))
+        runs.append([a, b])
     snap = grid if _axis_aligned(line.angle) else 1e-3
     runs = [[round(a / snap) * snap, round(b / snap) * snap] for a, b in runs]
     doors = [(round(a / snap) * snap, round(b / snap) * snap) for a, b in doors]
@@ -344,7 +345,7 @@ def _solid(run: Run, thickness: float) -> shapely.Polygon:
 @dataclass(frozen=True, eq=False)
 class _Rooms:
     rooms: list[shapely.Polygon]
-    doorways: list[tuple[shapely.Polygon, int]]  # the doorway and how many rooms it touches
+    doorways: list[shapely.Polygon]
 
 
 def find_rooms(walls: list[Run], doors: list[Run], thickness: float, notes: list[Note]) -> _Rooms:
@@ -368,7 +369,7 @@ def find_rooms(walls: list[Run], doors: list[Run], thickness: float, notes: list
             continue
         if touching == 1:
             notes.append(Note(PlanNoteKind.EXTERIOR_DOOR, 0, "", 1, location_of(free)))
-        doorways.append((free, touching))
+        doorways.append(free)
     return _Rooms(rooms, doorways)
 
 
@@ -467,7 +468,7 @@ def import_plan(
         )
     if progress:
         progress("building the world", 2, 3)
-    polygons, _ = snapped_polygons(found.rooms + [d for d, _ in found.doorways])
+    polygons, _ = snapped_polygons(found.rooms + found.doorways)
     rooms, doorways = polygons[: len(found.rooms)], polygons[len(found.rooms) :]
     specs = [room_spec(f"room{i}", p, 0.0, ceiling) for i, p in enumerate(rooms)]
     specs += [room_spec(f"door{i}", p, 0.0, DOOR_HEAD) for i, p in enumerate(doorways)]

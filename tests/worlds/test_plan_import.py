@@ -201,3 +201,21 @@ def test_bad_plans_exit_2_with_one_line(tmp_path, capsys):
     assert len(lines) == 4
     assert "junk.png" in lines[0] and "no enclosed room" in lines[1] and "none.png" in lines[2]
     assert "scale" in lines[3]
+
+
+@pytest.mark.parametrize(
+    ("gap", "rooms", "kind"),
+    [
+        (0.3, 2, plan_import.PlanNoteKind.GAP_JOINED),  # too narrow to pass: closed
+        (1.0, 2, plan_import.PlanNoteKind.DOORWAY),
+        (2.5, 1, plan_import.PlanNoteKind.WIDE_GAP),  # an opening: one room
+    ],
+)
+def test_a_gap_is_closed_a_door_or_an_opening_by_its_width(gap, rooms, kind):
+    walls = [((1, 1), (9, 1)), ((9, 1), (9, 7)), ((9, 7), (1, 7)), ((1, 7), (1, 1))]
+    walls += [((5, 1), (5, 3)), ((5, 3 + gap), (5, 7))]
+    result = plan_import.import_plan(draw(walls, (10, 8), 0.15), SCALE)
+    assert sum(n.startswith("room") for n in result.world.room_names) == rooms
+    there = [n for n in result.notes if n.kind is kind and n.location is not None
+             and np.hypot(n.location[0] - 5, n.location[1] - 3 - gap / 2) < TOLERANCE]  # fmt: skip
+    assert len(there) == 1 and f"{gap:.2f} m" in there[0].detail
