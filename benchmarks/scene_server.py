@@ -4,10 +4,11 @@
 
 1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
    in-app throttled link (`--throttle` paces every stream frame and HTTP body):
-   - progressive: the WebSocket stream, until every chunk of the rooms visible from the spawn
-     (geometry, exhibits and every mip level of their textures) has arrived;
+   - progressive: the WebSocket stream, until the complete view has arrived: the geometry and
+     exhibits of every room visible from the spawn, and each of their textures at every level
+     from the coarsest to the finest the renderer samples at that room's distance;
    - plain: the manifest, then `world.usdc` and every texture's full-size level, one by one.
-   The floor is the visible set's bytes over the link rate.
+   The floor is the complete view's bytes over the link rate.
 2. N stream clients on loopback (a small world, every client fully loaded): time from an
    edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
    and edits; the server's resident memory per connected client.
@@ -41,6 +42,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from client.render.kernels import mip_level  # noqa: E402
+from client.render.renderer import TEXELS_PER_METRE  # noqa: E402
 from protocol import scene  # noqa: E402
 from protocol.edit_batch import encode_batch  # noqa: E402
 from scene_server.schedule import visible_rooms  # noqa: E402
@@ -52,6 +55,7 @@ FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 TOKEN = "bench-token"
 GET_CONCURRENCY = 32
 GET_SECONDS = 5.0
+VIEW_WIDTH, VIEW_FOV_DEGREES = 640, 90.0  # the client's default window, and its field of view
 
 
 def free_port() -> int:
@@ -117,16 +121,40 @@ def import_map12(folder: Path) -> Path:
     return worlds
 
 
+def needed_level(distance: float) -> int:
+    """The finest mip level client.render samples on a surface `distance` metres away, over
+    every facing (at the view's edge its depth is distance * cos(FOV / 2))."""
+    half_fov = math.radians(VIEW_FOV_DEGREES) / 2
+    focal = (VIEW_WIDTH / 2) / math.tan(half_fov)
+    footprint = distance * math.cos(half_fov) * TEXELS_PER_METRE / focal
+    return int(mip_level(0, 64, footprint))
+
+
 def visible_set(manifest: scene.Manifest, world_path: Path) -> tuple[set[str], int]:
-    """Chunk ids (and bytes) of the rooms visible from the first spawn: the complete view."""
+    """Chunk ids (and bytes) of the complete view from the first spawn: the world chunk, and
+    for every room visible from it (in any direction) its geometry, exhibits and each of its
+    textures from the coarsest level to the finest the renderer samples at that room's
+    distance (the nearest point of its bounding box)."""
     spawn_point = manifest.spawns[0]
     compiled = compile_world(load_world(world_path))
-    rooms = visible_rooms(compiled, spawn_point.x, spawn_point.y)
+    refs = {c.id: c for c in manifest.chunks}
+    coarsest: dict[str, int] = {}
+    for ref in manifest.chunks:
+        if ref.kind == scene.ChunkKind.TEXTURE_MIP:
+            coarsest[ref.name] = max(coarsest.get(ref.name, 0), ref.level)
     ids = {c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD}
-    for room in rooms:
-        ids.update(manifest.rooms[room].chunks)
-    sizes = {c.id: c.size for c in manifest.chunks}
-    return ids, sum(sizes[i] for i in ids)
+    for room in visible_rooms(compiled, spawn_point.x, spawn_point.y):
+        xmin, ymin, xmax, ymax = compiled.room_bounds[room]
+        gap_x = max(xmin - spawn_point.x, spawn_point.x - xmax, 0.0)
+        gap_y = max(ymin - spawn_point.y, spawn_point.y - ymax, 0.0)
+        finest = needed_level(math.hypot(gap_x, gap_y))
+        for chunk_id in manifest.rooms[room].chunks:
+            ref = refs[chunk_id]
+            if ref.kind != scene.ChunkKind.TEXTURE_MIP or ref.level >= min(
+                finest, coarsest[ref.name]
+            ):
+                ids.add(chunk_id)
+    return ids, sum(refs[i].size for i in ids)
 
 
 async def progressive_view(url: str, world: str, pose: scene.PoseUpdate, wanted: set[str]):
@@ -169,7 +197,7 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
         urllib.request.urlopen(f"{url}/worlds/map12/world.usdc").read()  # build the file once
         wanted, floor_bytes = visible_set(manifest, worlds / "map12.usdc")
         s = manifest.spawns[0]
-        pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(90), s.room)
+        pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(VIEW_FOV_DEGREES), s.room)
         progressive, plain = [], []
         for _ in range(rounds):
             progressive.append(asyncio.run(progressive_view(url, "map12", pose, wanted)))
@@ -183,8 +211,9 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
           f"chunks ({total / 1e6:.2f} MB); visible from the spawn {len(wanted)} chunks, "
           f"{floor_bytes / 1e6:.2f} MB; floor {floor:.2f} s; medians of {rounds}")  # fmt: skip
     print(f"  progressive first complete view {fast:.2f} s ({fast_bytes / 1e6:.2f} MB)")
-    print(f"  plain download (usdc + full-size textures) {slow:.2f} s ({slow_bytes / 1e6:.2f} MB)")
-    return {"progressive": fast, "plain": slow, "floor": floor}
+    print(f"  plain download (usdc + full-size textures) {slow:.2f} s ({slow_bytes / 1e6:.2f} MB;"
+          f" its bytes alone at the link rate take {slow_bytes / rate:.2f} s)")  # fmt: skip
+    return {"progressive": fast, "plain": slow, "floor": floor, "plain_bytes": slow_bytes / rate}
 
 
 def _median(samples: list[tuple[float, int]]) -> tuple[float, int]:
@@ -377,7 +406,8 @@ def main() -> None:
     ratio = view["progressive"] / view["plain"]
     print(
         f"summary: first view progressive/plain {ratio:.3f} "
-        f"(target <= 0.2: {'met' if ratio <= 0.2 else 'NOT met'}), "
+        f"(target <= 0.2: {'met' if ratio <= 0.2 else 'NOT met'}; against the plain bytes "
+        f"alone {view['progressive'] / view['plain_bytes']:.3f}), "
         f"progressive/floor {view['progressive'] / view['floor']:.2f}; "
         f"{args.clients} streams fan-out p50 {fan['p50']:.1f} ms p99 {fan['p99']:.1f} ms, "
         f"{fan['per_client'] / 1024:.0f} KiB/client; chunk GETs ours/nginx "

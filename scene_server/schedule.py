@@ -3,8 +3,11 @@
 The order follows Overte's entity-server rule applied to rooms: the room the viewer stands in
 first, then the rooms it can see through portals, ranked by apparent size (r/d, bounding radius
 over distance) with those inside the view cone ahead of those behind; the rooms it cannot see
-come last, ranked the same way. Within each group geometry and coarse texture mips go first,
-finer mips after, level by level, so a whole coarse view arrives before any detail.
+come last, ranked the same way. Within each group geometry and coarse texture mips go first;
+then, level by level, the finer mips the view needs (by how far off each room is, at the
+renderer's texel density); then the finer mips it does not need yet. Every texture's levels
+arrive coarse to fine, and the view as the renderer will draw it is complete before any
+detail it cannot show yet.
 """
 
 from __future__ import annotations
@@ -23,6 +26,10 @@ from worlds.model import NO_INDEX
 COARSE_SIDE = 16
 VISIBILITY_RAYS = 360
 MIN_DISTANCE = 0.5  # metres: closer rooms all count as this close
+TEXELS_PER_METRE = 32.0  # the worlds' texture density (as client.render.renderer draws it)
+NOMINAL_WIDTH = 640  # pixels across the client's view (its default window)
+WIDEST_HALF_FOV = math.radians(80.0)  # a planar projection cannot go much wider
+NO_LEVEL = 64  # coarser than any texture's coarsest level: no fine level is needed
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,7 @@ class RoomRank:
     visible: bool
     in_cone: bool
     apparent_size: float  # r/d
+    nearest: float  # metres from the viewer to the room's bounding box (0 inside it)
 
 
 def visible_rooms(compiled: CompiledWorld, x: float, y: float) -> set[int]:
@@ -81,10 +89,32 @@ def rank_rooms(compiled: CompiledWorld, pose: ViewPose) -> list[RoomRank]:
     facing = math.atan2(pose.facing_y, pose.facing_x)
     off_axis = np.abs((np.arctan2(dy, dx) - facing + math.pi) % (2 * math.pi) - math.pi)
     in_cone = off_axis <= pose.half_fov + np.arctan(radius / distance)
-    ranks = [RoomRank(r, r in visible, bool(in_cone[r]), float(size[r])) for r in range(len(size))]
+    gap_x = np.maximum(np.maximum(bounds[:, 0] - pose.x, pose.x - bounds[:, 2]), 0.0)
+    gap_y = np.maximum(np.maximum(bounds[:, 1] - pose.y, pose.y - bounds[:, 3]), 0.0)
+    nearest = np.nan_to_num(np.hypot(gap_x, gap_y), nan=math.inf)
+    ranks = [
+        RoomRank(r, r in visible, bool(in_cone[r]), float(size[r]), float(nearest[r]))
+        for r in range(len(size))
+    ]
     return sorted(
         ranks, key=lambda k: (k.room != here, not k.visible, not k.in_cone, -k.apparent_size)
     )
+
+
+def finest_level(distance: float, half_fov: float) -> int:
+    """The finest mip level (0 is full size) the renderer samples on a surface `distance`
+    metres away: one level coarser per doubling of level-0 texels per pixel from sqrt(2) on.
+    The depth it divides by is at least distance * cos(half_fov), so this never undershoots."""
+    half_fov = min(half_fov, WIDEST_HALF_FOV)
+    focal = (NOMINAL_WIDTH / 2) / math.tan(half_fov)
+    footprint = distance * math.cos(half_fov) * TEXELS_PER_METRE / focal
+    if not math.isfinite(footprint):  # a room with no walls, nowhere: nothing fine is needed
+        return NO_LEVEL
+    level = 0
+    while footprint >= math.sqrt(2):
+        footprint /= 2
+        level += 1
+    return level
 
 
 def schedule(
@@ -94,8 +124,7 @@ def schedule(
     ranks = rank_rooms(compiled, pose)
     order = [packed.meta]
     for visible in (True, False):
-        rooms = [k.room for k in ranks if k.visible == visible]
-        order += _group_order(packed, rooms)
+        order += _group_order(packed, [k for k in ranks if k.visible == visible], pose.half_fov)
     sent = set(have)
     result = []
     for chunk in order:
@@ -105,21 +134,26 @@ def schedule(
     return result
 
 
-def _group_order(packed: PackedWorld, rooms: list[int]) -> list[str]:
-    """Geometry, coarse mips and exhibits room by room, then finer mips tier by tier."""
+def _group_order(packed: PackedWorld, ranks: list[RoomRank], half_fov: float) -> list[str]:
+    """Geometry, coarse mips and exhibits room by room; then, tier by tier, the finer mips
+    each room's distance needs; then, tier by tier, the rest."""
     order: list[str] = []
-    tiers: dict[int, list[str]] = {}
-    for room in rooms:
-        order.append(packed.rooms[room])
-        for texture in packed.room_textures[room]:
+    needed: dict[int, list[str]] = {}
+    later: dict[int, list[str]] = {}
+    for rank in ranks:
+        order.append(packed.rooms[rank.room])
+        finest = finest_level(rank.nearest, half_fov)
+        for texture in packed.room_textures[rank.room]:
             for chunk_id in packed.texture_levels[texture]:
                 chunk = packed.chunks[chunk_id]
                 side = max(chunk.width, chunk.height)
                 if side <= COARSE_SIDE:
                     order.append(chunk_id)
                 else:
+                    tiers = needed if chunk.level >= finest else later
                     tiers.setdefault(side, []).append(chunk_id)
-        order += packed.exhibits[room]
-    for side in sorted(tiers):
-        order += tiers[side]
+        order += packed.exhibits[rank.room]
+    for tiers in (needed, later):
+        for side in sorted(tiers):
+            order += tiers[side]
     return order

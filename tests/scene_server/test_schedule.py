@@ -11,6 +11,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from client.render.kernels import mip_level
+from client.render.renderer import TEXELS_PER_METRE
 from scene_server.schedule import COARSE_SIDE, ViewPose, schedule, visible_rooms
 from worlds.builder import RoomSpec, build_world
 from worlds.chunks import ROOM, TEXTURE_MIP, WORLD, pack_world
@@ -99,3 +101,32 @@ def test_pose_outside_every_room_still_gets_the_whole_world(gallery):
     order = schedule(ViewPose(-50.0, -50.0), compiled, packed)
     assert sorted(order) == sorted(packed.chunks)
     assert np.isfinite(compiled.room_bounds).all()
+
+
+def test_the_detail_the_view_needs_comes_before_detail_it_cannot_show():
+    # A corridor 52 m long from the viewer's room to a far room with textures of its own.
+    far = {"wall_tex": "far_wall", "floor_tex": "far_floor", "ceiling_tex": "far_ceiling"}
+    world = build_world([
+        RoomSpec("near", [(0, 0), (8, 0), (8, 8), (0, 8)]),
+        RoomSpec("hall", [(8, 3), (60, 3), (60, 5), (8, 5)]),
+        RoomSpec("far", [(60, 0), (70, 0), (70, 8), (60, 8)], **far),
+    ])  # fmt: skip
+    rng = np.random.default_rng(4)
+    images = {n: rng.integers(0, 256, (256, 256, 3), np.uint8) for n in world.texture_names}
+    compiled = compile_world(world, images)
+    packed = pack_world(compiled)
+    order = schedule(ViewPose(4.0, 4.0, 1.0, 0.0, math.radians(45)), compiled, packed)
+    # What the renderer (client.render) samples: level-0 texels per pixel = depth * density /
+    # focal length, one level per doubling from sqrt(2). The far room is 56 m off.
+    focal = (640 / 2) / math.tan(math.radians(45))
+    far_level = mip_level(0, 9, 56.0 * TEXELS_PER_METRE / focal)
+    assert far_level == 2
+    far_textures = {world.texture_index(n) for n in far.values()}
+    needed, detail = [], []
+    for cid in order:
+        chunk = packed.chunks[cid]
+        if chunk.kind == TEXTURE_MIP:
+            too_fine = chunk.texture in far_textures and chunk.level < far_level
+            (detail if too_fine else needed).append(order.index(cid))
+    assert len(detail) == 2 * len(far_textures)  # levels 0 and 1 of each far texture
+    assert max(needed) < min(detail)
