@@ -10,7 +10,8 @@ machine plays 20 participants standing in view: each sends segmented CU-SeeMe vi
 fps, PCMU every 20 ms, a pose heartbeat and RTCP names, all on the hall's multicast group
 (loopback). The client is a real session with its own synthetic camera (segmented) and voice,
 driven by `client.ui.window.Window` under SDL's dummy driver. Reported, as medians of rounds:
-frames/s of the loop unpaced; frames/s and CPU share (process CPU seconds per wall second, so
+frames/s of the loop unpaced, and per CPU second (what one whole core would give, whatever
+else the machine runs); frames/s and CPU share (process CPU seconds per wall second, so
 1.0 is one core) when paced at 60 fps; and the renderer alone drawing the same frame.
 """
 
@@ -170,11 +171,14 @@ def renderer_round(window: Window, seconds: float) -> float:
 
 
 def measure(window: Window, rounds: int, seconds: float) -> dict[str, list[float]]:
-    results: dict[str, list[float]] = {"loop": [], "paced": [], "paced_cpu": [], "render": []}
+    results: dict[str, list[float]] = {"loop": [], "capacity": [], "paced": [], "paced_cpu": [],
+                                       "render": []}  # fmt: skip
     with Progress(transient=True) as progress:
         task = progress.add_task("rounds", total=3 * rounds)
         for _ in range(rounds):
-            results["loop"].append(loop_round(window, seconds, paced=False)[0])
+            fps, cpu = loop_round(window, seconds, paced=False)
+            results["loop"].append(fps)
+            results["capacity"].append(fps / cpu)
             progress.advance(task)
             fps, cpu = loop_round(window, seconds, paced=True)
             results["paced"].append(fps)
@@ -190,7 +194,9 @@ def report(results: dict[str, list[float]], seen: int, decoded: int, load: float
     print(f"participants in view with video: {seen} of {PEOPLE}, decoded {decoded}; "
           f"load average {load:.1f} on {os.cpu_count()} cores")  # fmt: skip
     print(f"{'measure':<34} {'median':>8} {'rounds':>30}")
-    rows = (("full loop, unpaced (frames/s)", "loop"), ("renderer alone (frames/s)", "render"),
+    rows = (("full loop, unpaced (frames/s)", "loop"),
+            ("full loop per CPU second (frames)", "capacity"),
+            ("renderer alone (frames/s)", "render"),
             ("full loop, paced at 60 (frames/s)", "paced"),
             ("CPU share paced at 60 (cores)", "paced_cpu"))  # fmt: skip
     for label, key in rows:
@@ -201,7 +207,8 @@ def report(results: dict[str, list[float]], seen: int, decoded: int, load: float
     print(
         f"summary: client loop at {VIEW[0]}x{VIEW[1]} with {PEOPLE} participants sending video "
         f"and audio runs {median['loop']:.0f} frames/s ({ratio:.2f}x the renderer alone, "
-        f"{median['render']:.0f} frames/s), {median['paced_cpu']:.2f} cores when paced at "
+        f"{median['render']:.0f} frames/s; {median['capacity']:.0f} frames per CPU second), "
+        f"{median['paced_cpu']:.2f} cores when paced at "
         f"{PACED_FPS} fps: target >= {TARGET_FPS} fps under one core "
         f"{'met' if met else 'NOT met'}"
     )

@@ -7,6 +7,8 @@ pad) are placed from the layout each time it changes.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 import pygame
@@ -15,6 +17,7 @@ from client.render.sprites import GREY_LUT, default_bitmap
 from client.session import Session
 from client.ui.layout import Layout
 from client.ui.widgets import ArrowPad, Button, Slider, draw_meter
+from client.video.capture import CapturedFrame
 
 PANEL = (30, 30, 38)
 PANEL_EDGE = (70, 70, 90)
@@ -62,6 +65,7 @@ def panel(surface: pygame.Surface, rect: pygame.Rect, text: TextCache, title: st
     surface.blit(text(title, DIM), (rect.x + PAD, rect.y + 2))
 
 
+@functools.cache
 def checkerboard(height: int, width: int) -> np.ndarray:
     rows, columns = np.indices((height, width)) // CHECKER
     return np.where(((rows + columns) % 2 == 0)[..., None], CLEAR_A, CLEAR_B).astype(np.uint8)
@@ -76,9 +80,16 @@ def cut_out(grey4: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     return rgb
 
 
-def blit_rgb(surface: pygame.Surface, rgb: np.ndarray, at: tuple[int, int]) -> None:
+def rgb_surface(rgb: np.ndarray) -> pygame.Surface:
     rgb = np.ascontiguousarray(rgb)
-    surface.blit(pygame.image.frombuffer(rgb.tobytes(), rgb.shape[1::-1], "RGB"), at)
+    return pygame.image.frombuffer(rgb.tobytes(), rgb.shape[1::-1], "RGB")
+
+
+def local_pictures(frame: CapturedFrame, mask: np.ndarray | None) -> tuple[pygame.Surface, ...]:
+    """The segmented frame we send and a thumbnail of the camera, as surfaces."""
+    thumb = cv2.resize(frame.bgr, THUMB, interpolation=cv2.INTER_AREA)
+    camera = rgb_surface(cv2.cvtColor(thumb, cv2.COLOR_BGR2RGB))
+    return rgb_surface(cut_out(frame.grey4, mask)), camera
 
 
 class Panels:
@@ -99,6 +110,8 @@ class Panels:
         self.chat_focused = False
         self.meters: dict[str, pygame.Rect] = {}
         self.local_frame: pygame.Rect | None = None  # where the segmented frame is drawn
+        self._pictures: tuple = (None, None)  # (frame, mask, their two surfaces)
+        self._lurker = rgb_surface(np.repeat(GREY_LUT[default_bitmap()][..., None], 3, axis=2))
 
     def place(self, layout: Layout) -> None:
         audio, visibility = layout.audio, layout.visibility
@@ -173,12 +186,15 @@ class Panels:
         at = (rect.x + PAD, rect.y + LINE)
         self.local_frame = pygame.Rect(at, (160, 120))
         if video is None or video.frame is None:
-            blit_rgb(surface, np.repeat(GREY_LUT[default_bitmap()][..., None], 3, axis=2), at)
+            surface.blit(self._lurker, at)
             return
         mask = video.mask if video.segmented else None
-        blit_rgb(surface, cut_out(video.frame.grey4, mask), at)
-        thumb = cv2.resize(video.frame.bgr, THUMB, interpolation=cv2.INTER_AREA)
-        blit_rgb(surface, cv2.cvtColor(thumb, cv2.COLOR_BGR2RGB), (at[0] + 166, at[1]))
+        # Frames come at the video rate, far below the window's: convert each one once.
+        if self._pictures[0] is not video.frame or self._pictures[1] is not mask:
+            self._pictures = (video.frame, mask, *local_pictures(video.frame, mask))
+        sent, camera = self._pictures[2:]
+        surface.blit(sent, at)
+        surface.blit(camera, (at[0] + 166, at[1]))
         surface.blit(self.text("camera", DIM), (at[0] + 166, at[1] + THUMB[1] + 2))
 
     def draw_visibility(self, surface: pygame.Surface, rect: pygame.Rect) -> None:
