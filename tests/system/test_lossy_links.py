@@ -1,0 +1,99 @@
+"""Scenario 2: 10% and 30% random loss of incoming UDP on two clients' links (nftables), while
+a third person on a clean link talks, sends video and chats, and an editor edits the world.
+
+Asserted: every chat line reaches both lossy clients (SRM repair); every edit is applied (both
+end on the server's version and digest); once the loss stops, each lossy client's picture of
+the speaker is whole again within one refresh period of the CU-SeeMe encoder; audio loss was
+concealed and reported. The loss is of UDP only: media and the update group are lossy, while
+the scene stream (TCP, which carries updates too) is not, so the repair counts are reported as
+they come rather than asserted.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from trial import EDITOR, WORLD, agent_result, ssrc_names, wait_for
+
+from client.outgoing import VIDEO_FPS
+from protocol.cuseeme import CuSeeMeEncoder
+
+pytestmark = [pytest.mark.system, pytest.mark.slow]
+
+ALSA_VOICE = "/usr/share/sounds/alsa/Front_Center.wav"
+LOSSES = {"bert": 10, "cora": 30}
+LINES = [f"line {n}: {'x' * (3 * n)}" for n in range(12)]
+CHAT_AT_S = 6.0
+LOSS_S = 12.0
+EDITS = 12
+REFRESH_S = CuSeeMeEncoder().refresh_frames / VIDEO_FPS  # the encoder clients send with
+SLACK_S = 5 / VIDEO_FPS  # the frames in flight, the step that logs it, a busy machine
+
+
+def test_lossy_links(trial):
+    _, anne_host, bert_host, cora_host = trial.lab.hosts
+    chat = [{"wait": CHAT_AT_S}]
+    for line in LINES:
+        chat += [{"say": line}, {"wait": 0.3}]
+    stay = CHAT_AT_S + LOSS_S + REFRESH_S + 8
+    anne = trial.start_client(anne_host, "anne", [*chat, {"wait": stay - CHAT_AT_S}],
+                              "--wav", ALSA_VOICE, room="A")  # fmt: skip
+    listeners = {name: trial.start_client(host, name, [{"wait": stay}], "--no-audio", room="A")
+                 for name, host in (("bert", bert_host), ("cora", cora_host))}  # fmt: skip
+    hosts = {"bert": bert_host, "cora": cora_host}
+    met = wait_for(lambda: all(ssrc_names(c).values() for c in listeners.values()), 20)
+    assert met, "the listeners never heard anne"
+    for name, host in hosts.items():
+        host.drop_incoming(LOSSES[name])
+    lossy_from = time.monotonic()
+    editor = trial.start_agent(trial.server_host, "edit-burst", trial.url, WORLD, EDITOR,
+                               str(EDITS), str(trial.folder / "acks.jsonl"))  # fmt: skip
+    agent_result(editor)
+    time.sleep(max(0.0, lossy_from + LOSS_S - time.monotonic()))
+    for host in hosts.values():
+        host.drop_incoming(0)
+    lossless_from = time.monotonic()
+    anne.finish()
+    for client in listeners.values():
+        client.finish()
+    served = trial.agent(anne_host, "digest", trial.url, WORLD)
+
+    sent = anne.kinds("chat-sent")
+    assert [e["text"] for e in sent] == LINES
+    assert all(lossy_from < e["time"] < lossless_from for e in sent), "chat not under loss"
+    anne_ssrc = next(s for s, n in ssrc_names(*listeners.values()).items() if n == "anne")
+    print()
+    for name, client in listeners.items():
+        heard = [e["text"] for e in client.kinds("chat") if e.get("ssrc") == anne_ssrc]
+        assert sorted(heard) == sorted(LINES), f"{name} missed chat lines"
+        final = client.last_stats()
+        assert (final["version"], final["digest"]) == (served["version"], served["digest"])
+        assert served["version"] == EDITS
+        broken, whole = picture_timeline(client.read_events(), anne_ssrc)
+        # Never whole before the loss (joined mid-stream), or broken under it: the loss bit.
+        hit = [t for t in broken if t > lossy_from] or whole[0] > lossy_from
+        assert hit, f"{name}'s picture of anne came through the loss whole: no loss applied?"
+        assert not [t for t in broken if t > lossless_from + SLACK_S], f"{name}: loss after stop"
+        recovered = min(t for t in whole if t > max(broken, default=0)) - lossless_from
+        assert recovered <= REFRESH_S + SLACK_S, f"{name}: whole {recovered:.2f} s after the loss"
+        under = [e["stats"] for e in client.kinds("stats")
+                 if lossy_from <= e["time"] <= lossless_from]  # fmt: skip
+        concealed = max(s["concealed"] for s in under)
+        assert concealed > 0, f"{name} concealed no audio under {LOSSES[name]}% loss"
+        print(
+            f"{name} ({LOSSES[name]}% loss of incoming UDP): {len(heard)}/{len(LINES)} chat "
+            f"lines; {EDITS}/{EDITS} edits (version and digest as served, "
+            f"{final['repairs']} repaired from the journal); anne's picture broken "
+            f"{len(broken)} times, whole {recovered:+.2f} s after the loss stopped (refresh "
+            f"period {REFRESH_S:.1f} s); {concealed} of anne's audio frames concealed"
+        )
+
+
+def picture_timeline(events: list[dict], ssrc: int) -> tuple[list[float], list[float]]:
+    """When the client reported `ssrc`'s picture broken, and when whole."""
+    times = {"video-broken": [], "video-whole": []}
+    for event in events:
+        if event["kind"] in times and event.get("ssrc") == ssrc:
+            times[event["kind"]].append(event["time"])
+    return times["video-broken"], times["video-whole"]
