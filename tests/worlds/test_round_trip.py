@@ -14,12 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tools.world_cli import main
 from worlds import export, mesh_import
 from worlds.doom import import_map
+from worlds.errors import WorldError
 from worlds.geometry import room_polygons
 from worlds.model import NO_INDEX, World
+from worlds.synthetic import lattice_world
 from worlds.usd_store import load_world
 from worlds.wad import read_wad
 
@@ -92,4 +96,41 @@ def test_freedoom_maps_survive_glb_and_import_mesh(map_name, freedoom, tmp_path)
     glb = tmp_path / f"{map_name}.glb"
     scene = export.export_scene(world, {}, export.world_solids(world))
     export.write_scene(scene, glb)
-    assert_walls_come_back(world, glb, main_level(world))
+    level = main_level(world)
+    z = level + mesh_import.CLOSED_HEIGHT + mesh_import.CUT_NUDGE
+    if expected_outline(world, z).is_empty:  # every room is closed at the cut
+        with pytest.raises(WorldError, match="no enclosed room"):
+            mesh_import.import_mesh(glb, levels=[level])
+    else:
+        assert_walls_come_back(world, glb, level)
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    columns=st.integers(1, 3),
+    rows=st.integers(1, 3),
+    size=st.floats(2.5, 6.0),
+    heights=st.lists(
+        st.tuples(st.sampled_from([0.0, 0.2, 0.5, 1.2]), st.sampled_from([1.9, 2.5, 3.0, 4.0])),
+        min_size=9,
+        max_size=9,
+    ),
+)
+def test_lattices_of_rooms_at_random_heights_survive(
+    columns, rows, size, heights, tmp_path_factory
+):
+    """Steps up, low ceilings under the cut, rooms the cut passes over: the outline holds."""
+    world = lattice_world(columns, rows, size=size)
+    rooms = world.rooms.copy()
+    floors, spans = np.array(heights[: len(rooms)]).T
+    rooms["floor"], rooms["ceiling"] = floors, floors + spans
+    world = world.with_changes(rooms=rooms)
+    glb = tmp_path_factory.mktemp("lattice") / "lattice.glb"
+    export.write_scene(export.export_scene(world, {}, export.world_solids(world)), glb)
+    level = main_level(world)
+    z = level + mesh_import.CLOSED_HEIGHT + mesh_import.CUT_NUDGE
+    if expected_outline(world, z).is_empty:  # every room is closed at the cut
+        with pytest.raises(WorldError, match="no enclosed room"):
+            mesh_import.import_mesh(glb, levels=[level])
+    else:
+        assert_walls_come_back(world, glb, level)
