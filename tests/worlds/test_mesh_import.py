@@ -313,3 +313,35 @@ def test_the_summary_lists_dropped_parts_with_where_and_why(tmp_path, capsys):
     listed = [line for line in lines if line.strip().startswith("storey 0: body whose cut")]
     assert len(listed) == 3 and all(" at (" in line for line in listed)
     assert any("more (-v lists them)" in line for line in lines)
+
+
+CRACK_KINDS = {NoteKind.GAP_CLOSED, NoteKind.OPEN_CUT}
+
+
+def quad(a, b, z0: float, z1: float) -> trimesh.Trimesh:
+    """A vertical rectangle from plan point a to b, z0 to z1."""
+    corners = [[*a, z0], [*b, z0], [*b, z1], [*a, z1]]
+    return trimesh.Trimesh(corners, [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+@pytest.mark.parametrize("share", [0.5, 2.0], ids=["narrow", "wide"])
+def test_a_crack_is_closed_within_the_tolerance_and_its_body_dropped_beyond(share):
+    room = rect(0, 0, 5, 4)
+    x0, y0, x1, y1 = 2.0, 1.5, 2.4, 1.9
+    crack = mesh_import.GAP_TOLERANCE * share
+    sides = [  # a pillar of four sides; the north one stops short of the north-east corner
+        quad((x0, y0), (x1, y0), 0, 3),
+        quad((x1, y0), (x1, y1), 0, 3),
+        quad((x1 - crack, y1), (x0, y1), 0, 3),
+        quad((x0, y1), (x0, y0), 0, 3),
+    ]
+    pillar = trimesh.util.concatenate(sides)
+    result = mesh_import.import_model(mesh_import.model_of([building([[room]], []), pillar]))
+    kind = NoteKind.GAP_CLOSED if share < 1 else NoteKind.OPEN_CUT
+    notes = [n for n in result.notes if n.kind is kind]
+    assert notes and not [n for n in result.notes if n.kind in CRACK_KINDS - {kind}]
+    pillar_area = rect(x0, y0, x1, y1)
+    for note in notes:
+        assert shapely.Point(note.location).distance(pillar_area) < 2 * mesh_import.GRID
+    (polygon,) = room_polygons(result.world)
+    assert_same_area(polygon, room.difference(pillar_area) if share < 1 else room)
