@@ -104,6 +104,8 @@ def test_walls_doors_and_rooms_come_back_from_the_drawing(thickness, noise):
     result = plan_import.import_plan(plan.image, SCALE)
     assert_walls_on_the_drawing(result, plan)
     assert_rooms_as_drawn(result, plan, thickness)
+    ends = np.array([[*r.start, *r.end] for r in result.walls]) / plan_import.GRID
+    np.testing.assert_allclose(ends, np.round(ends), atol=1e-6)  # snapped to the grid
     world = result.world
     doorways = [i for i, n in enumerate(world.room_names) if n.startswith("door")]
     assert len(doorways) == 2
@@ -219,3 +221,12 @@ def test_a_gap_is_closed_a_door_or_an_opening_by_its_width(gap, rooms, kind):
     there = [n for n in result.notes if n.kind is kind and n.location is not None
              and np.hypot(n.location[0] - 5, n.location[1] - 3 - gap / 2) < TOLERANCE]  # fmt: skip
     assert len(there) == 1 and f"{gap:.2f} m" in there[0].detail
+
+
+def test_walls_drawn_off_the_grid_snap_onto_it():
+    shift = np.array([0.013, -0.017])  # under half a grid step, under a pixel
+    plan = three_rooms()
+    walls = [np.asarray(line.coords) + shift for line in plan.walls.geoms]
+    result = plan_import.import_plan(draw(walls, (14, 10), 0.2), SCALE)
+    # The nearest grid lines to the drawn ones are the unshifted ones.
+    assert shapely.hausdorff_distance(found_walls(result), plan.walls) < 1e-6
