@@ -15,7 +15,7 @@ import pygame
 
 from client.render.renderer import Renderer
 from client.session import Session
-from client.ui.layout import Layout, layout, window_size_for
+from client.ui.layout import layout, window_size_for
 from client.ui.panels import LINE, PANEL, Panels, draw_map_caption, draw_overlay, overlay_lines
 from client.ui.widgets import Arrow
 
@@ -49,7 +49,6 @@ class Window:
         self.frames = 0
         self._phase = 0
         self._last_frame: float | None = None
-        self.layout: Layout = layout(*self.size)
         self._relayout(self.size)
 
     def _relayout(self, size: tuple[int, int]) -> None:
@@ -64,7 +63,7 @@ class Window:
         # Surfaces over the arrays' memory: drawing into the arrays updates them, no copies.
         self._view_surface = pygame.image.frombuffer(self.view_pixels, view.size, "RGB")
         self._map_surface = pygame.image.frombuffer(self.map_pixels, plan.size, "RGB")
-        self._phase = 0
+        self._whole_frame_due = True  # a new view buffer has no rows to keep from before
         self.panels.place(self.layout)
 
     @property
@@ -145,8 +144,9 @@ class Window:
         session, screen, regions = self.session, self.screen, self.layout
         screen.fill(BACKGROUND)
         phase = -1
-        if self.interlace and session.moving:
+        if self.interlace and session.moving and not self._whole_frame_due:
             phase, self._phase = self._phase, 1 - self._phase
+        self._whole_frame_due = False
         self.renderer.render(session.compiled, session.camera(), session.sprites(now),
                              out=self.view_pixels, interlace_phase=phase)  # fmt: skip
         screen.blit(self._view_surface, regions.view.topleft)

@@ -275,19 +275,17 @@ def test_moving_interlaces_and_the_window_resizes(server, window) -> None:
     rows = np.any(before != after, axis=(1, 2))
     assert rows.any()
     assert not (rows[0::2].any() and rows[1::2].any()), "one field per frame while moving"
-    _key(pygame.KEYUP, pygame.K_LEFT)
-    _frames(ui, 0.2)
+    # Resized while still turning: the new, larger view starts with a whole frame.
     _post(pygame.VIDEORESIZE, size=(1100, 800), w=1100, h=800)
-    _frames(ui, 0.2)
-    assert ui.screen.get_size() == (1100, 800)
+    ui.frame(time.monotonic())
+    assert ui.session.moving and ui.screen.get_size() == (1100, 800)
     view = ui.layout.view
     assert view.width > VIEW[0] and view.height > VIEW[1]
-    ui.draw(time.monotonic())
-    shot = ui.screenshot()
     expected = np.zeros((view.height, view.width, 3), np.uint8)
     session = ui.session
     Renderer(*view.size).render(session.compiled, session.camera(), [], out=expected)
-    assert np.array_equal(_crop(shot, view), expected), "the 3D view fills the larger region"
+    assert np.array_equal(_crop(ui.screenshot(), view), expected), "a whole frame, filled"
+    _key(pygame.KEYUP, pygame.K_LEFT)
 
 
 @pytest.mark.parametrize("mode", [(), ("--headless",)], ids=["window", "headless-unscripted"])
