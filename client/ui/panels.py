@@ -16,12 +16,11 @@ import pygame
 from client.render.sprites import GREY_LUT, default_bitmap
 from client.session import Session
 from client.ui.layout import Layout
-from client.ui.widgets import ArrowPad, Button, Slider, draw_meter
+from client.ui.widgets import TEXT, ArrowPad, Button, Slider, draw_meter
 from client.video.capture import CapturedFrame
 
 PANEL = (30, 30, 38)
 PANEL_EDGE = (70, 70, 90)
-TEXT = (235, 235, 235)
 DIM = (150, 150, 165)
 NAME = (255, 210, 90)
 OWN_NAME = (120, 220, 255)
