@@ -3,11 +3,11 @@
 The order follows Overte's entity-server rule applied to rooms: the room the viewer stands in
 first, then the rooms it can see through portals, ranked by apparent size (r/d, bounding radius
 over distance) with those inside the view cone ahead of those behind; the rooms it cannot see
-come last, ranked the same way. Within each group geometry and coarse texture mips go first;
-then, level by level, the finer mips the view needs (by how far off each room is, at the
-renderer's texel density); then the finer mips it does not need yet. Every texture's levels
-arrive coarse to fine, and the view as the renderer will draw it is complete before any
-detail it cannot show yet.
+come last, ranked the same way. That makes three groups: in view, around, hidden. For each in
+turn go its geometry and coarse texture mips, then, level by level, the finer mips it needs
+(by how far off each room is, at the renderer's texel density); after all three, the finer
+mips nothing needs yet. Every texture's levels arrive coarse to fine, and the view in front of
+the viewer, as the renderer will draw it, is complete before anything else.
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ MIN_DISTANCE = 0.5  # metres: closer rooms all count as this close
 TEXELS_PER_METRE = 32.0  # the worlds' texture density (as client.render.renderer draws it)
 NOMINAL_WIDTH = 640  # pixels across the client's view (its default window)
 WIDEST_HALF_FOV = math.radians(80.0)  # a planar projection cannot go much wider
+# Room groups, in sending order: the viewer's room and the visible rooms in the view cone; the
+# visible rooms outside it; the rooms out of sight.
+IN_VIEW, AROUND, HIDDEN = range(3)
 NO_LEVEL = 64  # coarser than any texture's coarsest level: no fine level is needed
 
 
@@ -50,6 +53,7 @@ class RoomRank:
     in_cone: bool
     apparent_size: float  # r/d
     nearest: float  # metres from the viewer to the room's bounding box (0 inside it)
+    holds_viewer: bool = False
 
 
 def visible_rooms(compiled: CompiledWorld, x: float, y: float) -> set[int]:
@@ -93,11 +97,11 @@ def rank_rooms(compiled: CompiledWorld, pose: ViewPose) -> list[RoomRank]:
     gap_y = np.maximum(np.maximum(bounds[:, 1] - pose.y, pose.y - bounds[:, 3]), 0.0)
     nearest = np.nan_to_num(np.hypot(gap_x, gap_y), nan=math.inf)
     ranks = [
-        RoomRank(r, r in visible, bool(in_cone[r]), float(size[r]), float(nearest[r]))
+        RoomRank(r, r in visible, bool(in_cone[r]), float(size[r]), float(nearest[r]), r == here)
         for r in range(len(size))
     ]
     return sorted(
-        ranks, key=lambda k: (k.room != here, not k.visible, not k.in_cone, -k.apparent_size)
+        ranks, key=lambda k: (not k.holds_viewer, not k.visible, not k.in_cone, -k.apparent_size)
     )
 
 
@@ -122,9 +126,11 @@ def schedule(
 ) -> list[str]:
     """Chunk ids to send, in order, leaving out those in `have`."""
     ranks = rank_rooms(compiled, pose)
-    order = [packed.meta]
-    for visible in (True, False):
-        order += _group_order(packed, [k for k in ranks if k.visible == visible], pose.half_fov)
+    plans = [
+        _group_plan(packed, [k for k in ranks if _group(k) == group], pose.half_fov)
+        for group in (IN_VIEW, AROUND, HIDDEN)
+    ]
+    order = [packed.meta, *(c for now, _ in plans for c in now), *(c for _, d in plans for c in d)]
     sent = set(have)
     result = []
     for chunk in order:
@@ -134,26 +140,33 @@ def schedule(
     return result
 
 
-def _group_order(packed: PackedWorld, ranks: list[RoomRank], half_fov: float) -> list[str]:
-    """Geometry, coarse mips and exhibits room by room; then, tier by tier, the finer mips
-    each room's distance needs; then, tier by tier, the rest."""
-    order: list[str] = []
+def _group(rank: RoomRank) -> int:
+    if rank.holds_viewer or (rank.visible and rank.in_cone):
+        return IN_VIEW
+    return AROUND if rank.visible else HIDDEN
+
+
+def _group_plan(
+    packed: PackedWorld, ranks: list[RoomRank], half_fov: float
+) -> tuple[list[str], list[str]]:
+    """What a group of rooms needs to be seen (geometry, coarse mips and exhibits room by
+    room, then tier by tier the finer mips each room's distance needs) and, tier by tier,
+    the detail it cannot show yet."""
+    now: list[str] = []
     needed: dict[int, list[str]] = {}
     later: dict[int, list[str]] = {}
     for rank in ranks:
-        order.append(packed.rooms[rank.room])
+        now.append(packed.rooms[rank.room])
         finest = finest_level(rank.nearest, half_fov)
         for texture in packed.room_textures[rank.room]:
             for chunk_id in packed.texture_levels[texture]:
                 chunk = packed.chunks[chunk_id]
                 side = max(chunk.width, chunk.height)
                 if side <= COARSE_SIDE:
-                    order.append(chunk_id)
+                    now.append(chunk_id)
                 else:
                     tiers = needed if chunk.level >= finest else later
                     tiers.setdefault(side, []).append(chunk_id)
-        order += packed.exhibits[rank.room]
-    for tiers in (needed, later):
-        for side in sorted(tiers):
-            order += tiers[side]
-    return order
+        now += packed.exhibits[rank.room]
+    now += [c for side in sorted(needed) for c in needed[side]]
+    return now, [c for side in sorted(later) for c in later[side]]

@@ -130,3 +130,20 @@ def test_the_detail_the_view_needs_comes_before_detail_it_cannot_show():
             (detail if too_fine else needed).append(order.index(cid))
     assert len(detail) == 2 * len(far_textures)  # levels 0 and 1 of each far texture
     assert max(needed) < min(detail)
+
+
+def test_the_view_ahead_is_complete_before_the_rooms_behind_begin():
+    # Three rooms in a row, each with textures of its own; from the middle, facing +x.
+    rooms = [RoomSpec(n, [(x, 0), (x + 4, 0), (x + 4, 4), (x, 4)], wall_tex=f"{n}_wall",
+                      floor_tex=f"{n}_floor", ceiling_tex=f"{n}_ceiling")
+             for n, x in (("west", 0), ("middle", 4), ("east", 8))]  # fmt: skip
+    world = build_world(rooms)
+    rng = np.random.default_rng(5)
+    images = {n: rng.integers(0, 256, (64, 64, 3), np.uint8) for n in world.texture_names}
+    compiled = compile_world(world, images)
+    packed = pack_world(compiled)
+    order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
+    west, east = world.room_names.index("west"), world.room_names.index("east")
+    # East is 2 m off, so every level of its textures shows; none of west's comes first.
+    ahead = [order.index(c) for t in packed.room_textures[east] for c in packed.texture_levels[t]]
+    assert max(ahead) < order.index(packed.rooms[west])
