@@ -52,6 +52,7 @@ DOOR_WIDTHS = (0.5, 1.8)  # metres: a gap in a wall this wide is a doorway
 CEILING = 3.0  # metres
 DOOR_HEAD = 2.1  # metres: a doorway room's ceiling
 MIN_WALL_LENGTH = 0.25  # metres: shorter segments are noise
+MIN_SIDE_PX = 16
 INKED = 0.8  # share of a gap's centreline on ink for the gap to be no opening
 
 
@@ -145,7 +146,9 @@ def wall_thickness_px(ink: np.ndarray) -> float:
     """Twice the median distance from the skeleton to the ink's edge: a wall's thickness."""
     if not ink.any():
         return 1.0
-    distance = cv2.distanceTransform(ink, cv2.DIST_L2, 5)
+    # Paper around the page, so that ink to the edge (or a black page) has a finite depth.
+    framed = cv2.copyMakeBorder(ink, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    distance = cv2.distanceTransform(framed, cv2.DIST_L2, 5)[1:-1, 1:-1]
     ridge = skeleton(ink) > 0
     # A w-pixel wall puts its ridge (w + 1) / 2 from the background pixels either side.
     return max(1.0, 2.0 * float(np.median(distance[ridge])) - 1.0) if ridge.any() else 1.0
@@ -336,6 +339,8 @@ def _line_crossing(origin: np.ndarray, direction: np.ndarray, run: Run) -> np.nd
 
 def _solid(run: Run, thickness: float) -> shapely.Polygon:
     """A wall's footprint: its centreline at its thickness, reaching past joined ends."""
+    if run.start == run.end:  # both ends joined onto one point
+        return shapely.Polygon()
     a, b, d = np.asarray(run.start), np.asarray(run.end), _unit(run)
     a = a - d * thickness / 2 if run.joined[0] else a
     b = b + d * thickness / 2 if run.joined[1] else b
@@ -409,7 +414,9 @@ def plan_walls(
     # Spurs show once the walls reach their junctions; the rest then join without them.
     spurs = spur_runs(join_junctions(walls, reach, []), thickness, notes)
     kept = [w for i, w in enumerate(walls) if i not in spurs]
-    return join_junctions(kept, reach, notes), doors, thickness
+    joined = join_junctions(kept, reach, notes)
+    # Both ends moved onto one point: nothing of the wall is left.
+    return [r for r in joined if r.line().length > grid / 2], doors, thickness
 
 
 def _ink_sampler(ink: np.ndarray, px_per_m: float) -> Inked:
@@ -451,6 +458,9 @@ def import_plan(
     progress: Progress | None = None,
 ) -> PlanImport:
     """Walls, rooms and doorways of a grey floor-plan image (see the module notes)."""
+    if min(grey.shape[:2]) < MIN_SIDE_PX:
+        raise WorldError(name, f"the image is {grey.shape[1]} x {grey.shape[0]} pixels",
+                         f"a plan needs at least {MIN_SIDE_PX} pixels a side")  # fmt: skip
     if not px_per_m > 0:
         raise WorldError(name, f"scale {px_per_m} is not positive", "give pixels per metre")
     if not (grid > 0 and ceiling > DOOR_HEAD):

@@ -230,3 +230,19 @@ def test_walls_drawn_off_the_grid_snap_onto_it():
     result = plan_import.import_plan(draw(walls, (14, 10), 0.2), SCALE)
     # The nearest grid lines to the drawn ones are the unshifted ones.
     assert shapely.hausdorff_distance(found_walls(result), plan.walls) < 1e-6
+
+
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("kind", ["tiny", "black", "static"])
+def test_hostile_images_are_refused_in_one_line_without_warnings(kind, tmp_path, capsys):
+    rng = np.random.default_rng(7)
+    image = {
+        "tiny": np.zeros((3, 3), np.uint8),
+        "black": np.zeros((300, 300), np.uint8),
+        "static": (rng.random((400, 400)) * 255).astype(np.uint8),
+    }[kind]
+    path = tmp_path / f"{kind}.png"
+    cv2.imwrite(str(path), image)
+    assert main(["import-plan", str(path), "--scale", "50", "-o", str(tmp_path / "w.usda")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert kind in line

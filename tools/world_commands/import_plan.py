@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     if args.output.suffix not in FORMATS:
         raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
     preview_path = args.preview or args.output.with_suffix(".preview.png")
+    if not preview_path.parent.is_dir():
+        raise WorldError(str(preview_path), "has no folder to go in", "create it first")
     with progress_bar() as progress:
         task = progress.add_task(f"reading {args.plan.name}", total=None)
 
