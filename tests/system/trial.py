@@ -157,8 +157,8 @@ class Trial:
         lines = self.run(host, sys.executable, str(AGENTS), *argv, timeout=timeout).splitlines()
         return json.loads(lines[-1])
 
-    def start_agent(self, host, *argv: str) -> subprocess.Popen:
-        process = host.popen(sys.executable, str(AGENTS), *argv, cwd=REPO, stdout=subprocess.PIPE,
+    def start_agent(self, host, *argv: str, script: Path = AGENTS) -> subprocess.Popen:
+        process = host.popen(sys.executable, str(script), *argv, cwd=REPO, stdout=subprocess.PIPE,
                              text=True, start_new_session=True)  # fmt: skip
         self.started.append(process)
         return process
