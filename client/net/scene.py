@@ -16,6 +16,7 @@ import contextlib
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
@@ -103,23 +104,28 @@ class SceneLink:
             time.sleep(0.02)
         raise SceneError(
             f"no manifest from {self.address.server}/worlds/{self.address.world}: "
-            f"{self.shared.error or 'timed out'}; is the scene server running?"
+            f"{self.shared.error or 'timed out; is the scene server running?'}"
         )
 
     def send_pose(self, x: float, y: float, z: float, yaw: float, room: int) -> None:
         self._pose = scene.PoseUpdate(x, y, z, yaw, STREAM_FOV, max(room, -1))
+        self._call(lambda: self._pose_changed.set())
+
+    def _call(self, callback: Callable[[], object]) -> None:
+        """Run `callback` on the network thread, unless that thread has ended (as it does when
+        the server never answered: the caller is reporting that error, not this one)."""
         if self._ready.is_set():
-            self._loop.call_soon_threadsafe(self._pose_changed.set)
+            with contextlib.suppress(RuntimeError):  # the event loop is closed
+                self._loop.call_soon_threadsafe(callback)
 
     def catch_up(self, version: int) -> None:
         """A peer's pose names world `version`, newer than ours: we missed its updates, so
         repair from the journal and fetch the manifest again."""
-        if version > self.shared.version and self._ready.is_set():
-            self._loop.call_soon_threadsafe(lambda: self._loop.create_task(self._catch_up()))
+        if version > self.shared.version:
+            self._call(lambda: self._loop.create_task(self._catch_up()))
 
     def close(self) -> None:
-        if self._ready.is_set():
-            self._loop.call_soon_threadsafe(self._stop.set)
+        self._call(lambda: self._stop.set())
         self._thread.join(timeout=5)
 
     def assemble(self) -> Assembled | None:
@@ -146,8 +152,11 @@ class SceneLink:
             self._http = http
             try:
                 await self._refresh()
-            except (TimeoutError, aiohttp.ClientError, OSError, ProtocolError) as error:
-                self.shared.error = f"{type(error).__name__}: {error}"
+            except SceneError as error:
+                self.shared.error = str(error)
+                return
+            except UNREACHABLE as error:
+                self.shared.error = f"{type(error).__name__}: {error}; is the scene server running?"
                 return
             tasks = [asyncio.create_task(self._stream()), asyncio.create_task(self._listen())]
             await self._stop.wait()
@@ -162,7 +171,8 @@ class SceneLink:
         """Fetch the manifest, then any chunk of it the stream has not brought yet."""
         async with self._http.get(self._url(f"/worlds/{self.address.world}")) as reply:
             if reply.status != 200:
-                raise SceneError(f"manifest: HTTP {reply.status}: {(await reply.text())[:200]}")
+                raise SceneError(f"HTTP {reply.status}: {(await reply.text())[:200]}; check the "
+                                 "world id (--world) against the server's worlds")  # fmt: skip
             manifest = scene.decode_manifest(await reply.read())
         if self.shared.manifest is not None and manifest.version > self.shared.version:
             await self._fetch_missing(manifest)  # an edit: swap in complete geometry at once

@@ -10,9 +10,11 @@ import math
 import select
 import shutil
 import subprocess
+import sys
 import time
 import wave
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +27,12 @@ from protocol.chat import is_chat
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.scene import SetHeights
+from tools.demo import free_port
 
 pytestmark = pytest.mark.slow
 ALSA_VOICE = "/usr/share/sounds/alsa/Front_Center.wav"
 WIDTH, HEIGHT = 640, 480
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _in_process(url: str, world: str, name: str = "bob") -> Session:
@@ -301,3 +305,14 @@ def test_walking_through_a_federation_link_hops_to_the_other_server(linked, clie
     assert [e["group"] for e in _kinds(events, "left-group") if e["time"] <= at] == [hall]
     assert [e["group"] for e in _kinds(events, "joined-group") if e["time"] >= at] == [lobby]
     assert "carl (you): lobby at (12." in output, output
+
+
+@pytest.mark.parametrize("where", ["no-server", "no-such-world"])
+def test_a_missing_server_or_world_is_one_clear_line(server, where: str) -> None:
+    url = f"http://127.0.0.1:{free_port()}" if where == "no-server" else server.url
+    command = [sys.executable, "-m", "tools.client_cli", "--server", url, "--world", "nowhere",
+               "--name", "ada", "--headless", "--no-video", "--no-audio"]  # fmt: skip
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1
+    lines = [line for line in done.stderr.splitlines() if line.startswith("cuvr-client:")]
+    assert len(lines) == 1 and "nowhere" in lines[0] and "Traceback" not in done.stderr
