@@ -4,13 +4,17 @@ How a storey is read, at its floor level z:
 
 - **Rooms** are the enclosed free space of the cut at z + `closed_height` (2.3 m by default),
   above door height, where doorways are closed: the cut of every closed body is its area,
-  their union is wall material, and each region of free space that the outside does not
-  reach is a room (holes are pillars).
+  their union less the cavities (closed shells facing inwards) is wall material, a body
+  standing inside a cavity being material again, and each region of free space that the
+  outside does not reach is a room (holes are pillars). A region with nothing below it (a
+  courtyard, the air over a roof) is dropped, and so is one on an upper storey whose floor
+  lies below that storey (the upper part of a tall room of a storey below).
 - **Doorways** are what is free at z + `door_height` (1.0 m) but material at the closed
   height: the footprint of a lintel. Each becomes a small room of its own, the way Doom
   models doors, whose shared edges with the rooms beside it become portals. Its floor and
   ceiling are found by casting rays down and up from inside it; an opening whose floor is a
-  sill more than SILL_HEIGHT above the storey's floor is a window, left closed.
+  sill more than SILL_HEIGHT above the floors of the rooms beside it is a window, left
+  closed.
 - **Heights** of every room come from rays cast down to its floor and up to its ceiling
   from a few points inside it; points that disagree are reported and the median is used.
 
@@ -21,9 +25,9 @@ width plus STOREY_GAP along +x, and the result says each storey's offset.
 
 Clean-up of the cut, each counted in a `Note`: endpoints are snapped to GRID, zero-length
 and duplicate segments dropped, collinear runs joined, and open ends closer than
-GAP_TOLERANCE joined. A body whose cut still does not close (a mesh that is not closed)
-is dropped from that cut, and so are free regions smaller than MIN_ROOM_AREA; every drop
-is a note with where it was.
+GAP_TOLERANCE joined. Holes in a mesh are not filled (trimesh would, silently): a body
+whose cut still does not close is dropped from that cut, and so are free regions smaller
+than MIN_ROOM_AREA; every drop is a note with where it was (DROPPED lists those kinds).
 """
 
 from __future__ import annotations
