@@ -53,6 +53,17 @@ def test_painter_reference_agrees_on_freedoom(freedoom, cameras):
         assert np.array_equal(front_to_back, painter), camera
 
 
+def test_two_threads_draw_the_same_image_and_depth(builder_worlds, cameras):
+    compiled = builder_worlds["star"]
+    one, two = Renderer(W, H), Renderer(W, H, threads=2)
+    for camera in cameras(compiled, 5, seed=11):
+        sprites = some_sprites(camera)
+        a, b = np.zeros((H, W, 3), np.uint8), np.zeros((H, W, 3), np.uint8)
+        depth = one.render(compiled, camera, sprites, out=a).copy()
+        assert np.array_equal(two.render(compiled, camera, sprites, out=b), depth)
+        assert np.array_equal(a, b)
+
+
 def test_interlaced_fields_make_the_full_frame(builder_worlds):
     compiled = builder_worlds["stepped"]
     camera = Camera(2.0, 2.0, 1.6, 0.7)
