@@ -41,6 +41,11 @@ MISSING_TEXEL = 150  # grey for a surface without a texture
 TEXEL_BIAS = float(1 << 24)  # a multiple of every texture size, larger than any world
 WINDOW = 2  # WallFlag.WINDOW
 
+# The per-column, per-segment and per-span helpers are inlined into their callers (numba IR
+# inlining): a call passes every array of the tables it takes by value, and those calls cost
+# ~20% of a frame. Images are the same either way.
+inlined = njit(cache=True, nogil=True, _nrt=False, error_model="numpy", inline="always")
+
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def screen_row(h, inv_t, eye, focal, horizon):
@@ -88,7 +93,7 @@ def clipped(top, bottom, clip_top, clip_bottom):
     return max(top, clip_top), min(bottom, clip_bottom)
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint, shade,
                    atlas, lut, tpm):  # fmt: skip
     """Rows y0..y1 of column c from texture `tex`: u = s metres, v = v_at_row0 + y*dv metres."""
@@ -138,7 +143,7 @@ def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, d
         out[c, yy, 2] = value
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy, row_distance,
                    atlas, lut, tpm, falloff_inv):  # fmt: skip
     """A floor or ceiling: row y lies at distance (eye - h) * row_distance[y], the frame's
@@ -193,7 +198,7 @@ def draw_flat_span(out, c, y0, y1, step, phase, tex, plane_h, light, cam, dx, dy
         out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, video, atlas,
                      grey, lut, cam, falloff_inv):  # fmt: skip
     """One column of sprite j's plane: a 4-bit frame (value 0 transparent when segmented) or
@@ -240,7 +245,7 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
         out[c, yy, 2] = lut[shade, texels[texel, 2]]
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def classify_hit(w, denom, u, room_guess, geo, video):
     """(near room, far room or -1 when the wall stops the ray, seen from the front, metres
     along the seen side) for a ray crossing wall w; `denom` < 0: the ray comes from the front
@@ -258,7 +263,7 @@ def classify_hit(w, denom, u, room_guess, geo, video):
     return near, far, from_front, s
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def record(c, n, w, t, s, near, far, from_front, seg):
     seg_wall, seg_t, seg_s, seg_near, seg_far, seg_front = (
         seg[0],
@@ -294,7 +299,7 @@ def escape(c, n, room, seg):
     return n + 1
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo):
     """(t, u, denom) where the ray meets wall w past t_enter and nearer than best_t; t is
     inf when it does not."""
@@ -313,7 +318,7 @@ def exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo):
     return t, u, denom
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo):
     """The wall of `room` the ray leaves it through: (wall, t, u, denom); wall -1 if none."""
     room_start, room_walls = geo[11], geo[12]
@@ -355,7 +360,7 @@ def dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y):
     return gx, gy + step_y, t_next_x, t_next_y + t_step_y
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo, blockmap):
     """`nearest_wall_of_room` for a room with many walls: a grid DDA over the blockmap from
     where the ray enters the room tests only the room's walls in the cells the ray crosses."""
@@ -439,7 +444,7 @@ def blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg):
     return escape(c, n, room, seg)
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx, dy, geo,
                  rooms, atlas, video, grey, lut, row_distance, params, seg):  # fmt: skip
     """Draw segment i of column c (its room's ceiling and floor from t_prev to the wall, then
@@ -502,7 +507,7 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
                    clip_bottom)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, grey, lut,
                 row_distance, params, seg, clips, out_height, step, phase, out):  # fmt: skip
     """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
@@ -540,7 +545,7 @@ def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, 
         previous, t_enter, room = w, t, seg[4][c, i]
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     """Sprites whose plane column c's ray meets, farthest first: returns their count."""
     ax, ay, bx, by = sprites[0], sprites[1], sprites[2], sprites[3]
@@ -571,7 +576,7 @@ def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
     return m
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hits, video,
                 atlas, grey, lut, falloff_inv):  # fmt: skip
     _, _, eye, _, _, _, _, focal, horizon = cam
@@ -585,7 +590,7 @@ def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hit
                      atlas, grey, lut, cam, falloff_inv)  # fmt: skip
 
 
-@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+@inlined
 def eye_depth(c, n, eye, rooms, seg):
     """Depth of the first wall part the horizontal ray at eye height meets."""
     floor_h, ceiling_h = rooms[0], rooms[1]
