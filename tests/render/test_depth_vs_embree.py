@@ -19,7 +19,8 @@ from shapely.ops import polygonize
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from client.render.renderer import Camera, Renderer
-from worlds.compiled import CompiledWorld
+from worlds import samples
+from worlds.compiled import CompiledWorld, compile_world
 from worlds.model import NO_INDEX, World
 
 WIDTH, HEIGHT = 160, 100
@@ -111,6 +112,15 @@ def check_world(compiled: CompiledWorld, cameras) -> list[float]:
 @pytest.mark.parametrize("name", ["stepped", "star", "lattice", "fine_lattice"])
 def test_depth_matches_embree_in_builder_worlds(builder_worlds, cameras, name):
     compiled = builder_worlds[name]
+    scores = check_world(compiled, cameras(compiled, 40, seed=len(name)))
+    assert np.mean(scores) >= AGREEMENT, sorted(scores)[:5]
+
+
+@pytest.mark.parametrize("name", samples.list_samples())
+def test_depth_matches_embree_in_sample_worlds(cameras, name):
+    from worlds.usd_store import load_world  # USD start-up is slow
+
+    compiled = compile_world(load_world(samples.path(name)))
     scores = check_world(compiled, cameras(compiled, 40, seed=len(name)))
     assert np.mean(scores) >= AGREEMENT, sorted(scores)[:5]
 
