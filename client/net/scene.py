@@ -168,14 +168,26 @@ class SceneLink:
         return f"{self.address.server}{path}"
 
     async def _refresh(self) -> None:
-        """Fetch the manifest, then any chunk of it the stream has not brought yet."""
+        """Fetch the manifest, then any chunk of it the stream has not brought yet.
+
+        Refreshes run side by side (for an update, the stream, a catch-up), and a slow one may
+        finish last: `install` keeps the newest manifest, and a version counts as ours only
+        once all its geometry is held, so a failed fetch is retried by the next refresh."""
         async with self._http.get(self._url(f"/worlds/{self.address.world}")) as reply:
             if reply.status != 200:
                 raise SceneError(f"HTTP {reply.status}: {(await reply.text())[:200]}; check the "
                                  "world id (--world) against the server's worlds")  # fmt: skip
             manifest = scene.decode_manifest(await reply.read())
-        if self.shared.manifest is not None and manifest.version > self.shared.version:
+        held = self.shared.manifest
+        if held is not None and manifest.version > held.version:
             await self._fetch_missing(manifest)  # an edit: swap in complete geometry at once
+        self.install(manifest)
+
+    def install(self, manifest: scene.Manifest) -> None:
+        """Make `manifest` the one in force, unless a newer one already is."""
+        held = self.shared.manifest
+        if held is not None and manifest.version < held.version:
+            return
         self.shared.manifest = manifest
         self.shared.version = max(self.shared.version, manifest.version)
         self.shared.serial += 1
@@ -186,8 +198,9 @@ class SceneLink:
             if ref.id not in self.shared.chunks:
                 async with self._http.get(self._url(f"/chunks/{ref.id}")) as reply:
                     data = await reply.read()
-                if reply.status == 200 and scene.chunk_id(data) == ref.id:
-                    self.shared.chunks[ref.id] = data
+                if reply.status != 200 or scene.chunk_id(data) != ref.id:
+                    raise SceneError(f"chunk {ref.id[:12]}: HTTP {reply.status}")
+                self.shared.chunks[ref.id] = data
 
     async def _stream(self) -> None:
         """Keep a stream open: when the server goes away, retry (with back-off) until it is

@@ -8,6 +8,8 @@ frame (join lag) nor running totals of what was received and dropped.
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
 import json
 import math
 import signal
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from client.net.scene import SceneError
 from client.outgoing import LocalVideo
 from client.session import Session, SessionConfig, world_digest
 from client.video.capture import SyntheticScene, SyntheticSource
@@ -136,4 +139,37 @@ def test_first_frame_and_running_totals_are_reported(served) -> None:
         assert totals.bytes >= totals.datagrams * 12  # every one an RTP/RTCP packet at least
     finally:
         ada.close(time.monotonic())
+        bob.close(time.monotonic())
+
+
+def _served_manifest(port: int) -> scene.Manifest:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/worlds/reports", timeout=5) as reply:
+        return scene.decode_manifest(reply.read())
+
+
+def test_a_late_older_manifest_or_a_failed_fetch_does_not_wedge_the_world(served) -> None:
+    """Regression (10% loss of every packet in tests/system/test_lossy_links.py): refreshes
+    run side by side, an older one finished last and put its manifest back while the version
+    stayed newer, so no later refresh fetched the newer geometry again."""
+    _, port, _ = served
+    bob = Session(SessionConfig(f"http://127.0.0.1:{port}", "reports", "bob", 160, 120))
+    bob.connect(time.monotonic)
+    try:
+        _edit(port, 3.5)
+        older = _served_manifest(port)
+        seq = _edit(port, 3.75)
+        assert _step_until([bob], lambda: bob.assembled.version == seq, 10)
+        bob.link.install(older)  # the slow refresh answering last
+        assert bob.link.shared.manifest.version == seq
+        # A newer version whose geometry cannot be fetched is not taken as held.
+        missing = scene.ChunkRef("0" * 64, 10, scene.ChunkKind.ROOM, "west")
+        broken = dataclasses.replace(older, version=seq + 1, chunks=(*older.chunks, missing))
+        fetch = asyncio.run_coroutine_threadsafe(bob.link._fetch_missing(broken), bob.link._loop)
+        with pytest.raises(SceneError):
+            fetch.result(timeout=10)
+        assert bob.link.shared.version == seq
+        final = _edit(port, 4.0)
+        assert _step_until([bob], lambda: bob.assembled.version == final, 10)
+        assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.0)
+    finally:
         bob.close(time.monotonic())
