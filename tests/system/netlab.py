@@ -45,15 +45,17 @@ class Host:
     def python(self, *argv: str, **kwargs) -> subprocess.Popen:
         return self.popen(sys.executable, *argv, **kwargs)
 
-    def drop_incoming(self, percent: int) -> None:
-        """Random loss of incoming UDP (nftables' numgen; this kernel has no netem)."""
+    def drop_incoming(self, percent: int, everything: bool = False) -> None:
+        """Random loss of incoming UDP, or of every IP packet (TCP too) when `everything`
+        (nftables' numgen; this kernel has no netem)."""
         self.run("nft", "delete", "table", "inet", "cuvr_loss", check=False)
         if percent <= 0:
             return
+        which = "" if everything else "meta l4proto udp "
         ruleset = (
             "table inet cuvr_loss {\n chain input {\n"
             "  type filter hook input priority 0;\n"
-            f"  meta l4proto udp numgen random mod 100 < {percent} drop\n }}\n}}\n"
+            f"  {which}numgen random mod 100 < {percent} drop\n }}\n}}\n"
         )
         subprocess.run(self.command("nft", "-f", "-"), input=ruleset, text=True, check=True,
                        capture_output=True)  # fmt: skip

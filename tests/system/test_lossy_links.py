@@ -1,12 +1,12 @@
-"""Scenario 2: 10% and 30% random loss of incoming UDP on two clients' links (nftables), while
-a third person on a clean link talks, sends video and chats, and an editor edits the world.
+"""Scenario 2: 10% and 30% random loss of every incoming packet (UDP and TCP, nftables) on two
+clients' links, while a third person on a clean link talks, sends video and chats, and an
+editor edits the world.
 
 Asserted: every chat line reaches both lossy clients (SRM repair); every edit is applied (both
-end on the server's version and digest); once the loss stops, each lossy client's picture of
+end on the server's version and digest; updates lost on the group are repaired from the
+journal, and the scene stream retransmits); once the loss stops, each lossy client's picture of
 the speaker is whole again within one refresh period of the CU-SeeMe encoder; audio loss was
-concealed and reported. The loss is of UDP only: media and the update group are lossy, while
-the scene stream (TCP, which carries updates too) is not, so the repair counts are reported as
-they come rather than asserted.
+concealed and reported.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def test_lossy_links(trial):
     met = wait_for(lambda: all(ssrc_names(c).values() for c in listeners.values()), 20)
     assert met, "the listeners never heard anne"
     for name, host in hosts.items():
-        host.drop_incoming(LOSSES[name])
+        host.drop_incoming(LOSSES[name], everything=True)
     lossy_from = time.monotonic()
     editor = trial.start_agent(trial.server_host, "edit-burst", trial.url, WORLD, EDITOR,
                                str(EDITS), str(trial.folder / "acks.jsonl"))  # fmt: skip
@@ -82,7 +82,7 @@ def test_lossy_links(trial):
         concealed = max(s["concealed"] for s in under)
         assert concealed > 0, f"{name} concealed no audio under {LOSSES[name]}% loss"
         print(
-            f"{name} ({LOSSES[name]}% loss of incoming UDP): {len(heard)}/{len(LINES)} chat "
+            f"{name} ({LOSSES[name]}% loss of all incoming): {len(heard)}/{len(LINES)} chat "
             f"lines; {EDITS}/{EDITS} edits (version and digest as served, "
             f"{final['repairs']} repaired from the journal); anne's picture broken "
             f"{len(broken)} times, whole {recovered:+.2f} s after the loss stopped (refresh "
