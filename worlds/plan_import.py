@@ -3,19 +3,21 @@
 The steps, each of whose repairs is a `Note`:
 
 1. **Threshold** (Otsu) the grey image into wall ink, then **morphology**: an opening drops
-   specks and a closing fills pinholes in thick walls; ink blobs smaller than a wall's square
-   are dropped as noise.
-2. **Thickness**: twice the median distance-transform value on the ink's skeleton (thinning).
+   specks and hairlines (text, dimension lines), a closing fills pinholes in thick walls;
+   ink blobs smaller than a wall's square are dropped as noise.
+2. **Thickness**: from the distance transform on the ink's skeleton (thinning).
 3. **Segments**: `cv2.ximgproc.createFastLineDetector` fits segments to the skeleton, fed to
-   it as an edge image, so each wall gives its centreline.
+   it as an edge image, so each wall gives its centreline, and the ink's width along it
+   its thickness; a segment thinner than MARK_PX pixels or MIN_WALL_WIDTH (a door swing, a
+   leaf) is a drawing mark, not a wall.
 4. **Snapping**: a segment within ANGLE_TOLERANCE of a multiple of ANGLE_STEP is turned to it;
    segments on one line (same angle, offsets within half a wall) are merged into runs, their
-   offset snapped to `grid`; gaps along a run up to a wall's thickness are joined, gaps of
+   offset snapped to `grid`; gaps along a run too narrow for a door are joined, gaps of
    door width become doorways, wider gaps stay open; a run end that stops short of (or
    overshoots) another run's line by up to a wall thickness is moved onto it.
-5. **Rooms** are the enclosed regions of free space between the walls drawn at their measured
-   thickness, doorways closed; each doorway is a small room of its own between the rooms it
-   joins (as `worlds.mesh_import` does), so its faces become portals.
+5. **Rooms** are the enclosed regions of free space between the walls, each drawn at its
+   own measured thickness, doorways closed; each doorway is a small room of its own between
+   the rooms it joins (as `worlds.mesh_import` does), so its faces become portals.
 
 Image rows run down and world y up: pixel (col, row) is (col, height - row) / px_per_m metres.
 """
@@ -53,12 +55,16 @@ CEILING = 3.0  # metres
 DOOR_HEAD = 2.1  # metres: a doorway room's ceiling
 MIN_WALL_LENGTH = 0.25  # metres: shorter segments are noise
 MIN_SIDE_PX = 16
+# Thinner lines are drawing marks (door swings, leaves, hatching), whatever the scale.
+MARK_PX = 4.0  # pixels
+MIN_WALL_WIDTH = 0.05  # metres
 INKED = 0.8  # share of a gap's centreline on ink for the gap to be no opening
 
 
 class PlanNoteKind(enum.StrEnum):
     SPECKS = "ink specks dropped as noise"
     SHORT = "segments too short for a wall dropped"
+    THIN = "line too thin for a wall (a door swing, a mark) dropped"
     ANGLE_KEPT = "segment at no snapping angle kept as drawn"
     MERGED = "segments merged into one wall"
     GAP_JOINED = "gap in a wall joined"
@@ -76,6 +82,7 @@ DROPPED = frozenset(
     {
         PlanNoteKind.SPECKS,
         PlanNoteKind.SHORT,
+        PlanNoteKind.THIN,
         PlanNoteKind.SPUR,
         PlanNoteKind.WIDE_GAP,
         PlanNoteKind.POCKET,
@@ -86,11 +93,12 @@ DROPPED = frozenset(
 
 @dataclass(frozen=True)
 class Run:
-    """A wall centreline in metres: its ends, and whether each end was moved onto another
-    wall (there the wall's solid reaches past the end, to fill the corner)."""
+    """A wall centreline in metres: its ends, its thickness, and whether each end was moved
+    onto another wall (there the wall's solid reaches past the end, to fill the corner)."""
 
     start: tuple[float, float]
     end: tuple[float, float]
+    width: float  # metres
     joined: tuple[bool, bool] = (False, False)
 
     def line(self) -> shapely.LineString:
@@ -102,7 +110,7 @@ class PlanImport:
     world: World
     walls: tuple[Run, ...]
     doorways: tuple[Run, ...]  # each gap's segment, along its wall
-    thickness: float  # metres
+    thickness: float  # metres: the walls' median
     notes: tuple[Note, ...]
     findings: tuple[Finding, ...]
 
@@ -142,16 +150,36 @@ def skeleton(ink: np.ndarray) -> np.ndarray:
     return cv2.ximgproc.thinning(ink, thinningType=cv2.ximgproc.THINNING_GUOHALL)
 
 
-def wall_thickness_px(ink: np.ndarray) -> float:
-    """Twice the median distance from the skeleton to the ink's edge: a wall's thickness."""
-    if not ink.any():
-        return 1.0
+def ink_depth(ink: np.ndarray) -> np.ndarray:
+    """Each ink pixel's distance to the paper (float32 pixels)."""
     # Paper around the page, so that ink to the edge (or a black page) has a finite depth.
     framed = cv2.copyMakeBorder(ink, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    distance = cv2.distanceTransform(framed, cv2.DIST_L2, 5)[1:-1, 1:-1]
-    ridge = skeleton(ink) > 0
-    # A w-pixel wall puts its ridge (w + 1) / 2 from the background pixels either side.
-    return max(1.0, 2.0 * float(np.median(distance[ridge])) - 1.0) if ridge.any() else 1.0
+    return cv2.distanceTransform(framed, cv2.DIST_L2, 5)[1:-1, 1:-1]
+
+
+def _width(depths: np.ndarray) -> float:
+    # A w-pixel line puts its ridge (w + 1) / 2 from the paper pixels either side.
+    return max(1.0, 2.0 * float(np.median(depths)) - 1.0) if len(depths) else 1.0
+
+
+def wall_thickness_px(ink: np.ndarray) -> float:
+    """The median width of the ink along its skeleton: a wall's thickness."""
+    if not ink.any():
+        return 1.0
+    return _width(ink_depth(ink)[skeleton(ink) > 0])
+
+
+def line_widths(ink: np.ndarray, segments_px: np.ndarray) -> np.ndarray:
+    """The ink's width along each (col, row) segment."""
+    depth = ink_depth(ink)
+    rows, cols = ink.shape
+    widths = []
+    for a, b in segments_px:
+        xy = np.linspace(a, b, max(2, int(np.linalg.norm(b - a))))
+        col = np.clip(xy[:, 0].round().astype(int), 0, cols - 1)
+        row = np.clip(xy[:, 1].round().astype(int), 0, rows - 1)
+        widths.append(_width(depth[row, col]))
+    return np.array(widths)
 
 
 def detect_segments(ink: np.ndarray, min_length_px: float) -> np.ndarray:
@@ -174,6 +202,7 @@ def detect_segments(ink: np.ndarray, min_length_px: float) -> np.ndarray:
 class _Line:
     angle: float  # radians in [0, pi)
     offset: float  # signed distance of the line from the origin, metres
+    width: float  # metres
     intervals: tuple[tuple[float, float], ...]  # along the direction, metres
 
 
@@ -216,12 +245,12 @@ def _group(segments: np.ndarray, angles: np.ndarray, tolerance: float) -> list[l
 
 
 def merge_lines(
-    segments: np.ndarray, angles: np.ndarray, thickness: float, grid: float, notes: list[Note]
+    segments: np.ndarray, angles: np.ndarray, widths: np.ndarray, grid: float, notes: list[Note]
 ) -> list[_Line]:
-    """Segments grouped into lines, each with its length-weighted offset snapped to `grid`
-    (on axis-aligned lines) and its covered intervals."""
+    """Segments grouped into lines, each with its length-weighted offset (snapped to `grid`
+    on axis-aligned lines) and width, and its covered intervals."""
     lines = []
-    for group in _group(segments, angles, thickness / 2):
+    for group in _group(segments, angles, max(float(widths.max()), 2 * grid) / 2):
         angle = float(angles[group[0]])
         normal, direction = _normal(angle), _direction(angle)
         parts = segments[group]
@@ -233,7 +262,8 @@ def merge_lines(
         intervals = tuple(sorted((float(a), float(b)) for a, b in along))
         if len(group) > 1:
             notes.append(Note(PlanNoteKind.MERGED, 0, "", len(group)))
-        lines.append(_Line(angle, offset, intervals))
+        width = float(np.average(widths[group], weights=lengths))
+        lines.append(_Line(angle, offset, width, intervals))
     return lines
 
 
@@ -250,9 +280,7 @@ class _Split:
 Inked = Callable[[tuple[float, float], tuple[float, float]], float]
 
 
-def split_runs(
-    line: _Line, thickness: float, grid: float, inked: Inked, notes: list[Note]
-) -> _Split:
+def split_runs(line: _Line, grid: float, inked: Inked, notes: list[Note]) -> _Split:
     """The line's covered intervals as runs: gaps too narrow for a door, or over ink (where
     the skeleton bends into a junction), joined; door-wide gaps made doorways (closed for the
     rooms, open between them), wider gaps left open; ends on the grid."""
@@ -261,7 +289,7 @@ def split_runs(
     for a, b in line.intervals[1:]:
         end = runs[-1][1]
         gap, where = a - end, _point(line, (end + a) / 2)
-        narrow = gap < max(thickness, DOOR_WIDTHS[0])
+        narrow = gap < max(line.width, DOOR_WIDTHS[0])
         if narrow or inked(_point(line, end), _point(line, a)) > INKED:
             if gap > 0:
                 notes.append(Note(PlanNoteKind.GAP_JOINED, 0, f"{gap:.2f} m", 1, where))
@@ -296,7 +324,7 @@ def join_junctions(runs: list[Run], reach: float, notes: list[Note]) -> list[Run
                 ends[k], flags[k] = target, True
                 if moved > 1e-6:
                     notes.append(Note(PlanNoteKind.JUNCTION, 0, f"{moved:.2f} m", 1, target))
-        joined.append(Run(ends[0], ends[1], (flags[0], flags[1])))
+        joined.append(Run(ends[0], ends[1], run.width, (flags[0], flags[1])))
     return joined
 
 
@@ -337,14 +365,14 @@ def _line_crossing(origin: np.ndarray, direction: np.ndarray, run: Run) -> np.nd
 # Rooms
 
 
-def _solid(run: Run, thickness: float) -> shapely.Polygon:
+def _solid(run: Run) -> shapely.Polygon:
     """A wall's footprint: its centreline at its thickness, reaching past joined ends."""
     if run.start == run.end:  # both ends joined onto one point
         return shapely.Polygon()
     a, b, d = np.asarray(run.start), np.asarray(run.end), _unit(run)
-    a = a - d * thickness / 2 if run.joined[0] else a
-    b = b + d * thickness / 2 if run.joined[1] else b
-    return shapely.LineString([a, b]).buffer(thickness / 2, cap_style="flat", join_style="mitre")
+    a = a - d * run.width / 2 if run.joined[0] else a
+    b = b + d * run.width / 2 if run.joined[1] else b
+    return shapely.LineString([a, b]).buffer(run.width / 2, cap_style="flat", join_style="mitre")
 
 
 @dataclass(frozen=True, eq=False)
@@ -353,10 +381,10 @@ class _Rooms:
     doorways: list[shapely.Polygon]
 
 
-def find_rooms(walls: list[Run], doors: list[Run], thickness: float, notes: list[Note]) -> _Rooms:
+def find_rooms(walls: list[Run], doors: list[Run], notes: list[Note]) -> _Rooms:
     """Enclosed free regions between the walls (doors closed) and the doorways beside them."""
-    solids = [_solid(r, thickness) for r in walls]
-    openings = [_solid(d, thickness) for d in doors]
+    solids = [_solid(r) for r in walls]
+    openings = [_solid(d) for d in doors]
     ink = shapely.union_all([*solids, *openings])
     frame = shapely.box(*ink.bounds).buffer(1.0, join_style="mitre")
     rooms, pockets = enclosed_regions(frame, ink)
@@ -400,19 +428,23 @@ def plan_walls(
     long = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1) >= MIN_WALL_LENGTH
     if (~long).any():
         notes.append(Note(PlanNoteKind.SHORT, 0, "", int((~long).sum())))
-    segments = segments[long]
+    widths_px = line_widths(ink, raw)
+    thick = widths_px >= max(MARK_PX, MIN_WALL_WIDTH * px_per_m)
+    for a, _ in segments[long & ~thick]:
+        notes.append(Note(PlanNoteKind.THIN, 0, "", 1, (float(a[0]), float(a[1]))))
+    segments, widths = segments[long & thick], widths_px[long & thick] / px_per_m
     if not len(segments):
         return [], [], thickness
     angles = snapped_angles(segments, notes)
     inked = _ink_sampler(ink, px_per_m)
     walls, doors = [], []
-    for line in merge_lines(segments, angles, max(thickness, 2 * grid), grid, notes):
-        split = split_runs(line, thickness, grid, inked, notes)
-        walls += [Run(_point(line, a), _point(line, b)) for a, b in split.runs]
-        doors += [Run(_point(line, a), _point(line, b)) for a, b in split.doors]
-    reach = thickness + 2 * grid
+    for line in merge_lines(segments, angles, widths, grid, notes):
+        split = split_runs(line, grid, inked, notes)
+        walls += [Run(_point(line, a), _point(line, b), line.width) for a, b in split.runs]
+        doors += [Run(_point(line, a), _point(line, b), line.width) for a, b in split.doors]
+    reach = float(widths.max()) + 2 * grid
     # Spurs show once the walls reach their junctions; the rest then join without them.
-    spurs = spur_runs(join_junctions(walls, reach, []), thickness, notes)
+    spurs = spur_runs(join_junctions(walls, reach, []), notes)
     kept = [w for i, w in enumerate(walls) if i not in spurs]
     joined = join_junctions(kept, reach, notes)
     # Both ends moved onto one point: nothing of the wall is left.
@@ -434,10 +466,10 @@ def _ink_sampler(ink: np.ndarray, px_per_m: float) -> Inked:
     return inked
 
 
-def spur_runs(runs: list[Run], thickness: float, notes: list[Note]) -> set[int]:
+def spur_runs(runs: list[Run], notes: list[Note]) -> set[int]:
     """Runs lying wholly inside other walls' solids (skeleton branches at thick corners and
     junctions), shortest first."""
-    solids = [_solid(r, thickness).buffer(1e-6) for r in runs]
+    solids = [_solid(r).buffer(1e-6) for r in runs]
     tree = shapely.STRtree(solids)
     spurs: set[int] = set()
     for i in sorted(range(len(runs)), key=lambda k: runs[k].line().length):
@@ -471,7 +503,7 @@ def import_plan(
     walls, doors, thickness = plan_walls(grey, px_per_m, grid, notes)
     if progress:
         progress("finding rooms", 1, 3)
-    found = find_rooms(walls, doors, thickness, notes) if walls else _Rooms([], [])
+    found = find_rooms(walls, doors, notes) if walls else _Rooms([], [])
     if not found.rooms:
         raise WorldError(
             name, "no enclosed room was found", "check --scale, and that walls are dark lines"

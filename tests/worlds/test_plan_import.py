@@ -32,13 +32,15 @@ class Plan:
     rooms: list[shapely.Polygon]  # the free space each room should have
 
 
-def draw(walls, size, thickness: float, noise: float = 0.0, seed: int = 0) -> np.ndarray:
-    """White paper, each wall a black bar of `thickness` metres around its centreline (square
-    ends), then Gaussian grain and salt-and-pepper specks of share `noise`."""
+def draw(walls, size, thickness, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    """White paper, each wall a black bar of `thickness` metres (one for all, or a list) around
+    its centreline (square ends), then Gaussian grain and salt-and-pepper specks of share
+    `noise`."""
     width, height = size
     image = np.full((round(height * SCALE), round(width * SCALE)), 255, np.uint8)
-    for a, b in walls:
-        bar = shapely.LineString([a, b]).buffer(thickness / 2, cap_style="square", join_style=2)
+    widths = thickness if isinstance(thickness, list) else [thickness] * len(walls)
+    for (a, b), t in zip(walls, widths, strict=True):
+        bar = shapely.LineString([a, b]).buffer(t / 2, cap_style="square", join_style=2)
         corners = np.asarray(bar.exterior.coords) * SCALE
         corners[:, 1] = image.shape[0] - corners[:, 1]
         cv2.fillPoly(image, [corners.round().astype(np.int32)], 0)
@@ -246,3 +248,41 @@ def test_hostile_images_are_refused_in_one_line_without_warnings(kind, tmp_path,
     assert main(["import-plan", str(path), "--scale", "50", "-o", str(tmp_path / "w.usda")]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert kind in line
+
+
+def test_thick_outer_walls_and_thin_partitions_keep_their_own_thickness():
+    outer, inner = 0.4, 0.1
+    plan = three_rooms()
+    walls = [np.asarray(line.coords) for line in plan.walls.geoms]
+    widths = [outer] * 4 + [inner] * 4  # three_rooms lists the outer walls first
+    result = plan_import.import_plan(draw(walls, (14, 10), widths), SCALE)
+    assert_walls_on_the_drawing(result, plan)
+    shell = shapely.box(1, 1, 13, 9).boundary
+    for run in result.walls:
+        drawn = outer if shell.distance(run.line().centroid) < TOLERANCE else inner
+        assert run.width == pytest.approx(drawn, abs=2 / SCALE), run
+    # The west room: inset by half the outer wall on three sides, half a partition on one.
+    west = shapely.box(1 + outer / 2, 1 + outer / 2, 6 - inner / 2, 9 - outer / 2)
+    rooms = room_polygons(result.world)
+    (match,) = [p for p in rooms if p.contains(west.centroid)]
+    assert shapely.symmetric_difference(match, west).area < west.length * 2 / SCALE
+
+
+def test_door_swings_and_labels_are_marks_not_walls():
+    plan = three_rooms()
+    image = plan.image.copy()
+
+    def pixel(x: float, y: float) -> tuple[int, int]:
+        return round(x * SCALE), round(image.shape[0] - y * SCALE)
+
+    # Swings and leaves as architects draw them, in a 2-pixel pen, and the rooms' names.
+    cv2.ellipse(image, pixel(6, 4), (50, 50), 0, -90, 0, 0, 2)
+    cv2.line(image, pixel(6, 4), pixel(7, 4), 0, 2)
+    cv2.ellipse(image, pixel(9, 6), (50, 50), 0, 0, 90, 0, 2)
+    cv2.line(image, pixel(9, 6), pixel(9, 5), 0, 2)
+    for (x, y), label in (((2.5, 5), "LIVING"), ((8.5, 3), "KITCHEN"), ((8.5, 7.5), "BED")):
+        cv2.putText(image, label, pixel(x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.9, 0, 2)
+    result = plan_import.import_plan(image, SCALE)
+    assert_walls_on_the_drawing(result, plan)
+    assert_rooms_as_drawn(result, plan, 0.2)
+    assert any(n.kind is plan_import.PlanNoteKind.THIN for n in result.notes)
