@@ -17,6 +17,7 @@ from pathlib import Path
 
 SUBNET = "10.201.{lab}.{host}"
 MULTICAST_RANGE = "239.255.0.0/16"
+FIRST_LAB_ID, LAB_IDS = 20, 200  # labs 20..219: subnets 10.201.20-219.0/24
 
 
 class NetLabUnavailable(RuntimeError):
@@ -69,16 +70,21 @@ class Host:
 @dataclass
 class NetLab:
     host_count: int
-    lab_id: int = field(default_factory=lambda: os.getpid() % 200 + 20)
+    lab_id: int = field(default_factory=lambda: os.getpid() % LAB_IDS + FIRST_LAB_ID)
     hosts: list[Host] = field(default_factory=list)
     bridge_namespace: str = ""
 
     def __enter__(self) -> NetLab:
         if os.geteuid() != 0:
             raise NetLabUnavailable("network namespaces need root")
-        self.bridge_namespace = f"cuvr{self.lab_id}br"
-        probe = _run("ip", "netns", "add", self.bridge_namespace, check=False)
+        for _ in range(LAB_IDS):  # a lab of another test process may hold this id
+            self.bridge_namespace = f"cuvr{self.lab_id}br"
+            probe = _run("ip", "netns", "add", self.bridge_namespace, check=False)
+            if "exists" not in probe.stderr:
+                break
+            self.lab_id = (self.lab_id - FIRST_LAB_ID + 1) % LAB_IDS + FIRST_LAB_ID
         if probe.returncode != 0:
+            self.bridge_namespace = ""
             raise NetLabUnavailable(f"ip netns add failed: {probe.stderr.strip()}")
         try:
             self._build()
