@@ -80,7 +80,7 @@ def _print_summary(
     portals = int((world.walls["back"] != NO_INDEX).sum())
     doorways = sum(name.startswith("door") for name in world.room_names)
     print(
-        f"{output}: {len(result.walls)} walls found ({result.thickness:.2f} m thick), "
+        f"{output}: {len(result.walls)} walls found (median {result.thickness:.2f} m thick), "
         f"{len(world.rooms) - doorways} rooms, {doorways} doorways, {len(world.walls)} world "
         f"walls ({portals} portals); preview {preview}"
     )
