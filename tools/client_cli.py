@@ -73,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--contact-sheet", type=Path, help="PNG of views with people, and map")
     parser.add_argument("--spawn", type=int, default=0, help="which spawn point to start at")
     parser.add_argument("--radius", type=float, default=12.0, help="visibility radius (m)")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=32,
+        metavar="N",
+        help="decode the video of at most N participants in range (best ranked)",
+    )
     parser.add_argument("--size", default="640x480", help="3D view size WxH")
     parser.add_argument("--mcast-if", default="127.0.0.1", help="multicast interface address")
     return parser  # fmt: skip
@@ -128,9 +135,11 @@ def _config(args: argparse.Namespace) -> SessionConfig:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ValueError(f"--size {args.size!r} is not WIDTHxHEIGHT") from None
+    if args.budget < 0 or args.radius <= 0:
+        raise ValueError("--budget must be 0 or more and --radius positive")
     return SessionConfig(args.server, args.world, args.name, width, height,
-                         Reach(args.radius, args.radius * 4 / 3), interface=args.mcast_if,
-                         spawn=args.spawn)  # fmt: skip
+                         Reach(args.radius, args.radius * 4 / 3), args.budget,
+                         interface=args.mcast_if, spawn=args.spawn)  # fmt: skip
 
 
 def _run_headless(args: argparse.Namespace, session: Session) -> None:
