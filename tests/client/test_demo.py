@@ -3,6 +3,7 @@ and contact sheet; Ctrl-C ends it cleanly; neither leaves a process behind."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -55,6 +56,10 @@ def test_a_short_headless_tour_leaves_its_outputs(tmp_path: Path) -> None:
     assert frames > 30
     for bot in ("ada", "bob", "cleo"):
         assert f"{bot}:" in output, f"where {bot} is, is not printed"
+    events = [json.loads(line) for line in (folder / "tour.jsonl").read_text().splitlines()]
+    named = {e["name"] for e in events if e["kind"] == "participant-named"}
+    assert named == {"ada", "bob", "cleo"}, "the events name everyone seen"
+    assert {e["kind"] for e in events} >= {"joined-group", "participant-seen", "chat-sent"}
     assert not _left_behind(folder)
 
 
