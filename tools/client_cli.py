@@ -38,7 +38,11 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="cuvr-client", description="Join a cuvr world: walk, see, hear, chat, hop rooms."
+        prog="cuvr-client",
+        description="Join a cuvr world: walk, see, hear, chat, hop rooms.",
+        epilog="In the window: arrows or W/S walk and A/D turn (or hold the on-screen arrows), "
+        "Q/E step sideways, Enter types a chat line, F3 shows frame rate and network, "
+        "Esc quits. The window resizes.",
     )
     parser.add_argument("--server", required=True, help="scene server URL, http://HOST:PORT")
     parser.add_argument("--world", required=True, help="world id on that server")
