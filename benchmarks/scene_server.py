@@ -4,9 +4,11 @@
 
 1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
    in-app throttled link (`--throttle` paces every stream frame and HTTP body):
-   - progressive: the WebSocket stream, until the complete view has arrived: the geometry and
-     exhibits of every room visible from the spawn, and each of their textures at every level
-     from the coarsest to the finest the renderer samples at that room's distance;
+   - progressive: the WebSocket stream, until the complete view has arrived, measured two
+     ways (see CompleteView): `view`, the frame client.render draws facing the spawn's way
+     (exactly the texture levels it samples, found by inverting each level's texels and
+     re-rendering), and `panorama`, facing anywhere (every visible room's textures down to
+     the level its distance needs);
    - plain: the manifest, then `world.usdc` and every texture's full-size level, one by one.
    The floor is the complete view's bytes over the link rate.
 2. N stream clients on loopback (a small world, every client fully loaded): time from an
@@ -43,19 +45,19 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from client.render.kernels import mip_level  # noqa: E402
-from client.render.renderer import TEXELS_PER_METRE  # noqa: E402
+from client.render.renderer import TEXELS_PER_METRE, Renderer, camera_in_room  # noqa: E402
 from protocol import scene  # noqa: E402
 from protocol.edit_batch import encode_batch  # noqa: E402
-from scene_server.schedule import visible_rooms  # noqa: E402
+from scene_server.schedule import view_angles, visible_rooms  # noqa: E402
 from worlds.builder import RoomSpec, build_world, spawn  # noqa: E402
 from worlds.compiled import compile_world  # noqa: E402
-from worlds.usd_store import load_world, save_world  # noqa: E402
+from worlds.usd_store import load_textures, load_world, save_world  # noqa: E402
 
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 TOKEN = "bench-token"
 GET_CONCURRENCY = 32
 GET_SECONDS = 5.0
-VIEW_WIDTH, VIEW_FOV_DEGREES = 640, 90.0  # the client's default window, and its field of view
+VIEW_WIDTH, VIEW_HEIGHT, VIEW_FOV_DEGREES = 640, 480, 90.0  # the client's window and view
 
 
 def free_port() -> int:
@@ -130,36 +132,106 @@ def needed_level(distance: float) -> int:
     return int(mip_level(0, 64, footprint))
 
 
-def visible_set(manifest: scene.Manifest, world_path: Path) -> tuple[set[str], int]:
-    """Chunk ids (and bytes) of the complete view from the first spawn: the world chunk, and
-    for every room visible from it (in any direction) its geometry, exhibits and each of its
-    textures from the coarsest level to the finest the renderer samples at that room's
-    distance (the nearest point of its bounding box)."""
-    spawn_point = manifest.spawns[0]
-    compiled = compile_world(load_world(world_path))
-    refs = {c.id: c for c in manifest.chunks}
-    coarsest: dict[str, int] = {}
-    for ref in manifest.chunks:
-        if ref.kind == scene.ChunkKind.TEXTURE_MIP:
-            coarsest[ref.name] = max(coarsest.get(ref.name, 0), ref.level)
-    ids = {c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD}
-    for room in visible_rooms(compiled, spawn_point.x, spawn_point.y):
-        xmin, ymin, xmax, ymax = compiled.room_bounds[room]
-        gap_x = max(xmin - spawn_point.x, spawn_point.x - xmax, 0.0)
-        gap_y = max(ymin - spawn_point.y, spawn_point.y - ymax, 0.0)
-        finest = needed_level(math.hypot(gap_x, gap_y))
-        for chunk_id in manifest.rooms[room].chunks:
-            ref = refs[chunk_id]
-            if ref.kind != scene.ChunkKind.TEXTURE_MIP or ref.level >= min(
-                finest, coarsest[ref.name]
-            ):
-                ids.add(chunk_id)
-    return ids, sum(refs[i].size for i in ids)
+class CompleteView:
+    """What a client needs for its first complete view from a spawn point, two ways:
+    `panorama`, facing anywhere (every room visible from the spot, each texture down to the
+    finest level the renderer samples at that room's distance), and `view`, the frame the
+    renderer draws facing the spawn's way (the geometry and exhibits of the rooms its columns'
+    rays reach, and exactly the texture levels the frame samples: those whose inverted texels
+    change it)."""
+
+    def __init__(self, manifest: scene.Manifest, world_path: Path) -> None:
+        self.manifest = manifest
+        self.spawn = manifest.spawns[0]
+        world = load_world(world_path)
+        self.compiled = compile_world(world, load_textures(world, world_path))
+        self.rooms = visible_rooms(self.compiled, self.spawn.x, self.spawn.y)
+        columns = view_angles(self.spawn.yaw, math.radians(VIEW_FOV_DEGREES) / 2, VIEW_WIDTH)
+        self.framed = visible_rooms(self.compiled, self.spawn.x, self.spawn.y, columns)
+        self.refs = {c.id: c for c in manifest.chunks}
+        self.levels = {
+            (c.name, c.level): c.id
+            for c in manifest.chunks
+            if c.kind == scene.ChunkKind.TEXTURE_MIP
+        }
+
+    def size(self, ids: set[str]) -> int:
+        return sum(self.refs[i].size for i in ids)
+
+    def _base(self, rooms: set[int]) -> set[str]:
+        ids = {c.id for c in self.manifest.chunks if c.kind == scene.ChunkKind.WORLD}
+        for room in rooms:
+            ids.update(c for c in self.manifest.rooms[room].chunks if not self._texture(c))
+        return ids
+
+    def _texture(self, chunk_id: str) -> bool:
+        return self.refs[chunk_id].kind == scene.ChunkKind.TEXTURE_MIP
+
+    def panorama(self) -> set[str]:
+        ids = self._base(self.rooms)
+        coarsest = dict.fromkeys(self.compiled.world.texture_names, 0)
+        for name, level in self.levels:
+            coarsest[name] = max(coarsest[name], level)
+        for room in self.rooms:
+            xmin, ymin, xmax, ymax = self.compiled.room_bounds[room]
+            gap_x = max(xmin - self.spawn.x, self.spawn.x - xmax, 0.0)
+            gap_y = max(ymin - self.spawn.y, self.spawn.y - ymax, 0.0)
+            finest = needed_level(math.hypot(gap_x, gap_y))
+            for chunk_id in filter(self._texture, self.manifest.rooms[room].chunks):
+                ref = self.refs[chunk_id]
+                if ref.level >= min(finest, coarsest[ref.name]):
+                    ids.add(chunk_id)
+        return ids
+
+    def view(self) -> set[str]:
+        names = self.compiled.world.texture_names
+        sampled = sampled_levels(self.compiled, self.spawn.x, self.spawn.y, self.spawn.yaw)
+        return self._base(self.framed) | {self.levels[names[t], level] for t, level in sampled}
 
 
-async def progressive_view(url: str, world: str, pose: scene.PoseUpdate, wanted: set[str]):
+def sampled_levels(compiled, x: float, y: float, yaw: float) -> set[tuple[int, int]]:
+    """(texture, level) pairs the renderer samples for the view from (x, y) facing `yaw`."""
+    renderer = Renderer(VIEW_WIDTH, VIEW_HEIGHT)
+    camera = camera_in_room(compiled, x, y, yaw)
+    texels = renderer.tables_for(compiled).atlas[0]
+    rows = compiled.mips.levels
+
+    def frame() -> np.ndarray:
+        out = np.zeros((VIEW_HEIGHT, VIEW_WIDTH, 3), np.uint8)
+        renderer.render(compiled, camera, out=out)
+        return out
+
+    reference = frame()
+
+    def changes(levels: range) -> bool:
+        spans = [slice(int(rows["offset"][r]), int(rows["offset"][r] + rows["width"][r]
+                 * rows["height"][r])) for r in levels]  # fmt: skip
+        saved = [texels[span].copy() for span in spans]
+        for span in spans:
+            texels[span] = 255 - texels[span]
+        changed = not np.array_equal(frame(), reference)
+        for span, values in zip(spans, saved, strict=True):
+            texels[span] = values
+        return changed
+
+    found = set()
+    for texture, (first, count) in enumerate(
+        zip(compiled.mips.first_level, compiled.mips.level_count, strict=True)
+    ):
+        if changes(range(first, first + count)):
+            found.update(
+                (texture, lv) for lv in range(count) if changes(range(first + lv, first + lv + 1))
+            )
+    return found
+
+
+async def progressive_view(
+    url: str, world: str, pose: scene.PoseUpdate, wanted: dict[str, set[str]]
+) -> dict[str, tuple[float, int]]:
+    """Per wanted set: when the stream had delivered all of it, and the bytes it had sent."""
     start = time.perf_counter()
-    missing = set(wanted)
+    missing = {name: set(ids) for name, ids in wanted.items()}
+    complete: dict[str, tuple[float, int]] = {}
     received = 0
     stream = f"{url}/worlds/{world}/stream"
     async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
@@ -167,11 +239,15 @@ async def progressive_view(url: str, world: str, pose: scene.PoseUpdate, wanted:
         await ws.send_str(scene.encode_text_frame(pose))
         async for message in ws:
             frame = scene.decode_server_frame(message.data)
-            if isinstance(frame, scene.Chunk):
-                received += frame.ref.size
-                missing.discard(frame.ref.id)
-                if not missing:
-                    return time.perf_counter() - start, received
+            if not isinstance(frame, scene.Chunk):
+                continue
+            received += frame.ref.size
+            for name, ids in missing.items():
+                ids.discard(frame.ref.id)
+                if not ids and name not in complete:
+                    complete[name] = (time.perf_counter() - start, received)
+            if len(complete) == len(wanted):
+                return complete
     raise RuntimeError("stream ended before the view was complete")
 
 
@@ -195,25 +271,32 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
         with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
             manifest = scene.decode_manifest(reply.read())
         urllib.request.urlopen(f"{url}/worlds/map12/world.usdc").read()  # build the file once
-        wanted, floor_bytes = visible_set(manifest, worlds / "map12.usdc")
+        complete = CompleteView(manifest, worlds / "map12.usdc")
+        wanted = {"view": complete.view(), "panorama": complete.panorama()}
         s = manifest.spawns[0]
         pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(VIEW_FOV_DEGREES), s.room)
-        progressive, plain = [], []
+        streams, plain = [], []
         for _ in range(rounds):
-            progressive.append(asyncio.run(progressive_view(url, "map12", pose, wanted)))
+            streams.append(asyncio.run(progressive_view(url, "map12", pose, wanted)))
             plain.append(asyncio.run(plain_view(url, "map12")))
     finally:
         stop(process)
-    floor = floor_bytes / rate
-    (fast, fast_bytes), (slow, slow_bytes) = (_median(times) for times in (progressive, plain))
+    slow, slow_bytes = _median(plain)
     total = sum(c.size for c in manifest.chunks)
     print(f"MAP12 at {rate / 1e6:.2f} MB/s: {len(manifest.rooms)} rooms, {len(manifest.chunks)} "
-          f"chunks ({total / 1e6:.2f} MB); visible from the spawn {len(wanted)} chunks, "
-          f"{floor_bytes / 1e6:.2f} MB; floor {floor:.2f} s; medians of {rounds}")  # fmt: skip
-    print(f"  progressive first complete view {fast:.2f} s ({fast_bytes / 1e6:.2f} MB)")
+          f"chunks ({total / 1e6:.2f} MB), {len(complete.rooms)} rooms visible from the first "
+          f"spawn; medians of {rounds}")  # fmt: skip
     print(f"  plain download (usdc + full-size textures) {slow:.2f} s ({slow_bytes / 1e6:.2f} MB;"
           f" its bytes alone at the link rate take {slow_bytes / rate:.2f} s)")  # fmt: skip
-    return {"progressive": fast, "plain": slow, "floor": floor, "plain_bytes": slow_bytes / rate}
+    result = {"plain": slow, "plain_bytes": slow_bytes / rate}
+    for name, ids in wanted.items():
+        fast, fast_bytes = _median([run[name] for run in streams])
+        floor = complete.size(ids) / rate
+        print(f"  {name}: {len(ids)} chunks, {complete.size(ids) / 1e6:.2f} MB, floor {floor:.2f}"
+              f" s; progressive complete at {fast:.2f} s ({fast_bytes / 1e6:.2f} MB sent): "
+              f"{fast / slow:.3f} of plain, {fast / floor:.2f} of the floor")  # fmt: skip
+        result[name], result[f"{name}_floor"] = fast, floor
+    return result
 
 
 def _median(samples: list[tuple[float, int]]) -> tuple[float, int]:
@@ -403,12 +486,13 @@ def main() -> None:
         finally:
             stop(process)
         gets = chunk_gets(folder, doom, args.rounds)
-    ratio = view["progressive"] / view["plain"]
+    ratio = view["view"] / view["plain"]
     print(
-        f"summary: first view progressive/plain {ratio:.3f} "
-        f"(target <= 0.2: {'met' if ratio <= 0.2 else 'NOT met'}; against the plain bytes "
-        f"alone {view['progressive'] / view['plain_bytes']:.3f}), "
-        f"progressive/floor {view['progressive'] / view['floor']:.2f}; "
+        f"summary: first complete view progressive/plain {ratio:.3f} (target <= 0.2: "
+        f"{'met' if ratio <= 0.2 else 'NOT met'}), against the plain bytes alone "
+        f"{view['view'] / view['plain_bytes']:.3f}, progressive/floor "
+        f"{view['view'] / view['view_floor']:.2f}; panorama {view['panorama'] / view['plain']:.3f}"
+        f" of plain, {view['panorama'] / view['panorama_floor']:.2f} of its floor; "
         f"{args.clients} streams fan-out p50 {fan['p50']:.1f} ms p99 {fan['p99']:.1f} ms, "
         f"{fan['per_client'] / 1024:.0f} KiB/client; chunk GETs ours/nginx "
         f"{gets['ours'] / gets['nginx']:.2f}"

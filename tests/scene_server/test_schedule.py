@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from client.render.kernels import mip_level
 from client.render.renderer import TEXELS_PER_METRE
 from scene_server.schedule import COARSE_SIDE, ViewPose, schedule, visible_rooms
-from worlds.builder import RoomSpec, build_world
+from worlds.builder import RoomSpec, WallOverride, build_world
 from worlds.chunks import ROOM, TEXTURE_MIP, WORLD, pack_world
 from worlds.compiled import compile_world
 
@@ -147,3 +147,22 @@ def test_the_view_ahead_is_complete_before_the_rooms_behind_begin():
     # East is 2 m off, so every level of its textures shows; none of west's comes first.
     ahead = [order.index(c) for t in packed.room_textures[east] for c in packed.texture_levels[t]]
     assert max(ahead) < order.index(packed.rooms[west])
+
+
+def test_detail_behind_the_viewer_waits_for_the_view_ahead():
+    # From the middle of "here" facing +x: "ahead" through the portal; the wall at the
+    # viewer's back has a texture of its own, seen only after turning round.
+    rooms = [RoomSpec("here", [(4, 0), (8, 0), (8, 4), (4, 4)]),
+             RoomSpec("ahead", [(8, 0), (12, 0), (12, 4), (8, 4)], wall_tex="ahead_wall",
+                      floor_tex="ahead_floor", ceiling_tex="ahead_ceiling")]  # fmt: skip
+    world = build_world(rooms, overrides=[WallOverride((4.0, 2.0), texture="behind")])
+    rng = np.random.default_rng(7)
+    images = {n: rng.integers(0, 256, (64, 64, 3), np.uint8) for n in world.texture_names}
+    compiled = compile_world(world, images)
+    packed = pack_world(compiled)
+    order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
+    ahead = world.room_names.index("ahead")
+    view = [order.index(c) for t in packed.room_textures[ahead] for c in packed.texture_levels[t]]
+    behind = [order.index(c) for c in packed.texture_levels[world.texture_index("behind")]
+              if max(packed.chunks[c].width, packed.chunks[c].height) > COARSE_SIDE]  # fmt: skip
+    assert behind and max(view) < min(behind)
