@@ -5,9 +5,12 @@
 Frames are timed along a fixed camera path per world (a full turn at the first player
 start, then seeded random poses in rooms): per frame size, every configuration's pose i is
 timed back to back, best of three, so that the machine's load falls on all alike; medians
-over the path. Peers: Embree (trimesh) casting one primary ray per pixel of the same view,
-`np.copyto` of a frame, Chocolate Doom's `-timedemo demo1` under Xvfb. One thread, and two
-(numba prange over columns).
+over the path. Times are the CPU time of the thread doing the work (of the process, for
+Embree), since the two cores are shared with other jobs; one and two threads compared
+against each other are wall time.
+Peers: Embree (trimesh) casting one primary ray per pixel of the same view, `np.copyto` of a
+frame, Chocolate Doom's `-timedemo demo1` under Xvfb (its own wall-clock figure). One thread,
+and two (numba prange over columns).
 """
 
 from __future__ import annotations
@@ -88,6 +91,10 @@ class Variant:
     sprites_for: Callable[[Camera], list[Sprite]] | None = None
     painter: bool = False
     interlace_phase: int = -1
+    wall_clock: bool = False  # else the rendering thread's CPU time (preemption not counted)
+
+    def clock(self) -> Callable[[], float]:
+        return time.perf_counter if self.wall_clock else time.thread_time
 
 
 def interleaved_ms(variants: dict[str, Variant], passes: int = 3) -> dict[str, float]:
@@ -106,10 +113,11 @@ def interleaved_ms(variants: dict[str, Variant], passes: int = 3) -> dict[str, f
         for _ in range(passes):
             for name, v in variants.items():
                 camera, sprites = poses[name]
-                start = time.perf_counter()
+                clock = v.clock()
+                start = clock()
                 v.renderer.render(v.world, camera, sprites, out=outs[name], painter=v.painter,
                                   interlace_phase=v.interlace_phase)  # fmt: skip
-                best[name][i] = min(best[name][i], time.perf_counter() - start)
+                best[name][i] = min(best[name][i], clock() - start)
     return {name: float(np.median(seconds) * 1000) for name, seconds in best.items()}
 
 
@@ -157,9 +165,9 @@ def embree_frame_seconds(compiled: CompiledWorld, camera: Camera, width: int, he
     caster.intersects_first(origins[:10], directions[:10])  # build the BVH outside the timing
     times = []
     for _ in range(3):
-        start = time.perf_counter()
+        start = time.process_time()  # all of Embree's threads, if it uses several
         hits = caster.intersects_first(origins, directions)
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     return min(times), float(np.mean(hits >= 0)), len(triangles)
 
 
@@ -209,9 +217,9 @@ def copy_ms(width: int, height: int) -> float:
     target = np.empty_like(frame)
     copies = []
     for _ in range(200):
-        start = time.perf_counter()
+        start = time.thread_time()
         np.copyto(target, frame)
-        copies.append(time.perf_counter() - start)
+        copies.append(time.thread_time() - start)
     return float(np.median(copies) * 1000)
 
 
@@ -254,7 +262,8 @@ def measure_size(worlds, paths, width: int, height: int) -> SizeFigures:
         "interlaced": along("MAP01", interlace_phase=0),
     })  # fmt: skip
     # Apart from the rest: OpenMP's idle workers spin for a while after each parallel frame.
-    threads = interleaved_ms({"one": along("MAP01"), "two": along("MAP01", threads=2)})
+    threads = interleaved_ms({"one": along("MAP01", wall_clock=True),
+                              "two": along("MAP01", threads=2, wall_clock=True)})  # fmt: skip
     same_view = Variant(Renderer(width, height), worlds["MAP01"], [start] * 5)
     return SizeFigures(width, height, embree=embree_s * 1000,
                        ours_same_view=interleaved_ms({"ours": same_view})["ours"],
