@@ -76,7 +76,7 @@ def healthy(url: str, timeout: float = 60.0) -> dict:
     while time.monotonic() < deadline:
         try:
             _get(f"{url}/healthz", 1.0)
-            return {"healthy": True}
+            return {"healthy": True, "at": time.monotonic()}
         except OSError:
             time.sleep(0.1)
     return {"healthy": False}

@@ -91,7 +91,9 @@ def test_server_crash_during_an_edit_burst(trial):
         departures = [e for e in client.kinds("participant-left") if e["time"] < edits_done]
         assert not departures, f"{client.name} lost people while the server was down"
         print(f"{client.name}: noticed the loss after {lost[0] - killed:.2f} s, reconnected "
-              f"{back[-1] - relaunched:.2f} s after the relaunch, at version {served['version']} "
+              f"{back[-1] - relaunched:.2f} s after the relaunch "
+              f"({back[-1] - trial.server_answered:+.2f} s after it answered), at version "
+              f"{served['version']} "
               f"{converged - edits_done:+.2f} s after the last acknowledgement; "
               f"{decoded_while_down} frames decoded while the server was down")  # fmt: skip
     print(

@@ -87,6 +87,7 @@ class Trial:
     folder: Path
     started: list[subprocess.Popen] = field(default_factory=list)
     server_process: subprocess.Popen | None = None
+    server_answered: float = 0.0  # when the server last started answering /healthz
 
     @property
     def server_host(self):
@@ -117,7 +118,9 @@ class Trial:
                    "--mcast-if", self.server_host.address, "--mcast-range", lab_range,
                    "--token", f"{EDITOR}:editor"]  # fmt: skip
         self.server_process = self._popen(self.server_host, command, self.folder / "server.log")
-        assert self.agent(self.server_host, "healthy", self.url)["healthy"], self.server_log()
+        health = self.agent(self.server_host, "healthy", self.url)
+        assert health["healthy"], self.server_log()
+        self.server_answered = health["at"]
         return self.server_process
 
     def server_log(self) -> str:
