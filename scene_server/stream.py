@@ -79,15 +79,17 @@ def view_pose(pose: scene.PoseUpdate) -> ViewPose:
     return ViewPose(x, y, math.cos(yaw), math.sin(yaw), pose.fov / 2)
 
 
-def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
+async def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
     """Every chunk of `state` in the order `pose` wants them; a client's own order is this
-    less what it holds (the scheduler's contract), so thousands of clients share the work."""
-    order = state.orders.get(pose)
-    if order is None:
+    less what it holds (the scheduler's contract), so thousands of clients share the work.
+    It is worked out once per pose, in a thread, so streams keep sending meanwhile."""
+    pending = state.orders.get(pose)
+    if pending is None:
         if len(state.orders) >= ORDERS_PER_STATE:
             del state.orders[next(iter(state.orders))]  # the oldest pose
-        order = state.orders[pose] = tuple(schedule(pose, state.compiled, state.packed))
-    return order
+        work = asyncio.to_thread(lambda: tuple(schedule(pose, state.compiled, state.packed)))
+        pending = state.orders[pose] = asyncio.ensure_future(work)
+    return await pending
 
 
 def chunk_frame(state: WorldState, chunk_id: str) -> bytes:
@@ -156,7 +158,7 @@ class StreamSession:
             self.moved.clear()
             await asyncio.sleep(0)  # let every other stream send its pending update first
             state = self.hosted.state
-            for chunk_id in full_order(state, self.pose):
+            for chunk_id in await full_order(state, self.pose):
                 if chunk_id in self.have:
                     continue
                 await self._send_chunk(state, chunk_id)
