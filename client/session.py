@@ -499,8 +499,10 @@ class Session:
         return NO_INDEX
 
     def _choose_decoded(self, now: float) -> None:
-        posed = [p for p in self.table.participants.values() if p.remote_pose is not None]
-        chosen: set[int] = {p.ssrc for p in self.table.participants.values() if not p.has_pose}
+        people = self.table.participants.values()
+        # Lurkers send no video: the budget is spent only on those who do.
+        posed = [p for p in people if p.remote_pose is not None and p.remote_pose.pose.has_video]
+        chosen: set[int] = {p.ssrc for p in people if not p.has_pose}
         if posed:
             xy = np.array([p.position(now)[:2] for p in posed])
             facing = np.array([p.remote_pose.pose.facing[:2] for p in posed])
@@ -550,11 +552,14 @@ class Session:
                 if anchor is not None and who.frame is not None:
                     riders.setdefault(anchor, []).append(who)
                 continue
-            if decoded is not None and who.ssrc not in decoded:
+            has_video = who.remote_pose.pose.has_video
+            if has_video and decoded is not None and who.ssrc not in decoded:
                 continue
             x, y, z = who.position(now)
+            if not has_video and math.hypot(x - self.x, y - self.y) > self.config.reach.outer:
+                continue  # a lurker out of sight, as pruned video would be
             nx, ny, _ = who.remote_pose.pose.facing
-            frame = who.frame if who.remote_pose.pose.has_video else None
+            frame = who.frame if has_video else None
             out.append(Sprite(x, y, z - PLANE_BELOW_EYE, PLANE_WIDTH, PLANE_HEIGHT,
                               math.atan2(ny, nx), frame, who.segmented))  # fmt: skip
         for anchor, people in riders.items():

@@ -42,9 +42,14 @@ def _in_process(url: str, world: str, name: str = "bob") -> Session:
 
 
 def _run_until(session: Session, done, timeout: float) -> bool:
+    return _step_all([session], timeout, done)
+
+
+def _step_all(sessions: list[Session], timeout: float, done=lambda: False) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        session.step(time.monotonic())
+        for session in sessions:
+            session.step(time.monotonic())
         if done():
             return True
         time.sleep(0.01)
@@ -158,6 +163,43 @@ def test_a_lurker_shows_the_default_bitmap(server, client) -> None:
         assert np.any(seen != empty) and np.array_equal(seen, expected)
     finally:
         bob.close(time.monotonic())
+
+
+def _frames_decoded(session: Session) -> dict[str, int]:
+    return {p.name: p.frame_serial for p in session.table.participants.values()}
+
+
+def test_video_is_decoded_within_the_radius_and_the_budget_only(server, client) -> None:
+    """bob (budget 1) and bea (budget 8) stand at (3, 3), visibility radius 12 m (outer 16)."""
+    sessions = [Session(SessionConfig(server.url, "budget", name, 160, 120, decode_budget=n))
+                for name, n in (("bob", 1), ("bea", 8))]  # fmt: skip
+    for session in sessions:
+        session.connect(time.monotonic)
+    try:
+        _step_all(sessions, 0.2)
+        places = {"ada": (5, 3), "cleo": (8, 4), "dan": (28, 3)}  # dan: 25 m away, in east
+        for seed, (name, place) in enumerate(places.items(), start=1):
+            client(server.url, "budget", name, [{"goto": list(place)}, {"wait": 30}], "--spawn",
+                   "1", "--synthetic", str(seed), "--no-audio")  # fmt: skip
+
+        def placed(session: Session) -> bool:
+            now = time.monotonic()
+            where = {p.name: p.position(now)[:2] for p in session.table.participants.values()}
+            return set(places) <= set(where) and all(  # bob and bea see each other too
+                math.dist(where[n], places[n]) < 0.35 for n in places
+            )
+
+        assert _step_all(sessions, 40, lambda: all(map(placed, sessions))), "not arrived"
+        # While they walked the ranking changed; standing, it holds.
+        before = [_frames_decoded(session) for session in sessions]
+        _step_all(sessions, 2.0)  # 20 frames sent by each
+        bob, bea = ({name: count - was[name] for name, count in _frames_decoded(session).items()}
+                    for session, was in zip(sessions, before, strict=True))  # fmt: skip
+        assert bob["ada"] >= 5 and bob["cleo"] == bob["dan"] == 0, bob  # the best-ranked only
+        assert bea["ada"] >= 5 and bea["cleo"] >= 5 and bea["dan"] == 0, bea  # pruned: dan
+    finally:
+        for session in sessions:
+            session.close(time.monotonic())
 
 
 def test_voice_is_panned_to_the_side_the_speaker_stands(server, client, tmp_path) -> None:
