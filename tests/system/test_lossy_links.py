@@ -11,6 +11,7 @@ concealed and reported.
 
 from __future__ import annotations
 
+import math
 import time
 
 import pytest
@@ -75,7 +76,8 @@ def test_lossy_links(trial):
         hit = [t for t in broken if t > lossy_from] or whole[0] > lossy_from
         assert hit, f"{name}'s picture of anne came through the loss whole: no loss applied?"
         assert not [t for t in broken if t > lossless_from + SLACK_S], f"{name}: loss after stop"
-        recovered = min(t for t in whole if t > max(broken, default=0)) - lossless_from
+        last_broken = max(broken, default=0.0)
+        recovered = min((t for t in whole if t > last_broken), default=math.inf) - lossless_from
         assert recovered <= REFRESH_S + SLACK_S, f"{name}: whole {recovered:.2f} s after the loss"
         under = [e["stats"] for e in client.kinds("stats")
                  if lossy_from <= e["time"] <= lossless_from]  # fmt: skip
