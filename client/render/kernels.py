@@ -129,15 +129,15 @@ def draw_wall_span(out, c, y0, y1, step, phase, tex, s, v_at_row0, dv, footprint
 def draw_video_span(out, c, y0, y1, step, phase, frame, s_fraction, v_at_row0, dv, shade,
                     video, grey, lut):  # fmt: skip
     """A 4-bit video frame stretched over a span: u = s_fraction of its width, v in frame
-    heights; transparent value 0 is drawn (a window has no cut-out)."""
+    heights; transparent value 0 is drawn (a window has no cut-out). Frames are stored
+    column-major, so a span reads one contiguous frame column."""
     buffer, frame_offset, frame_width, frame_height = video
     w = frame_width[frame]
     h = frame_height[frame]
-    offset = frame_offset[frame]
-    column = min(max(int(s_fraction * w), 0), w - 1)
+    column = frame_offset[frame] + min(max(int(s_fraction * w), 0), w - 1) * h
     for yy in range(first_row(y0, phase), y1, step):
         row = min(max(int((v_at_row0 + yy * dv) * h), 0), h - 1)
-        value = lut[shade, grey[buffer[offset + row * w + column]]]
+        value = lut[shade, grey[buffer[column + row]]]
         out[c, yy, 0] = value
         out[c, yy, 1] = value
         out[c, yy, 2] = value
@@ -217,12 +217,12 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
     if kind[j] == 0:
         w = frame_width[r]
         h = frame_height[r]
-        base = frame_offset[r] + min(max(int(s_fraction * w), 0), w - 1)
+        column = frame_offset[r] + min(max(int(s_fraction * w), 0), w - 1) * h
         v = (v_at_row0 + y * dv) * h
         dv_rows = dv * h * step
         transparent = seg[j] != 0
         for yy in range(y, y1, step):
-            value = buffer[base + min(max(int(v), 0), h - 1) * w]
+            value = buffer[column + min(max(int(v), 0), h - 1)]
             v += dv_rows
             if value == 0 and transparent:
                 continue

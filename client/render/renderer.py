@@ -168,11 +168,12 @@ class Renderer:
             if frame is None:
                 table[:, row] = (-1, 0, 0)
                 continue
-            if frame.ndim != 2 or frame.dtype != np.uint8:
-                raise ValueError(f"video frames must be 2-D uint8 4-bit values, got "
+            if frame.ndim != 2 or frame.dtype != np.uint8 or frame.size == 0:
+                raise ValueError(f"video frames must be non-empty 2-D uint8 4-bit values, got "
                                  f"{frame.shape} {frame.dtype}")  # fmt: skip
             h, w = frame.shape
-            buffer[offset : offset + frame.size] = frame.reshape(-1)
+            # Column-major: the kernels read a frame one column per screen column.
+            cv2.transpose(frame, buffer[offset : offset + frame.size].reshape(w, h))
             table[:, row] = (offset, w, h)
             offset += frame.size
         return (buffer, table[0], table[1], table[2]), refs

@@ -139,14 +139,18 @@ def test_render_function_draws_into_the_callers_frame(builder_worlds):
         render(compiled, camera)
 
 
-def test_bad_output_buffer_is_refused(builder_worlds):
+def test_bad_output_buffer_and_video_frames_are_refused(builder_worlds, window_world):
     renderer = Renderer(W, H)
     with pytest.raises(ValueError, match="uint8"):
         renderer.render(builder_worlds["stepped"], Camera(2, 2, 1.6, 0), out=np.zeros((H, W, 3)))
-    with pytest.raises(ValueError, match="video frames"):
-        renderer.render(builder_worlds["stepped"], Camera(2, 2, 1.6, 0),
-                        [Sprite(4, 2, 0, 1, 1, 0, np.zeros((4, 4, 3), np.uint8))],
-                        out=np.zeros((H, W, 3), np.uint8))  # fmt: skip
+    for bad in (np.zeros((4, 4, 3), np.uint8), np.zeros((0, 160), np.uint8)):
+        with pytest.raises(ValueError, match="video frames"):
+            renderer.render(builder_worlds["stepped"], Camera(2, 2, 1.6, 0),
+                            [Sprite(4, 2, 0, 1, 1, 0, bad)],
+                            out=np.zeros((H, W, 3), np.uint8))  # fmt: skip
+        with pytest.raises(ValueError, match="video frames"):
+            renderer.render(window_world, Camera(1, 3, 1.6, 0), sources={"camera:lobby": bad},
+                            out=np.zeros((H, W, 3), np.uint8))  # fmt: skip
 
 
 def test_outside_the_world_draws_black(builder_worlds):
