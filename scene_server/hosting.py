@@ -21,13 +21,13 @@ from worlds.model import World
 @dataclass(frozen=True, eq=False)
 class WorldState:
     """One version of a world. The caches hold what streams derive from it (chunk orders by
-    pose, encoded chunk frames), so they go when the version does."""
+    pose, as futures, and encoded chunk frames), so they go when the version does."""
 
     world: World
     compiled: CompiledWorld
     packed: PackedWorld
     version: int
-    orders: dict = field(default_factory=dict, repr=False)
+    orders: dict[object, asyncio.Future] = field(default_factory=dict, repr=False)
     frames: dict[str, bytes] = field(default_factory=dict, repr=False)
 
 
