@@ -50,6 +50,7 @@ FORMATS = (".glb", ".gltf", ".obj", ".stl", ".ply")
 DOOR_HEIGHT = 1.0  # metres above a storey's floor: doorways are open here
 CLOSED_HEIGHT = 2.3  # metres above a storey's floor: doorways are closed here
 GRID = 0.001  # metres
+WELD = 1e-6  # metres: corners of one mesh this close are one
 GAP_TOLERANCE = 0.02  # metres
 MIN_ROOM_AREA = 0.25  # m²
 MIN_DOORWAY_AREA = 0.005  # m²
@@ -169,22 +170,39 @@ def model_of(meshes: Sequence[trimesh.Trimesh], scale: float = 1.0, up: str = "z
         raise WorldError("model", f"unknown up axis {up!r}", "use y or z")
     if not scale > 0:
         raise WorldError("model", f"scale {scale} is not positive", "give metres per model unit")
-    bodies = [body for mesh in meshes for body in _bodies(mesh)]
-    joined = trimesh.util.concatenate(bodies)
-    points = np.asarray(joined.vertices, dtype=float) * scale
+    counts = [len(m.vertices) for m in meshes]
+    points = np.concatenate([np.asarray(m.vertices, dtype=float) for m in meshes]) * scale
+    starts = np.cumsum([0, *counts[:-1]])
+    faces = np.concatenate([np.asarray(m.faces) + s for m, s in zip(meshes, starts, strict=True)])
     if up == "y":  # (x, y, z) y-up -> (x, -z, y) z-up, as glTF to Blender
         points = np.column_stack([points[:, 0], -points[:, 2], points[:, 1]])
-    label = np.repeat(np.arange(len(bodies)), [len(b.faces) for b in bodies])
-    mesh = trimesh.Trimesh(points, joined.faces, process=False)
-    with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's centre of a flat body
-        void = np.array([b.is_watertight and b.volume < 0 for b in bodies])
-    return Model(mesh, label, void)
+    faces = faces[np.isfinite(points[faces]).all(axis=(1, 2))]
+    points, faces = _welded(points, faces, np.repeat(np.arange(len(meshes)), counts))
+    body = trimesh.graph.connected_component_labels(
+        trimesh.graph.face_adjacency(faces), node_count=len(faces)
+    )
+    return Model(trimesh.Trimesh(points, faces, process=False), body, _voids(points, faces, body))
 
 
-def _bodies(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
-    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces)  # welded: texture seams do not split
-    # No repair: trimesh would fill holes silently, and every repair here is reported.
-    return list(mesh.split(only_watertight=False, repair=False)) or [mesh]
+def _welded(points: np.ndarray, faces: np.ndarray, owner: np.ndarray):
+    """Corners at one place within one mesh joined, so texture seams do not split a body;
+    different meshes stay apart. Holes are not filled (trimesh's split would, silently)."""
+    key = np.column_stack([owner, np.round(points / WELD)])
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return points[first], inverse.ravel()[faces]
+
+
+def _voids(points: np.ndarray, faces: np.ndarray, body: np.ndarray) -> np.ndarray:
+    """Per body: closed (every edge in two of its faces) and facing inwards (negative
+    volume), a cavity."""
+    count = int(body.max()) + 1 if len(body) else 0
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    _, edge, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    not_two = uses[edge.ravel()] != 2
+    open_body = np.bincount(np.tile(body, 3), weights=not_two, minlength=count) > 0
+    a, b, c = (points[faces[:, k]] for k in range(3))
+    volume = np.bincount(body, weights=np.einsum("ij,ij->i", a, np.cross(b, c)), minlength=count)
+    return ~open_body & (volume < 0)
 
 
 # ---------------------------------------------------------------------------------------------
