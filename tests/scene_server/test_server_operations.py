@@ -1,4 +1,5 @@
-"""A real scene-server process: metrics, the .usdc download, federation, uploads and limits."""
+"""A real scene-server process: metrics, the .usdc download, federation, uploads, limits, every
+edit kind, and ffmpeg listening to a room through the served SDP."""
 
 from __future__ import annotations
 
@@ -10,15 +11,19 @@ import re
 import signal
 import subprocess
 import sys
+import urllib.request
 
 import aiohttp
 import cv2
 import numpy as np
+import pytest
 from pxr import Sdf
 
 from protocol import scene
 from protocol.edit_batch import encode_batch
+from protocol.sdp import room_from_sdp
 from scene_server.library import single_usdc
+from tests.protocol.test_sdp import SENDER, namespace, sent_samples  # noqa: F401 (a fixture)
 from tests.scene_server.conftest import REPO, free_port, gallery_world
 from tests.scene_server.test_server_process import (
     EDITOR,
@@ -405,3 +410,37 @@ def test_bad_configuration_exits_2_with_one_line(tmp_path):
         lines = result.stderr.strip().splitlines()
         assert result.returncode == 2 and len(lines) == 1, (flags, result.stderr)
         assert lines[0].startswith("cuvr-scene-server: ") and "Traceback" not in result.stderr
+
+
+@pytest.mark.slow
+def test_ffmpeg_listens_to_a_room_through_the_servers_sdp(
+    gallery_dir,
+    server_process,
+    namespace,
+    tmp_path,  # noqa: F811 (the imported fixture)
+):
+    server = server_process(gallery_dir, *_mcast_range())
+    with urllib.request.urlopen(f"{server.url}/worlds/gallery/rooms/1.sdp") as reply:
+        assert reply.headers["Content-Type"] == "application/sdp"
+        description = reply.read()
+    (tmp_path / "room.sdp").write_bytes(description)
+    room = room_from_sdp(description)
+    in_ns = ["ip", "netns", "exec", namespace]
+    talker = [*in_ns, sys.executable, "-c", SENDER, room.group, str(room.port), "8"]
+    sender = subprocess.Popen(talker, cwd=REPO)
+    try:
+        ffmpeg = subprocess.run(
+            [*in_ns, "ffmpeg", "-hide_banner", "-nostdin", "-y", "-protocol_whitelist",
+             "file,udp,rtp", "-i", "room.sdp", "-t", "1", "-f", "s16le", "heard.raw"],
+            cwd=tmp_path, capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+    finally:
+        sender.kill()
+        sender.wait()
+    assert ffmpeg.returncode == 0, ffmpeg.stderr[-2000:]
+    heard = (tmp_path / "heard.raw").read_bytes()
+    assert len(heard) >= 2 * 8000  # a second of 8 kHz mono
+    # What ffmpeg decoded is a stretch of exactly what was sent, from whichever packet it
+    # heard first.
+    at = sent_samples(8 * 50).astype("<i2").tobytes().find(heard)
+    assert at >= 0 and at % 2 == 0
