@@ -11,10 +11,11 @@ manifold3d's boolean difference; portals need none, they are open already. Each 
 is a slab of `thickness` below its floor and its ceiling one above its ceiling, whose inner
 face is the room's earcut triangulation, the same triangles the USD geometry layer holds.
 
-GLB files are turned to glTF's +y up; OBJ, STL and 3MF keep our z up (3MF's own convention).
-Scene layout: one node per room, named as the room's USD prim, holding `wall<W>_<part>`,
-`floor` and `ceiling` meshes; one PBR material per texture, its image in the GLB. Texture
-coordinates are box-mapped in metres at TEXELS_PER_METRE (the renderer's density).
+Scene layout: a root node World over one node per room, named as the room's USD prim,
+holding `wall<W>_<part>`, `floor` and `ceiling` meshes; one PBR material per texture, its
+image in the GLB. Texture coordinates are box-mapped in metres at TEXELS_PER_METRE (the
+renderer's density). In GLB files the root is turned to glTF's +y up; OBJ, STL and 3MF keep
+our z up (3MF's own convention).
 
 What the USD geometry layer and the export share, per room: one solid per wall quad of the
 layer (the solid's room-facing side is that quad, with an opening if cut), and the floor
@@ -40,6 +41,8 @@ from worlds.model import WallFlag, World
 from worlds.usd_store import room_prim_names
 
 FORMATS = (".glb", ".obj", ".stl", ".3mf")
+ROOT = "World"  # the scene node over the rooms, as the USD stage's root prim
+Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
 WALL_THICKNESS = 0.1  # metres
 TEXELS_PER_METRE = 32.0  # as client.render.renderer
 DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
@@ -211,8 +214,9 @@ def export_scene(
     sizes = [images[t.name].shape[1::-1] if t.name in images else (64, 64) for t in world.textures]
     untextured = _material("untextured", None)
     scene = trimesh.Scene()
+    scene.graph.update(frame_from=scene.graph.base_frame, frame_to=ROOT)
     for name in names:
-        scene.graph.update(frame_from=scene.graph.base_frame, frame_to=name)
+        scene.graph.update(frame_from=ROOT, frame_to=name)
     for solid in result.solids:
         known = 0 <= solid.texture < len(materials)
         size = sizes[solid.texture] if known else (64, 64)
@@ -253,16 +257,20 @@ def write_scene(scene: trimesh.Scene, output: Path) -> None:
     elif suffix == ".stl":
         output.write_bytes(trimesh.exchange.stl.export_stl(scene.to_mesh()))
     elif suffix == ".glb":
-        output.write_bytes(y_up(scene).export(file_type="glb"))
+        output.write_bytes(_y_up_glb(scene))
     else:
         output.write_bytes(scene.export(file_type=suffix[1:]))
 
 
-def y_up(scene: trimesh.Scene) -> trimesh.Scene:
-    """The scene turned so that our z-up is glTF's +y up (and our +y its -z)."""
-    turned = scene.copy()
-    turned.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
-    return turned
+def _y_up_glb(scene: trimesh.Scene) -> bytes:
+    """The scene as GLB with its root turned so that our z-up is glTF's +y up (and our +y its
+    -z); turning the one root node keeps every other transform as it is."""
+    base = scene.graph.base_frame
+    scene.graph.update(frame_from=base, frame_to=ROOT, matrix=Y_UP)
+    try:
+        return scene.export(file_type="glb")
+    finally:
+        scene.graph.update(frame_from=base, frame_to=ROOT, matrix=np.eye(4))
 
 
 def load_export(data: bytes, file_type: str) -> trimesh.Scene:

@@ -116,6 +116,10 @@ def test_sample_glb_passes_the_khronos_validator_and_matches_the_usd_layer(sampl
     world = load_world(sample)
     scene = export.load_export(output.read_bytes(), "glb")
     stage = open_stage(sample)
+    # glTF's +y is up: the scene's y extent is the world's heights, slabs included.
+    low, high = world.rooms["floor"].min(), world.rooms["ceiling"].max()
+    np.testing.assert_allclose(scene.bounds[:, 1], [low - THICKNESS, high + THICKNESS], atol=1e-5)
+    assert export.ROOT in scene.graph.nodes
     for room, prim in enumerate(room_prim_names(world.room_names)):
         geometry = stage.GetPrimAtPath(f"/World/Rooms/{prim}/Geometry")
         usd_faces = {
