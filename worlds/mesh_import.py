@@ -32,6 +32,8 @@ than MIN_ROOM_AREA; every drop is a note with where it was (DROPPED lists those 
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import enum
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -79,6 +81,7 @@ class NoteKind(enum.StrEnum):
     NO_CEILING = "no ceiling above a room"
     STOREY_EMPTY = "level without rooms dropped"
     STOREY_OFFSET = "storey laid beside the others"
+    NOT_TRIANGLES = "geometry without triangles (lines, points) dropped"
 
 
 # The kinds of note that say a part of the model was left out.
@@ -91,6 +94,7 @@ DROPPED = frozenset(
         NoteKind.NO_FLOOR,
         NoteKind.TALL_ROOM,
         NoteKind.STOREY_EMPTY,
+        NoteKind.NOT_TRIANGLES,
     }
 )
 
@@ -137,6 +141,7 @@ class Model:
     mesh: trimesh.Trimesh
     body: np.ndarray  # per face
     void: np.ndarray  # per body: a closed shell facing inwards, bounding a cavity
+    skipped: tuple[str, ...] = ()  # what the file held besides triangles (lines, points)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -153,15 +158,19 @@ def load_model(path: Path | str, scale: float = 1.0, up: str | None = None) -> M
         raise WorldError(str(path), "no such file", "is the path right?")
     try:
         scene = trimesh.load(path, force="scene")
-        meshes = [m for m in scene.dump(concatenate=False) if isinstance(m, trimesh.Trimesh)]
+        geometry = scene.dump(concatenate=False)
     except Exception as error:  # trimesh raises anything from its many parsers
         raise WorldError(
             str(path), f"is not a readable model ({error})", "is it damaged?"
         ) from None
-    meshes = [m for m in meshes if len(m.faces)]
+    meshes = [m for m in geometry if isinstance(m, trimesh.Trimesh) and len(m.faces)]
     if not meshes:
         raise WorldError(str(path), "holds no triangles", "export the model with its meshes")
-    return model_of(meshes, scale, up or ("y" if suffix in (".glb", ".gltf") else "z"))
+    skipped = tuple(
+        type(g).__name__ for g in geometry if not (isinstance(g, trimesh.Trimesh) and len(g.faces))
+    )
+    model = model_of(meshes, scale, up or ("y" if suffix in (".glb", ".gltf") else "z"))
+    return dataclasses.replace(model, skipped=skipped)
 
 
 def model_of(meshes: Sequence[trimesh.Trimesh], scale: float = 1.0, up: str = "z") -> Model:
@@ -527,7 +536,11 @@ def import_model(
             progress(f"cutting storey {cut.storey} at {cut.level:.2f} m", cut.storey, len(cuts))
         _cut_storey(model, cut, lowest=cut is cuts[0])
     kept = [c for c in cuts if c.rooms]
-    notes = [n for c in cuts for n in c.notes]
+    notes = [
+        Note(NoteKind.NOT_TRIANGLES, -1, kind, count)
+        for kind, count in sorted(collections.Counter(model.skipped).items())
+    ]
+    notes += [n for c in cuts for n in c.notes]
     notes += [
         Note(NoteKind.STOREY_EMPTY, c.storey, f"level {c.level:.2f} m")
         for c in cuts

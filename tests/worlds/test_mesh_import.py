@@ -345,3 +345,15 @@ def test_a_crack_is_closed_within_the_tolerance_and_its_body_dropped_beyond(shar
         assert shapely.Point(note.location).distance(pillar_area) < 2 * mesh_import.GRID
     (polygon,) = room_polygons(result.world)
     assert_same_area(polygon, room.difference(pillar_area) if share < 1 else room)
+
+
+def test_lines_and_points_in_a_model_are_dropped_and_counted(tmp_path):
+    scene = trimesh.Scene(building([[rect(0, 0, 4, 4)]], []))
+    scene.add_geometry(trimesh.load_path(np.array([[[0, 0, 0], [4, 4, 0]]])))
+    scene.add_geometry(trimesh.PointCloud(np.random.default_rng(0).random((20, 3))))
+    model = tmp_path / "with_extras.glb"
+    model.write_bytes(scene.export(file_type="glb"))
+    result = mesh_import.import_mesh(model, up="z")
+    skipped = {n.detail: n.count for n in result.notes if n.kind is NoteKind.NOT_TRIANGLES}
+    assert skipped == {"Path3D": 1, "PointCloud": 1}
+    assert len(result.world.rooms) == 1
