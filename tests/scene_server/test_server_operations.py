@@ -23,7 +23,7 @@ from protocol import scene
 from protocol.edit_batch import encode_batch
 from protocol.sdp import room_from_sdp
 from scene_server.library import single_usdc
-from tests.protocol.test_sdp import SENDER, namespace, sent_samples  # noqa: F401 (a fixture)
+from tests.protocol import test_sdp
 from tests.scene_server.conftest import REPO, free_port, gallery_world
 from tests.scene_server.test_server_process import (
     EDITOR,
@@ -40,6 +40,7 @@ from worlds.model import WallFlag
 from worlds.usd_store import load_world, save_world
 
 OWNER = "owner-token"
+namespace = test_sdp.namespace  # the fixture: a network namespace routing 239.255/16 to lo
 SAMPLE = re.compile(r'^([a-z_]+)(?:\{([a-z]+)="([^"]*)"\})? (\S+)$')
 
 
@@ -417,30 +418,32 @@ def test_ffmpeg_listens_to_a_room_through_the_servers_sdp(
     gallery_dir,
     server_process,
     namespace,
-    tmp_path,  # noqa: F811 (the imported fixture)
+    tmp_path,
 ):
     server = server_process(gallery_dir, *_mcast_range())
     with urllib.request.urlopen(f"{server.url}/worlds/gallery/rooms/1.sdp") as reply:
         assert reply.headers["Content-Type"] == "application/sdp"
         description = reply.read()
     (tmp_path / "room.sdp").write_bytes(description)
-    room = room_from_sdp(description)
-    in_ns = ["ip", "netns", "exec", namespace]
-    talker = [*in_ns, sys.executable, "-c", SENDER, room.group, str(room.port), "8"]
-    sender = subprocess.Popen(talker, cwd=REPO)
-    try:
-        ffmpeg = subprocess.run(
-            [*in_ns, "ffmpeg", "-hide_banner", "-nostdin", "-y", "-protocol_whitelist",
-             "file,udp,rtp", "-i", "room.sdp", "-t", "1", "-f", "s16le", "heard.raw"],
-            cwd=tmp_path, capture_output=True, text=True, timeout=30,
-        )  # fmt: skip
-    finally:
-        sender.kill()
-        sender.wait()
-    assert ffmpeg.returncode == 0, ffmpeg.stderr[-2000:]
-    heard = (tmp_path / "heard.raw").read_bytes()
+    heard = _heard(namespace, tmp_path, room_from_sdp(description))
     assert len(heard) >= 2 * 8000  # a second of 8 kHz mono
     # What ffmpeg decoded is a stretch of exactly what was sent, from whichever packet it
     # heard first.
-    at = sent_samples(8 * 50).astype("<i2").tobytes().find(heard)
+    at = test_sdp.sent_samples(8 * 50).astype("<i2").tobytes().find(heard)
     assert at >= 0 and at % 2 == 0
+
+
+def _heard(netns: str, folder, room) -> bytes:
+    """A second of what ffmpeg, in `netns`, decodes from `folder`/room.sdp while SENDER
+    talks in the room."""
+    inside = ["ip", "netns", "exec", netns]
+    voice = [*inside, sys.executable, "-c", test_sdp.SENDER, room.group, str(room.port), "8"]
+    ear = [*inside, "ffmpeg", "-loglevel", "error", "-nostdin", "-protocol_whitelist",
+           "file,udp,rtp", "-i", "room.sdp", "-t", "1", "-f", "s16le", "-y",
+           "heard.raw"]  # fmt: skip
+    with subprocess.Popen(voice, cwd=REPO) as talker:
+        try:
+            subprocess.run(ear, cwd=folder, check=True, capture_output=True, timeout=30)
+        finally:
+            talker.kill()
+    return (folder / "heard.raw").read_bytes()
