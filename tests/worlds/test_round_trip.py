@@ -63,6 +63,11 @@ def distances(along: shapely.Geometry, to: shapely.Geometry) -> np.ndarray:
     return shapely.distance(points, to)
 
 
+def export_glb(world: World, path: Path) -> Path:
+    export.write_scene(export.export_scene(world, {}, export.world_solids(world)), path)
+    return path
+
+
 def assert_walls_come_back(original: World, glb: Path, level: float) -> None:
     result = mesh_import.import_mesh(glb, levels=[level])
     z = level + mesh_import.CLOSED_HEIGHT + mesh_import.CUT_NUDGE
@@ -93,16 +98,8 @@ def freedoom():
 @pytest.mark.parametrize("map_name", DOOM_MAPS)
 def test_freedoom_maps_survive_glb_and_import_mesh(map_name, freedoom, tmp_path):
     world = import_map(freedoom, map_name).world
-    glb = tmp_path / f"{map_name}.glb"
-    scene = export.export_scene(world, {}, export.world_solids(world))
-    export.write_scene(scene, glb)
-    level = main_level(world)
-    z = level + mesh_import.CLOSED_HEIGHT + mesh_import.CUT_NUDGE
-    if expected_outline(world, z).is_empty:  # every room is closed at the cut
-        with pytest.raises(WorldError, match="no enclosed room"):
-            mesh_import.import_mesh(glb, levels=[level])
-    else:
-        assert_walls_come_back(world, glb, level)
+    glb = export_glb(world, tmp_path / f"{map_name}.glb")
+    assert_walls_come_back(world, glb, main_level(world))
 
 
 @settings(max_examples=10, deadline=None)
@@ -125,8 +122,7 @@ def test_lattices_of_rooms_at_random_heights_survive(
     floors, spans = np.array(heights[: len(rooms)]).T
     rooms["floor"], rooms["ceiling"] = floors, floors + spans
     world = world.with_changes(rooms=rooms)
-    glb = tmp_path_factory.mktemp("lattice") / "lattice.glb"
-    export.write_scene(export.export_scene(world, {}, export.world_solids(world)), glb)
+    glb = export_glb(world, tmp_path_factory.mktemp("lattice") / "lattice.glb")
     level = main_level(world)
     z = level + mesh_import.CLOSED_HEIGHT + mesh_import.CUT_NUDGE
     if expected_outline(world, z).is_empty:  # every room is closed at the cut
