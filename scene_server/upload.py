@@ -78,8 +78,7 @@ async def stage_in_child(data: bytes, folder: Path, name: str) -> Path:
     staged.parent.mkdir()
     child = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "scene_server.upload", str(source), str(staged),
-        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
-        cwd=PACKAGE_ROOT, preexec_fn=_limit_child,
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE, cwd=PACKAGE_ROOT,
     )  # fmt: skip
     try:
         _, errors = await asyncio.wait_for(child.communicate(), CHILD_SECONDS)
@@ -96,6 +95,8 @@ async def stage_in_child(data: bytes, folder: Path, name: str) -> Path:
 
 
 def main(argv: list[str]) -> int:
+    # Limited here, not in a preexec_fn: the server has threads, and fork-then-Python is unsafe.
+    _limit_child()
     try:
         stage_upload(Path(argv[0]), Path(argv[1]))
     except UploadError as error:
