@@ -93,9 +93,8 @@ def swarm(group: str, port: int, count: int) -> None:
                     sock.sendto(data, (group, port + 2))
             if ticks % round(POSE_S / AUDIO_S) == i:
                 sock.sendto(out.pose_packet(poses[i], now), (group, port + 4))
-                rtcp = out.rtcp_packet(now)
-                if rtcp is not None:
-                    sock.sendto(rtcp, (group, port + 5))
+                for offset, rtcp in out.rtcp_packets(now, lambda session: ()):
+                    sock.sendto(rtcp, (group, port + offset))
         ticks += 1
 
 

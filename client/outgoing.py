@@ -1,4 +1,5 @@
-"""What we send: pose (dead reckoning), segmented CU-SeeMe video, PCMU audio and RTCP SDES.
+"""What we send: pose (dead reckoning), segmented CU-SeeMe video, PCMU audio, and RTCP reports
+(SR or RR with reception blocks, and SDES) on each session.
 
 Each stream keeps its own RTP sequence and timestamp; one SSRC names all of them, which is how
 receivers tie our streams together. Time is passed in (seconds), nothing here reads a clock.
@@ -11,12 +12,14 @@ import random
 import socket
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from client.audio.devices import read_wav
+from client.net.media import AUDIO, POSE, VIDEO
 from client.video.capture import CapturedFrame, FrameSource
 from client.video.segmentation import Segmenter
 from protocol import cuseeme, mulaw, pose, rtp
@@ -24,6 +27,7 @@ from protocol import cuseeme, mulaw, pose, rtp
 NTP_EPOCH_OFFSET = 2_208_988_800  # seconds from 1900 to 1970
 VIDEO_FPS = 10.0
 RTCP_INTERVAL_S = 2.0
+MAX_REPORT_BLOCKS = 31  # an SR or RR's five-bit count
 
 
 @dataclass
@@ -50,10 +54,23 @@ class RtpStream:
         self.octets += len(payload)
         return data
 
-    def sender_report(self, now: float) -> rtp.SenderReport:
+    def sender_report(
+        self, now: float, blocks: tuple[rtp.ReportBlock, ...] = ()
+    ) -> rtp.SenderReport:
         ntp = int((now + NTP_EPOCH_OFFSET) * (1 << 32)) & 0xFFFFFFFFFFFFFFFF
         return rtp.SenderReport(self.ssrc, ntp, self.timestamp(now), self.packets,
-                                self.octets & 0xFFFFFFFF)  # fmt: skip
+                                self.octets & 0xFFFFFFFF, blocks)  # fmt: skip
+
+    def report(
+        self, now: float, blocks: tuple[rtp.ReportBlock, ...]
+    ) -> rtp.SenderReport | rtp.ReceiverReport:
+        """An SR once this session has sent anything, an RR before (RFC 3550 6.4)."""
+        blocks = blocks[:MAX_REPORT_BLOCKS]
+        return (
+            self.sender_report(now, blocks)
+            if self.packets
+            else rtp.ReceiverReport(self.ssrc, blocks)
+        )
 
 
 class WavVoice:
@@ -135,7 +152,7 @@ class LocalVideo:
 
 
 class Outgoing:
-    """Our streams: call `pose_packet`, `video_packets`, `audio_packet`, `rtcp_packet`."""
+    """Our streams: call `pose_packet`, `video_packets`, `audio_packet`, `rtcp_packets`."""
 
     def __init__(self, name: str, ssrc: int | None = None) -> None:
         self.ssrc = random.getrandbits(32) if ssrc is None else ssrc
@@ -174,13 +191,21 @@ class Outgoing:
         pcm = np.clip(np.round(samples * 32767), -32768, 32767).astype(np.int16)
         return self.audio_stream.packet(mulaw.encode(pcm), 0.0, marker, stamp)
 
-    def rtcp_packet(self, now: float) -> bytes | None:
-        """SR + SDES (CNAME, NAME) every RTCP_INTERVAL_S."""
+    def rtcp_packets(
+        self, now: float, blocks: Callable[[int], tuple[rtp.ReportBlock, ...]]
+    ) -> list[tuple[int, bytes]]:
+        """Every RTCP_INTERVAL_S, one compound packet per session: (RTCP port offset, bytes),
+        each our SR or RR, with `blocks(offset)` as its reception reports, then SDES."""
         if now - self._last_rtcp < RTCP_INTERVAL_S:
-            return None
+            return []
         self._last_rtcp = now
-        report = self.audio_stream.sender_report(now)
-        return rtp.encode_rtcp([report, rtp.sdes_cname(self.ssrc, self.cname, self.name)])
+        sdes = rtp.sdes_cname(self.ssrc, self.cname, self.name)
+        sessions = ((AUDIO, self.audio_stream), (VIDEO, self.video_stream),
+                    (POSE, self.pose_stream))  # fmt: skip
+        return [
+            (offset + 1, rtp.encode_rtcp([stream.report(now, blocks(offset)), sdes]))
+            for offset, stream in sessions
+        ]
 
     def goodbye(self) -> bytes:
         report = self.audio_stream.sender_report(0.0)

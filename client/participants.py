@@ -53,6 +53,8 @@ class Participant:
     _canvas: cuseeme.CuSeeMeCanvas | None = field(default=None, repr=False)
     _jpeg: jpeg.JpegDepacketizer | None = field(default=None, repr=False)
     _statistics: dict[int, rtp.SourceStatistics] = field(default_factory=dict, repr=False)
+    # per session: the NTP middle of their last SR and when it came (for our LSR and DLSR)
+    _last_sr: dict[int, tuple[int, float]] = field(default_factory=dict, repr=False)
 
     @property
     def flags(self) -> int:
@@ -310,12 +312,29 @@ class ParticipantTable:
             if isinstance(packet, rtp.SourceDescription):
                 for chunk in packet.chunks:
                     self._on_sdes(chunk, datagram, now)
+            elif isinstance(packet, rtp.SenderReport) and packet.ssrc in self.participants:
+                who = self.participants[packet.ssrc]
+                if who.address == datagram.sender[0]:
+                    session = datagram.offset - 1
+                    who._last_sr[session] = (rtp.ntp_middle(packet.ntp_timestamp), now)
             elif isinstance(packet, rtp.Goodbye):
                 for ssrc in packet.ssrcs:
                     who = self.participants.get(ssrc)
                     if who is not None and who.address != datagram.sender[0]:
                         raise _Spoofed  # only they may say they are leaving
                     self._remove(ssrc, "said goodbye")
+
+    def report_blocks(self, session: int, now: float) -> tuple[rtp.ReportBlock, ...]:
+        """Our reception reports on one session (a port offset), one per source heard on it."""
+        blocks = []
+        for who in self.participants.values():
+            statistics = who._statistics.get(session)
+            if statistics is None:
+                continue
+            last_sr, heard = who._last_sr.get(session, (0, now))
+            delay = int((now - heard) * 65536) & 0xFFFFFFFF if last_sr else 0
+            blocks.append(statistics.report_block(who.ssrc, last_sr, delay))
+        return tuple(blocks)
 
     def _on_sdes(self, chunk: rtp.SdesChunk, datagram: Datagram, now: float) -> None:
         if chunk.ssrc == self.own_ssrc:

@@ -237,15 +237,19 @@ class Session:
         self._send_video(now)
         self._run_audio(now)
         self._send_chat_timers(now)
-        rtcp = self.outgoing.rtcp_packet(now)
-        channel = self._current_channel()
-        if rtcp is not None and channel is not None:
-            for offset in (AUDIO + 1, POSE + 1):
-                self.net.send(channel, offset, rtcp)
+        self._send_rtcp(now)
         self.table.expire(now)
         self._table_events(now)
         self._choose_decoded(now)
         self._watch_link(now)
+
+    def _send_rtcp(self, now: float) -> None:
+        channel = self._current_channel()
+        if channel is None:
+            return
+        packets = self.outgoing.rtcp_packets(now, lambda s: self.table.report_blocks(s, now))
+        for offset, packet in packets:
+            self.net.send(channel, offset, packet)
 
     def say(self, text: str, now: float) -> None:
         channel = self._current_channel()
