@@ -199,6 +199,7 @@ def scene_seeds() -> tuple[list[bytes], list[bytes]]:
     manifest = scene.Manifest(
         "demo", 3, rooms, (scene.SpawnPoint(1, 1, 0, 0.5, 0),), (ref,),
         scene.public_key_hex(SERVER_KEY.public_key()), scene.ChannelRef("239.255.0.1", 5000),
+        (scene.FederationLink(7, 1, "https://far.example/worlds/lobby#hall"),),
     )  # fmt: skip
     updates = [scene.SceneUpdate("demo", 4, 4, edit_ops()), scene.SceneUpdate("demo", 5, 5, ())]
     manifests = [scene.encode_manifest(manifest), scene.encode_manifest(

@@ -40,6 +40,7 @@ MAX_HAVE = 100_000
 MAX_UPDATE_BYTES = 64 * 1024
 MAX_OPS = 1024
 MAX_STRING_BYTES = 255
+MAX_URL_BYTES = 2048
 FRAGMENT_PAYLOAD = 1200
 MAX_FRAGMENTS = math.ceil(MAX_UPDATE_BYTES / FRAGMENT_PAYLOAD)
 SIGNATURE_BYTES = 64
@@ -199,6 +200,21 @@ class SpawnPoint:
 
 
 @dataclass(frozen=True)
+class FederationLink:
+    """A LINK wall of `room`: walking through it leads to the room at `url`, a room of a world
+    on another scene server."""
+
+    wall: int
+    room: int
+    url: str
+
+    def __post_init__(self) -> None:
+        _check_range("scene.link.wall", self.wall, 0, 2**31 - 1)
+        _check_range("scene.link.room", self.room, 0, 2**31 - 1)
+        _check_string("scene.link.url", self.url, MAX_URL_BYTES)
+
+
+@dataclass(frozen=True)
 class Manifest:
     world: str
     version: int
@@ -207,6 +223,7 @@ class Manifest:
     chunks: tuple[ChunkRef, ...]
     server_key: str  # Ed25519 public key, raw 32 bytes as hex
     update_group: ChannelRef
+    links: tuple[FederationLink, ...] = ()
 
     def __post_init__(self) -> None:
         check_world_id(self.world)
@@ -226,6 +243,8 @@ class Manifest:
                 )
         for spawn in self.spawns:
             _check_range("scene.manifest.spawns.room", spawn.room, 0, len(self.rooms) - 1)
+        for link in self.links:
+            _check_range("scene.manifest.links.room", link.room, 0, len(self.rooms) - 1)
 
 
 def _channel_json(channel: ChannelRef) -> dict[str, Any]:
@@ -258,6 +277,7 @@ def manifest_json(manifest: Manifest) -> dict[str, Any]:
         "chunks": [_chunk_json(chunk) for chunk in manifest.chunks],
         "server_key": manifest.server_key,
         "update_group": _channel_json(manifest.update_group),
+        "links": [dataclasses.asdict(link) for link in manifest.links],
     }
 
 
@@ -347,9 +367,16 @@ def _chunk_from(value: object) -> ChunkRef:
     return ChunkRef(chunk["id"], chunk["size"], kind, chunk["name"], chunk["level"])
 
 
+def _link_from(value: object) -> FederationLink:
+    where = "scene.manifest.links"
+    link = _object(where, value, ("wall", "room", "url"))
+    return _built(where, lambda: FederationLink(link["wall"], link["room"], link["url"]))
+
+
 def decode_manifest(data: bytes) -> Manifest:
     where = "scene.manifest"
-    keys = ("format", "world", "version", "rooms", "spawns", "chunks", "server_key", "update_group")
+    keys = ("format", "world", "version", "rooms", "spawns", "chunks", "server_key",
+            "update_group", "links")  # fmt: skip
     manifest = _object(where, _load_json(data, where, MAX_MANIFEST_BYTES), keys)
     _check_range(f"{where}.format", manifest["format"], MANIFEST_FORMAT, MANIFEST_FORMAT)
     if not isinstance(manifest["server_key"], str):
@@ -362,6 +389,7 @@ def decode_manifest(data: bytes) -> Manifest:
         tuple(_chunk_from(c) for c in _array(f"{where}.chunks", manifest["chunks"], 1_000_000)),
         manifest["server_key"],
         _channel_from(f"{where}.update_group", manifest["update_group"]),
+        tuple(_link_from(k) for k in _array(f"{where}.links", manifest["links"], 65536)),
     )
 
 

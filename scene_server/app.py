@@ -9,6 +9,7 @@ is a 422 with the validator's findings, a world upload that is not a self-contai
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import re
 import time
@@ -175,7 +176,8 @@ async def get_manifest(request: web.Request) -> web.Response:
 
 async def links(request: web.Request) -> web.Response:
     """Federation: this world's LINK walls and the URLs of the rooms they lead to."""
-    return web.json_response({"links": federation_links(_hosted(request).state.world)})
+    found = federation_links(_hosted(request).state.world)
+    return web.json_response({"links": [dataclasses.asdict(link) for link in found]})
 
 
 async def get_chunk(request: web.Request) -> web.Response:

@@ -2,7 +2,8 @@
 
 Version; per room its bounding box, the rooms its portals open into, the channel in force (the
 allocation, which may differ from what the world file requested) and the chunks that show it;
-spawn points; every chunk with id, size and kind; the update group; the server's public key.
+spawn points; every chunk with id, size and kind; the update group; the server's public key;
+the federation links (LINK walls and the URLs they lead to).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ def manifest(hosted: HostedWorld, allocator: Allocator, server_key: str) -> scen
         chunks=tuple(chunk_ref(world, c) for c in packed.chunks.values()),
         server_key=server_key,
         update_group=scene.ChannelRef(update.group, update.port),
+        links=federation_links(world),
     )
 
 
@@ -71,11 +73,11 @@ def _spawns(hosted: HostedWorld) -> tuple[scene.SpawnPoint, ...]:
     return tuple(spawns)
 
 
-def federation_links(world: World) -> list[dict]:
+def federation_links(world: World) -> tuple[scene.FederationLink, ...]:
     """LINK walls: the room on this side and the URL of the room on another server."""
     walls = world.walls
     linked = np.flatnonzero(((walls["flags"] & WallFlag.LINK) != 0) & (walls["link"] != NO_INDEX))
-    return [
-        {"wall": int(w), "room": int(walls["front"][w]), "url": world.links[walls["link"][w]]}
+    return tuple(
+        scene.FederationLink(int(w), int(walls["front"][w]), world.links[walls["link"][w]])
         for w in linked
-    ]
+    )

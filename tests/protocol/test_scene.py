@@ -114,9 +114,14 @@ def manifests(draw: st.DrawFn) -> scene.Manifest:
         )
         for _ in range(draw(st.integers(0, 3)))
     )
+    links = tuple(
+        scene.FederationLink(draw(st.integers(0, 2**31 - 1)), draw(st.integers(0, count - 1)),
+                             "https://" + draw(names).replace(" ", "-"))
+        for _ in range(draw(st.integers(0, 2)))
+    )  # fmt: skip
     return scene.Manifest(
         draw(world_ids), draw(st.integers(0, 2**63 - 1)), tuple(rooms), spawns, chunks,
-        scene.public_key_hex(PUBLIC), scene.ChannelRef(draw(groups), draw(even_ports)),
+        scene.public_key_hex(PUBLIC), scene.ChannelRef(draw(groups), draw(even_ports)), links,
     )  # fmt: skip
 
 
@@ -133,8 +138,9 @@ def sample_manifest_json() -> dict:
     )
     spawn = scene.SpawnPoint(1, 1, 0, 0, 0)
     update_group = scene.ChannelRef("239.255.0.1", 5000)
+    link = scene.FederationLink(3, 0, "https://far.example/worlds/lobby#hall")
     manifest = scene.Manifest(
-        "demo", 1, (room,), (spawn,), (ref,), VECTORS["public_key"], update_group
+        "demo", 1, (room,), (spawn,), (ref,), VECTORS["public_key"], update_group, (link,)
     )
     return json.loads(scene.encode_manifest(manifest))
 
@@ -157,6 +163,11 @@ def sample_manifest_json() -> dict:
         (lambda m: m.update(server_key="00" * 31), "server_key"),
         (lambda m: m["spawns"][0].update(room=1), "spawns"),
         (lambda m: m["rooms"][0].update(bbox=[4, 0, 0, 4]), "bbox"),
+        (lambda m: m.pop("links"), "missing keys"),
+        (lambda m: m["links"][0].update(room=1), "links.room"),
+        (lambda m: m["links"][0].update(wall=-1), "link.wall"),
+        (lambda m: m["links"][0].update(url="a\x00b"), "link.url"),
+        (lambda m: m["links"][0].update(extra=1), "unknown keys"),
     ],
 )
 def test_manifest_decoding_is_strict(change, where: str) -> None:

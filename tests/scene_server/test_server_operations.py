@@ -4,6 +4,7 @@ edit kind, and ffmpeg listening to a room through the served SDP."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import functools
 import ipaddress
 import math
@@ -160,10 +161,11 @@ def test_a_link_wall_leads_to_a_world_on_another_server(server_process, tmp_path
                     parts.append(await reply.read())
             async with session.get(links[0]["url"]) as reply:
                 remote = scene.decode_manifest(await reply.read())
-        return links, assemble_world(parts[0], parts[1:]), remote
+        return manifest, links, assemble_world(parts[0], parts[1:]), remote
 
-    links, world, remote = run(hop())
+    manifest, links, world, remote = run(hop())
     assert [(link["room"], link["url"]) for link in links] == [(1, url)]
+    assert [dataclasses.asdict(link) for link in manifest.links] == links  # the manifest's own
     # The chunks the manifest lists carry the link too: the wall's flag and its URL.
     wall = links[0]["wall"]
     assert world.walls["flags"][wall] & WallFlag.LINK
