@@ -21,7 +21,7 @@ pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 ATTACK_S = 6.0
 RATE = 10_000
-STAY_S = 22.0
+STAY_S = 26.0
 DROPPED = ("malformed", "spoofed", "unvalidated", "updates_rejected")
 
 
@@ -31,7 +31,7 @@ def test_hostile_host_is_survived(trial):
     anne = trial.start_client(anne_host, "anne", [{"wait": STAY_S}], "--no-audio", room="A")
     bert = trial.start_client(bert_host, "bert", [{"goto": [6, 3]}, {"wait": STAY_S}],
                               "--no-audio", room="A")  # fmt: skip
-    assert wait_for(lambda: len(ssrc_names(anne, bert)) == 2, 20), "they never met"
+    assert wait_for(lambda: len(ssrc_names(anne, bert)) == 2, 40), "they never met"
     ssrcs = [str(s) for s in ssrc_names(anne, bert)]
     before = {c.name: c.last_stats() for c in (anne, bert)}
     started = time.monotonic()

@@ -25,8 +25,8 @@ pytestmark = [pytest.mark.system, pytest.mark.slow]
 ALSA_VOICE = "/usr/share/sounds/alsa/Front_Center.wav"
 LOSSES = {"bert": 10, "cora": 30}
 LINES = [f"line {n}: {'x' * (3 * n)}" for n in range(12)]
-CHAT_AT_S = 6.0
-LOSS_S = 12.0
+CHAT_AT_S = 10.0  # after anne starts: she is heard by then, and the loss is on
+LOSS_S = 15.0  # from when she is heard: past her last chat line
 EDITS = 12
 REFRESH_S = CuSeeMeEncoder().refresh_frames / VIDEO_FPS  # the encoder clients send with
 SLACK_S = 5 / VIDEO_FPS  # the frames in flight, the step that logs it, a busy machine
@@ -34,17 +34,20 @@ SLACK_S = 5 / VIDEO_FPS  # the frames in flight, the step that logs it, a busy m
 
 def test_lossy_links(trial):
     _, anne_host, bert_host, cora_host = trial.lab.hosts
-    chat = [{"wait": CHAT_AT_S}]
-    for line in LINES:
-        chat += [{"say": line}, {"wait": 0.3}]
-    stay = CHAT_AT_S + LOSS_S + REFRESH_S + 8
-    anne = trial.start_client(anne_host, "anne", [*chat, {"wait": stay - CHAT_AT_S}],
-                              "--wav", ALSA_VOICE, room="A")  # fmt: skip
+    stay = CHAT_AT_S + LOSS_S + REFRESH_S + 15
     listeners = {name: trial.start_client(host, name, [{"wait": stay}], "--no-audio", room="A")
                  for name, host in (("bert", bert_host), ("cora", cora_host))}  # fmt: skip
     hosts = {"bert": bert_host, "cora": cora_host}
-    met = wait_for(lambda: all(ssrc_names(c).values() for c in listeners.values()), 20)
-    assert met, "the listeners never heard anne"
+    up = wait_for(lambda: all(c.kinds("stats") for c in listeners.values()), 60)
+    assert up, "the listeners did not start"
+    chat = [{"wait": CHAT_AT_S}]
+    for line in LINES:
+        chat += [{"say": line}, {"wait": 0.3}]
+    anne = trial.start_client(anne_host, "anne", [*chat, {"wait": stay - CHAT_AT_S}],
+                              "--wav", ALSA_VOICE, room="A")  # fmt: skip
+    met = wait_for(lambda: all("anne" in ssrc_names(c).values() for c in listeners.values()),
+                   CHAT_AT_S)  # fmt: skip
+    assert met, f"the listeners did not hear anne within {CHAT_AT_S} s of her start"
     for name, host in hosts.items():
         host.drop_incoming(LOSSES[name], everything=True)
     lossy_from = time.monotonic()

@@ -13,12 +13,12 @@ the client's own join and leave events.
 from __future__ import annotations
 
 import pytest
-from trial import agent_result, ssrc_names
+from trial import agent_result, ssrc_names, wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 RADIUS = "6"
-STAND_S = 36.0
+STAND_S = 40.0
 SLACK_S = 0.25  # event times are logged once per step; a step is ~10 ms, scheduling adds more
 JOIN_LAG_TARGET_S = 0.3
 
@@ -84,6 +84,8 @@ def test_room_hopping_across_hosts(trial):
     extra = ("--radius", RADIUS, "--no-audio")
     anne = trial.start_client(anne_host, "anne", [{"wait": STAND_S}], *extra, room="B")
     bert = trial.start_client(bert_host, "bert", [{"wait": STAND_S}], *extra, room="D")
+    up = wait_for(lambda: anne.kinds("stats") and bert.kinds("stats"), 60)
+    assert up, "anne and bert did not start"  # before cora sets off, so they are there to see
     walk = [{"wait": 4}, {"goto": [38, 3]}, {"wait": 1}, {"goto": [25, 3]}, {"wait": 1}]
     cora = trial.start_client(cora_host, "cora", walk, *extra, room="A")
     cora.finish()

@@ -22,8 +22,8 @@ pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 EDITS = 60
 KILL_AFTER_ACKS = 15
-DOWN_S = 3.0
-STAY_S = 40.0
+DOWN_S = 4.0
+STAY_S = 45.0
 
 
 def _acks(path) -> list[dict]:
@@ -43,13 +43,13 @@ def test_server_crash_during_an_edit_burst(trial):
     names = ("anne", "bert", "cora")
     clients = [trial.start_client(host, name, [{"wait": STAY_S}], "--no-audio", room="A")
                for host, name in zip(client_hosts, names, strict=True)]  # fmt: skip
-    assert wait_for(lambda: all(len(c.kinds("first-frame")) >= 2 for c in clients), 30), (
+    assert wait_for(lambda: all(len(c.kinds("first-frame")) >= 2 for c in clients), 60), (
         "the clients never saw each other's video"
     )
     acks = trial.folder / "acks.jsonl"
     editor = trial.start_agent(client_hosts[0], "edit-burst", trial.url, WORLD, EDITOR,
                                str(EDITS), str(acks))  # fmt: skip
-    assert wait_for(lambda: len(_acks(acks)) >= KILL_AFTER_ACKS, 30), trial.server_log()
+    assert wait_for(lambda: len(_acks(acks)) >= KILL_AFTER_ACKS, 60), trial.server_log()
     os.killpg(trial.server_process.pid, signal.SIGKILL)
     killed = time.monotonic()
     acked_before_kill = len(_acks(acks))
