@@ -23,7 +23,6 @@ from protocol.errors import ProtocolError, check_size
 
 MAGIC = b"CH"
 VERSION = 1
-PORT_OFFSET = 4  # chat shares the pose RTP port (base + 4); see `is_chat`
 MAX_TEXT_BYTES = 1000
 MAX_SESSION_ENTRIES = 100
 MAX_DATAGRAM_BYTES = 8 + 10 + MAX_TEXT_BYTES

@@ -93,10 +93,6 @@ class PackedWorld:
     exhibits: tuple[tuple[str, ...], ...]  # per room, its exhibit chunks
     room_textures: tuple[tuple[int, ...], ...]  # per room, the textures it shows
 
-    @property
-    def total_bytes(self) -> int:
-        return sum(c.size for c in self.chunks.values())
-
 
 def chunk_id(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()

@@ -134,12 +134,6 @@ class Segmenter:
         return cv2.cvtColor(image, cv2.COLOR_BGR2YUV)
 
 
-def encode_mask(grey4: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Fold the mask into a 4-bit frame: 0 marks background (transparent), and foreground
-    pixels that were 0 (white) become 1 so none of them reads as transparent."""
-    return np.where(mask.astype(bool), np.maximum(grey4, 1), 0).astype(np.uint8)
-
-
 def threshold_from_noise(background: np.ndarray, sample: np.ndarray, k: float = 3.0) -> int:
     """A visibility threshold from two grey views of the scene.
 

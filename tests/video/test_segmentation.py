@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
 
 from client.video.capture import FrameSize, SyntheticScene
 from client.video.segmentation import (
@@ -18,7 +17,6 @@ from client.video.segmentation import (
     SegmentationError,
     Segmenter,
     SegmenterConfig,
-    encode_mask,
     threshold_from_noise,
 )
 
@@ -133,20 +131,6 @@ def test_noise_free_scene_gives_the_median_of_its_truth(
         )
         decisive = (counts >= 7) | (counts <= 2)
         assert np.array_equal(mask[decisive], reference[decisive])
-
-
-@settings(max_examples=200, deadline=None)
-@given(
-    arrays(np.uint8, (6, 8), elements=st.integers(0, 15)),
-    arrays(np.uint8, (6, 8), elements=st.integers(0, 1)),
-)
-def test_encoded_mask_is_zero_exactly_on_background(grey4: np.ndarray, mask: np.ndarray) -> None:
-    encoded = encode_mask(grey4, mask)
-    assert np.array_equal(encoded == 0, mask == 0)
-    foreground = mask == 1
-    kept = foreground & (grey4 > 0)
-    assert np.array_equal(encoded[kept], grey4[kept])
-    assert np.all(encoded[foreground & (grey4 == 0)] == 1)
 
 
 def isoluminant_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
