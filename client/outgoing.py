@@ -45,7 +45,9 @@ class RtpStream:
     def timestamp(self, now: float) -> int:
         return (self.timestamp_base + int(now * self.clock_rate)) & 0xFFFFFFFF
 
-    def packet(self, payload: bytes, now: float, marker: bool = False, timestamp=None) -> bytes:
+    def packet(
+        self, payload: bytes, now: float, marker: bool = False, timestamp: int | None = None
+    ) -> bytes:
         stamp = self.timestamp(now) if timestamp is None else timestamp
         data = rtp.RtpPacket(self.payload_type, self.sequence, stamp, self.ssrc, payload,
                              marker).encode()  # fmt: skip

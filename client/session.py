@@ -25,7 +25,7 @@ from client.net.budget import Candidates, choose_decoded
 from client.net.groups import Reach, wanted_rooms
 from client.net.media import AUDIO, POSE, VIDEO, MediaNet
 from client.net.scene import Assembled, SceneLink, WorldAddress
-from client.outgoing import VIDEO_FPS, LocalVideo, Outgoing
+from client.outgoing import VIDEO_FPS, LocalVideo, MicVoice, Outgoing, WavVoice
 from client.participants import (
     FirstFrame,
     Joined,
@@ -137,7 +137,7 @@ class Session:
         self,
         config: SessionConfig,
         video: LocalVideo | None = None,
-        voice=None,
+        voice: WavVoice | MicVoice | None = None,
         audio_sink: Callable[[np.ndarray], None] | None = None,
     ) -> None:
         self.config = config

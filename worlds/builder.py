@@ -82,12 +82,20 @@ def spawn(x: float, y: float, angle: float = 0.0) -> ThingSpec:
 
 
 def exhibit(
-    x: float, y: float, angle: float, ref: str, width: float = 1.0, height: float = 1.0, z=1.0
+    x: float,
+    y: float,
+    angle: float,
+    ref: str,
+    width: float = 1.0,
+    height: float = 1.0,
+    z: float = 1.0,
 ) -> ThingSpec:
     return ThingSpec(ThingKind.EXHIBIT, x, y, angle, z=z, width=width, height=height, ref=ref)
 
 
-def cylinder(x: float, y: float, facets: int = 8, radius: float = 1.0, speed=0.3) -> ThingSpec:
+def cylinder(
+    x: float, y: float, facets: int = 8, radius: float = 1.0, speed: float = 0.3
+) -> ThingSpec:
     return ThingSpec(ThingKind.CYLINDER, x, y, facets=facets, radius=radius, speed=speed, z=0.0)
 
 
@@ -95,7 +103,7 @@ class _Table:
     """An append-only string (or channel) table, frozen into a World tuple at the end."""
 
     def __init__(self, initial: Iterable = ()) -> None:
-        self._positions: dict = {}
+        self._positions: dict[object, int] = {}
         for value in initial:
             self.index(value)
 

@@ -22,6 +22,7 @@ import struct
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -118,7 +119,9 @@ def encode_container(header: Mapping[str, object], tables: Mapping[str, np.ndarr
     return MAGIC + struct.pack(">I", len(head_bytes)) + head_bytes + body
 
 
-def decode_container(data: bytes, where: str = "chunk") -> tuple[dict, dict[str, np.ndarray]]:
+def decode_container(
+    data: bytes, where: str = "chunk"
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The header and arrays of a geometry chunk; ChunkError for anything malformed."""
     if len(data) < len(MAGIC) + 4 or not data.startswith(MAGIC):
         raise ChunkError(where, "is not a cuvr geometry chunk (bad magic)")
@@ -356,7 +359,7 @@ def assemble_world(meta: bytes, rooms: Sequence[bytes], exhibits: Sequence[bytes
         raise ChunkError("chunks", f"do not assemble into a world ({error})") from None
 
 
-def _meta_strings(header: dict) -> dict:
+def _meta_strings(header: Mapping[str, Any]) -> dict[str, object]:
     return {
         "name": str(header["name"]),
         "room_names": tuple(str(n) for n in header["room_names"]),
@@ -380,7 +383,9 @@ def _scatter(tables: dict[str, np.ndarray], found: Mapping[str, np.ndarray], whe
         tables[name][index] = rows
 
 
-def _scatter_rooms(rooms: np.ndarray, header: dict, found: Mapping[str, np.ndarray], where: str):
+def _scatter_rooms(
+    rooms: np.ndarray, header: Mapping[str, object], found: Mapping[str, np.ndarray], where: str
+) -> None:
     room = header.get("room")
     if not isinstance(room, int) or not 0 <= room < len(rooms) or len(found.get("room", ())) != 1:
         raise ChunkError(where, f"names room {room!r}, not one of the world's {len(rooms)}")

@@ -155,7 +155,9 @@ def _room_bounds(x0, y0, x1, y1, front, back, room_count: int) -> np.ndarray:
     return bounds
 
 
-def build_blockmap(x0, y0, x1, y1, cell: float | None = None) -> Blockmap:
+def build_blockmap(
+    x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, cell: float | None = None
+) -> Blockmap:
     """A uniform grid listing, per cell, every wall whose segment touches the cell."""
     lo_x = float(min(x0.min(initial=0.0), x1.min(initial=0.0))) - 1e-3
     lo_y = float(min(y0.min(initial=0.0), y1.min(initial=0.0))) - 1e-3

@@ -423,7 +423,9 @@ def _region(model: Model, cut: _StoreyCut, name: str, polygon, z: float) -> _Reg
     return _Region(name, polygon, heights.floor, ceiling)
 
 
-def enclosed_regions(frame, solid) -> tuple[list[shapely.Polygon], list[shapely.Polygon]]:
+def enclosed_regions(
+    frame: shapely.Polygon, solid: shapely.Geometry
+) -> tuple[list[shapely.Polygon], list[shapely.Polygon]]:
     """The regions of `frame` free of `solid` that the frame's edge does not reach: those
     large enough for a room, and the smaller pockets."""
     free = shapely.get_parts(frame.difference(solid))

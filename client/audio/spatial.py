@@ -94,7 +94,12 @@ def distance_gain(model: SpatialModel, d: np.ndarray) -> np.ndarray:
 
 
 def directivity_gain(
-    model: SpatialModel, listener: Listener, sx, sy, facing_x, facing_y
+    model: SpatialModel,
+    listener: Listener,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    facing_x: np.ndarray,
+    facing_y: np.ndarray,
 ) -> np.ndarray:
     """How much of a speaker's voice goes towards the listener, from the speaker's facing."""
     if model.directivity is Directivity.NONE:
