@@ -96,8 +96,10 @@ def parse_script(data: object) -> Script:
 def load_script(path: Path) -> Script:
     try:
         return parse_script(json.loads(path.read_text()))
-    except (OSError, json.JSONDecodeError) as error:
-        raise ScriptError(f"{path}: {error}") from None
+    except OSError as error:
+        raise ScriptError(f"{path}: {error.strerror} (check the --script path)") from None
+    except ValueError as error:  # JSONDecodeError and UnicodeDecodeError both are
+        raise ScriptError(f"{path}: is not a JSON walk script ({error})") from None
 
 
 class ScriptRunner:

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -32,6 +33,8 @@ from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
 from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
 from client.video.segmentation import SegmentationError
+from worlds.errors import WorldError
+from worlds.staged import check_writable_target
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -139,8 +142,15 @@ def _config(args: argparse.Namespace) -> SessionConfig:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ValueError(f"--size {args.size!r} is not WIDTHxHEIGHT") from None
-    if args.budget < 0 or args.radius <= 0:
+    if not (1 <= width <= 8192 and 1 <= height <= 8192):
+        raise ValueError(f"--size {args.size!r} is out of range (use 1..8192 per side)")
+    if args.budget < 0 or not 0 < args.radius < math.inf:
         raise ValueError("--budget must be 0 or more and --radius positive")
+    if not 0 <= args.duration < math.inf:
+        raise ValueError(f"--duration {args.duration:g} is not a number of seconds (0 or more)")
+    for output in (args.record, args.audio_out, args.events, args.contact_sheet):
+        if output is not None:
+            check_writable_target(output)
     return SessionConfig(args.server, args.world, args.name, width, height,
                          Reach(args.radius, args.radius * 4 / 3), args.budget,
                          interface=args.mcast_if, spawn=args.spawn)  # fmt: skip
@@ -200,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
             _run_window(args, session)
     except KeyboardInterrupt:
         return EXIT_OK
-    except (ScriptError, ValueError) as error:
+    except (ScriptError, ValueError, WorldError) as error:
         print(f"cuvr-client: {error}", file=sys.stderr)
         return EXIT_USAGE
     except (SceneError, VideoSourceError, AudioDeviceError, SegmentationError, RuntimeError,

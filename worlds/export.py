@@ -38,6 +38,7 @@ from PIL import Image
 from worlds.errors import WorldError
 from worlds.geometry import PARTS, room_meshes, wall_parts
 from worlds.model import WallFlag, World
+from worlds.staged import staged
 from worlds.usd_store import room_prim_names
 
 FORMATS = (".glb", ".obj", ".stl", ".3mf")
@@ -246,20 +247,22 @@ def check_format(output: Path) -> str:
 def write_scene(scene: trimesh.Scene, output: Path) -> None:
     """Write `scene` in the format of `output`'s suffix; OBJ also writes its .mtl and images."""
     suffix = check_format(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
+    files: dict[str, bytes] = {}
     if suffix == ".obj":
         text, files = trimesh.exchange.obj.export_obj(
             scene, include_texture=True, return_texture=True, mtl_name=f"{output.stem}.mtl"
         )
-        output.write_text(text)
-        for name, data in files.items():
-            (output.parent / name).write_bytes(data)
+        data = text.encode()
     elif suffix == ".stl":
-        output.write_bytes(trimesh.exchange.stl.export_stl(scene.to_mesh()))
+        data = trimesh.exchange.stl.export_stl(scene.to_mesh())
     elif suffix == ".glb":
-        output.write_bytes(_y_up_glb(scene))
+        data = _y_up_glb(scene)
     else:
-        output.write_bytes(scene.export(file_type=suffix[1:]))
+        data = scene.export(file_type=suffix[1:])
+    targets = (*(output.parent / name for name in files), output)
+    with staged(*targets) as partials:
+        for partial, content in zip(partials, (*files.values(), data), strict=True):
+            partial.write_bytes(content)
 
 
 def _y_up_glb(scene: trimesh.Scene) -> bytes:

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import shapely
 
+from worlds.errors import WorldError
 from worlds.geometry import room_polygons
 from worlds.model import NO_INDEX, ThingKind, WallFlag, World
 
@@ -153,7 +154,7 @@ def _draw_things(image: np.ndarray, world: World, frame: MapFrame) -> None:
 
 def write_png(world: World, path, max_size: int = 1600) -> None:
     if not cv2.imwrite(str(path), cv2.cvtColor(render_map(world, max_size), cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+        raise WorldError(str(path), "could not be written", "is the disk full?")
 
 
 def _hex(colour) -> str:

@@ -43,6 +43,7 @@ from worlds.model import (
     Texture,
     World,
 )
+from worlds.staged import staged
 from worlds.usd_schema import (
     ROOM_API,
     ROOM_COLUMNS,
@@ -106,11 +107,26 @@ def save_world(world: World, path: Path | str, geometry: bool = True) -> None:
         _author_root(root, world, prim_names, rooms_layer_path(path).name)
         _author_rooms(rooms, world, prim_names, meshes)
         _author_extras(root, world.extras)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for layer, target in ((root, path), (rooms, rooms_layer_path(path))):
-        if not layer.Export(str(target)):
-            raise WorldError(str(target), "could not be written", "check the folder is writable")
+    # The rooms layer is renamed into place first: the root is what makes a world of it.
+    targets = (rooms_layer_path(path), path)
+    with staged(*targets) as temps:
+        for layer, temp, target in zip((rooms, root), temps, targets, strict=True):
+            _export(layer, temp, target)
+    for target in targets:
         _forget_cached(target)
+
+
+def _export(layer: Sdf.Layer, temp: Path, target: Path) -> None:
+    try:
+        written = layer.Export(str(temp))
+    except Tf.ErrorException as error:
+        raise WorldError(
+            str(target),
+            f"could not be written: {_usd_problem(error)}",
+            "check the folder is writable and the disk not full",
+        ) from None
+    if not written:
+        raise WorldError(str(target), "could not be written", "check the folder is writable")
 
 
 def room_prim_names(room_names: tuple[str, ...]) -> tuple[str, ...]:

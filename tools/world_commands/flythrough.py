@@ -18,7 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from client.render.renderer import Renderer
+from client.render.renderer import Camera, Renderer
+from client.render.sprites import Sprite
 from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK
 from tools.world_commands.render import (
@@ -28,7 +29,9 @@ from tools.world_commands.render import (
     placed_camera,
     world_exhibits,
 )
+from worlds.compiled import CompiledWorld
 from worlds.errors import WorldError
+from worlds.staged import staged
 
 DEFAULT_FPS = 30.0
 MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
@@ -88,10 +91,25 @@ def run(args: argparse.Namespace) -> int:
     flight = read_path(args.path)
     compiled = load_compiled(args.world)
     exhibits = world_exhibits(compiled)
-    poses = flight.poses()
-    cameras = [placed_camera(compiled, x, y, yaw, args) for x, y, yaw in poses]
-    writer = cv2.VideoWriter(str(args.output), cv2.VideoWriter_fourcc(*"mp4v"), flight.fps,
-                             (width, height))  # fmt: skip
+    cameras = [placed_camera(compiled, x, y, yaw, args) for x, y, yaw in flight.poses()]
+    with staged(args.output) as (partial,):
+        _write_video(partial, args, compiled, exhibits, cameras, flight.fps)
+    seconds = len(cameras) / flight.fps
+    print(f"{args.output}: {len(cameras)} frames, {seconds:.1f} s at {flight.fps:g} fps, "
+          f"{width}x{height}")  # fmt: skip
+    return EXIT_OK
+
+
+def _write_video(
+    path: Path,
+    args: argparse.Namespace,
+    compiled: CompiledWorld,
+    exhibits: list[Sprite],
+    cameras: list[Camera],
+    fps: float,
+) -> None:
+    width, height = parse_size(args.size)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
     if not writer.isOpened():
         raise WorldError(str(args.output), "cannot be opened for video",
                          "use an .mp4 or .avi name in a writable directory")  # fmt: skip
@@ -111,7 +129,3 @@ def run(args: argparse.Namespace) -> int:
                 progress.advance(task)
     finally:
         writer.release()
-    seconds = len(cameras) / flight.fps
-    print(f"{args.output}: {len(cameras)} frames, {seconds:.1f} s at {flight.fps:g} fps, "
-          f"{width}x{height}")  # fmt: skip
-    return EXIT_OK

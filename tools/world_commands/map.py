@@ -8,8 +8,10 @@ from pathlib import Path
 from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK
 from worlds.errors import WorldError
+from worlds.staged import check_writable_target, staged
 
 MAP_SUFFIXES = (".png", ".svg")
+SIZES = range(64, 8193)  # below, the margins leave no map; above, the image is gigabytes
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,18 +31,23 @@ def run(args: argparse.Namespace) -> int:
     from worlds.mapview import map_svg, write_png
     from worlds.usd_store import load_world
 
+    if args.size not in SIZES:
+        raise WorldError(f"--size {args.size}", "is out of range",
+                         f"use {SIZES.start}..{SIZES.stop - 1} pixels")  # fmt: skip
     for output in args.outputs:
         if output.suffix not in MAP_SUFFIXES:
             raise WorldError(str(output), "is neither .png nor .svg", "name it map.png or map.svg")
+        check_writable_target(output)
     with progress_bar() as progress:
         step = progress.add_task(f"reading {args.world.name}", total=1 + len(args.outputs))
         world = load_world(args.world)
         for output in args.outputs:
             progress.update(step, advance=1, description=f"drawing {output.name}")
-            if output.suffix == ".svg":
-                output.write_text(map_svg(world))
-            else:
-                write_png(world, output, args.size)
+            with staged(output) as (partial,):
+                if output.suffix == ".svg":
+                    partial.write_text(map_svg(world))
+                else:
+                    write_png(world, partial, args.size)
             print(f"{output}: map of {world.name!r}")
         progress.update(step, advance=1)
     return EXIT_OK

@@ -18,6 +18,7 @@ from client.render.sprites import Sprite, exhibit_sprites
 from tools.world_cli import EXIT_OK
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.errors import WorldError
+from worlds.staged import staged
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -60,6 +61,11 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     return x, y, yaw
 
 
+def check_image_name(path: Path) -> None:
+    if not cv2.haveImageWriter(str(path)):
+        raise WorldError(str(path), "is not an image name OpenCV can write", "name it .png")
+
+
 def load_compiled(path: Path) -> CompiledWorld:
     from worlds.usd_store import load_textures, load_world  # USD start-up is slow
 
@@ -77,9 +83,20 @@ def world_exhibits(compiled: CompiledWorld) -> list[Sprite]:
 def placed_camera(compiled: CompiledWorld, x: float, y: float, yaw_degrees: float, args) -> Camera:
     if not 1.0 <= args.fov <= 179.0:
         raise WorldError(f"--fov {args.fov:g}", "is out of range", "use 1..179 degrees")
-    if compiled.room_at(x, y) < 0:
+    if not math.isfinite(yaw_degrees):
+        raise WorldError(f"yaw {yaw_degrees:g}", "is not a number", "write degrees, e.g. 90")
+    room = compiled.room_at(x, y)
+    if room < 0:
         raise WorldError(f"({x:g}, {y:g})", "is outside every room of the world",
                          "pick a point inside a room (cuvr-world validate lists them)")  # fmt: skip
+    rooms = compiled.world.rooms
+    headroom = float(rooms["ceiling"][room] - rooms["floor"][room])
+    if not 0.0 < args.eye < headroom:
+        raise WorldError(
+            f"--eye {args.eye:g}",
+            f"is not between floor and ceiling of room {compiled.world.room_names[room]!r}",
+            f"use 0..{headroom:g} m",
+        )
     camera = camera_in_room(compiled, x, y, math.radians(yaw_degrees), args.eye)
     return Camera(camera.x, camera.y, camera.z, camera.yaw, args.fov)
 
@@ -87,13 +104,14 @@ def placed_camera(compiled: CompiledWorld, x: float, y: float, yaw_degrees: floa
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
     x, y, yaw = parse_pose(args.at)
+    check_image_name(args.output)
     compiled = load_compiled(args.world)
     frame = np.zeros((height, width, 3), np.uint8)
     camera = placed_camera(compiled, x, y, yaw, args)
     Renderer(width, height).render(compiled, camera, world_exhibits(compiled), out=frame,
                                    painter=args.painter)  # fmt: skip
-    if not cv2.imwrite(str(args.output), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
-        hint = "check the directory exists and the suffix is an image type (.png)"
-        raise WorldError(str(args.output), "could not be written", hint)
+    with staged(args.output) as (partial,):
+        if not cv2.imwrite(str(partial), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
+            raise WorldError(str(args.output), "could not be written", "is the disk full?")
     print(f"{args.output}: {width}x{height} view from ({x:g}, {y:g}) facing {yaw:g} deg")
     return EXIT_OK

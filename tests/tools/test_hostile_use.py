@@ -1,0 +1,148 @@
+"""cuvr-world and cuvr-client used carelessly: bad numbers, bad output places, Ctrl-C midway.
+
+Each failure must be one line naming what and where, exit 2, and leave no file behind, nor
+harm the file that was there before.
+"""
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from worlds import samples
+from worlds.usd_store import rooms_layer_path
+
+ROOT = Path(__file__).parents[2]
+BIN = ROOT / ".venv" / "bin"
+OFFICE = samples.path("office")
+FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
+
+
+def run(program: str, *args: object) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / program), *map(str, args)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)  # fmt: skip
+
+
+def assert_one_line(result: subprocess.CompletedProcess, prefix: str, *words: str) -> None:
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, result.stderr
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert lines[0].startswith(prefix) and all(w in lines[0] for w in words), lines[0]
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob("*") if ".partial" in p.name)
+
+
+def office_point() -> tuple[float, float]:
+    """A point inside the office's first spawn room, read from the world itself."""
+    from worlds.usd_store import load_world
+
+    thing = load_world(OFFICE).things[0]
+    return float(thing["x"]), float(thing["y"])
+
+
+def test_world_written_over_a_folder_or_under_a_file_is_one_line(tmp_path):
+    (tmp_path / "taken.usda").mkdir()
+    (tmp_path / "plain").write_text("a file, not a folder")
+    cases = {
+        "taken.usda": ("convert", OFFICE, tmp_path / "taken.usda"),
+        "plain": ("convert", OFFICE, tmp_path / "plain" / "w.usdc"),
+    }
+    for name, args in cases.items():
+        assert_one_line(run("cuvr-world", *args), f"cuvr-world {args[0]}: ", name)
+    forced = run("cuvr-world", "new", tmp_path / "taken.usda", "--force")
+    assert_one_line(forced, "cuvr-world new: ", "taken.usda", "folder")
+    doom = run("cuvr-world", "import-doom", FREEDOOM2, "MAP01", "-o", tmp_path / "taken.usda")
+    assert_one_line(doom, "cuvr-world import-doom: ", "taken.usda", "folder")
+    assert leftovers(tmp_path) == [] and (tmp_path / "taken.usda").is_dir()
+
+
+def test_a_saved_world_replaces_the_old_one_whole(tmp_path):
+    target = tmp_path / "w.usda"
+    assert run("cuvr-world", "new", target).returncode == 0
+    converted = run("cuvr-world", "convert", OFFICE, target)
+    assert converted.returncode == 0, converted.stderr
+    info = json.loads(run("cuvr-world", "info", target, "--json").stdout)
+    office = json.loads(run("cuvr-world", "info", OFFICE, "--json").stdout)
+    assert info["rooms"] == office["rooms"] and rooms_layer_path(target).is_file()
+    assert leftovers(tmp_path) == []
+
+
+def test_interrupted_flythrough_keeps_the_video_that_was_there(tmp_path):
+    x, y = office_point()
+    path = tmp_path / "path.json"  # an hour of standing still: far longer than the test
+    path.write_text(json.dumps({"fps": 30, "keyframes": [[x, y, 0, 0], [x, y, 90, 3600]]}))
+    video = tmp_path / "walk.mp4"
+    video.write_bytes(b"the walk from yesterday")
+    command = [BIN / "cuvr-world", "flythrough", OFFICE, "--path", path, "-o", video,
+               "--size", "64x48"]  # fmt: skip
+    process = subprocess.Popen(list(map(str, command)), stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not leftovers(tmp_path) and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.05)  # the partial video appears once frames are being written
+    assert leftovers(tmp_path), "flythrough never started writing"
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    assert video.read_bytes() == b"the walk from yesterday"
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("size", ["-5", "0", "100000000"])
+def test_map_refuses_nonsense_sizes(tmp_path, size):
+    result = run("cuvr-world", "map", OFFICE, tmp_path / "m.png", f"--size={size}")
+    assert_one_line(result, "cuvr-world map: ", f"--size {size}")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_map_into_a_folder_that_is_a_file_is_one_line(tmp_path):
+    (tmp_path / "plain").write_text("")
+    result = run("cuvr-world", "map", OFFICE, tmp_path / "plain" / "m.svg")
+    assert_one_line(result, "cuvr-world map: ", "plain", "not a folder")
+
+
+def test_render_refuses_nonsense_view_and_output(tmp_path):
+    x, y = office_point()
+    at = f"--at={x},{y},0"
+    cases = {
+        "--eye nan": (at, "--eye", "nan", "-o", tmp_path / "r.png"),
+        "--eye -100": (at, "--eye", "-100", "-o", tmp_path / "r.png"),
+        "--eye 1e+30": (at, "--eye", "1e30", "-o", tmp_path / "r.png"),
+        "yaw nan": (f"--at={x},{y},nan", "-o", tmp_path / "r.png"),
+        "r.txt": (at, "-o", tmp_path / "r.txt"),
+    }
+    for words, args in cases.items():
+        assert_one_line(run("cuvr-world", "render", OFFICE, *args), "cuvr-world render: ", words)
+    assert list(tmp_path.iterdir()) == []
+
+
+CLIENT = ("--server", "http://127.0.0.1:9", "--world", "office", "--name", "a", "--headless",
+          "--no-video", "--no-audio")  # fmt: skip
+
+
+@pytest.mark.parametrize("duration", ["nan", "-5", "inf"])
+def test_client_refuses_a_duration_that_would_never_end(duration):
+    result = run("cuvr-client", *CLIENT, f"--duration={duration}")
+    assert_one_line(result, "cuvr-client: ", "--duration")
+
+
+def test_client_checks_its_output_places_before_joining(tmp_path):
+    (tmp_path / "plain").write_text("")
+    (tmp_path / "events").mkdir()
+    for flag, target, words in (
+        ("--record", tmp_path / "plain" / "v.mp4", ("plain", "not a folder")),
+        ("--events", tmp_path / "events", ("events", "is a folder")),
+    ):
+        result = run("cuvr-client", *CLIENT, "--duration", "1", flag, target)
+        assert_one_line(result, "cuvr-client: ", *words)
+
+
+def test_client_names_a_script_that_is_not_json(tmp_path):
+    script = tmp_path / "walk.json"
+    script.write_bytes(b"\xff\xfe not json")
+    result = run("cuvr-client", *CLIENT, "--duration", "1", "--script", script)
+    assert_one_line(result, "cuvr-client: ", "walk.json", "not a JSON walk script")

@@ -1,0 +1,48 @@
+"""Write files under temporary names and put them in place only once they are whole.
+
+A world is two files and a video grows frame by frame: written in place, a Ctrl-C or a full
+disk halfway leaves a file that looks like output but is not, and has already destroyed the one
+it replaced. Here the writer fills hidden files beside the targets (same folder, so the rename
+is atomic; same suffix, so USD, OpenCV and trimesh still pick the format from the name), and
+they are renamed over the targets only when the block ends without an exception.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from worlds.errors import WorldError
+
+
+def check_writable_target(target: Path) -> None:
+    """Refuse, before any work, a target that is a folder or whose folder cannot be made."""
+    if target.is_dir():
+        raise WorldError(str(target), "is a folder", "give a file name inside it")
+    folder = target.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise WorldError(str(folder), "is a file, not a folder", "choose another path") from None
+    except OSError as error:
+        raise WorldError(str(folder), f"cannot be created ({error.strerror})",
+                         "choose a folder you can write to") from None  # fmt: skip
+    if not os.access(folder, os.W_OK):
+        raise WorldError(str(folder), "is not writable", "choose a folder you can write to")
+
+
+@contextmanager
+def staged(*targets: Path) -> Iterator[tuple[Path, ...]]:
+    """Temporary paths for `targets`; on success they replace the targets, else vanish."""
+    for target in targets:
+        check_writable_target(target)
+    temps = tuple(t.with_name(f".{t.name}.{os.getpid()}.partial{t.suffix}") for t in targets)
+    try:
+        yield temps
+        for temp, target in zip(temps, targets, strict=True):
+            os.replace(temp, target)
+    finally:
+        for temp in temps:
+            temp.unlink(missing_ok=True)
