@@ -81,9 +81,12 @@ class ServerConfig:
 def parse_listen(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     try:
-        return host or "127.0.0.1", int(port)
+        number = int(port)
     except ValueError:
         raise ConfigError(f"--listen {text!r} is not HOST:PORT (e.g. 127.0.0.1:8700)") from None
+    if not 0 <= number <= 65535:
+        raise ConfigError(f"--listen {text!r}: port {number} is not 0..65535")
+    return host or "127.0.0.1", number
 
 
 def load_toml(path: Path) -> dict:

@@ -4,6 +4,7 @@ and the update group. Handlers in `scene_server.app` stay thin by calling into t
 from __future__ import annotations
 
 import asyncio
+import logging
 import shutil
 import socket
 import tempfile
@@ -27,6 +28,7 @@ from scene_server.store import Allocation, JournalEntry, StateStore
 from scene_server.telemetry import Metrics, log
 from scene_server.upload import UploadError, stage_in_child
 from worlds.chunks import Chunk
+from worlds.errors import WorldError
 from worlds.model import World
 from worlds.usd_store import load_world
 from worlds.validate import has_errors, validate
@@ -95,7 +97,11 @@ class SceneServer:
         """Host every world file in the configured directory."""
         loaded: dict[str, HostedWorld] = {}
         for path in world_files(self.config.worlds_dir):
-            hosted = load_hosted(path, self.store, self.config.limits)
+            try:
+                hosted = load_hosted(path, self.store, self.config.limits)
+            except WorldError as error:  # one bad file must not take the good worlds down
+                log("world skipped", logging.WARNING, path=str(path), reason=str(error))
+                continue
             if hosted.id in loaded:
                 log("world skipped", world=hosted.id, path=str(path), reason="duplicate id")
                 continue

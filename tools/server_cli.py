@@ -12,6 +12,7 @@ down gracefully: streams are closed, running snapshots finish, the database is c
 from __future__ import annotations
 
 import argparse
+import sqlite3
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -101,9 +102,24 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, AllocationError, WorldError, OSError) as error:
         print(f"cuvr-scene-server: {error}", file=sys.stderr)
         return EXIT_CONFIG
-    log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))
-    web.run_app(create_app(server), host=config.host, port=config.port, print=None,
-                handle_signals=True, shutdown_timeout=5.0)  # fmt: skip
+    except sqlite3.Error as error:
+        print(
+            f"cuvr-scene-server: state file {config.state_path}: {error} "
+            "(give --state a new or cuvr state file in a writable folder)",
+            file=sys.stderr,
+        )
+        return EXIT_CONFIG
+
+    def listening(_banner: str) -> None:  # aiohttp calls this once the socket is bound
+        log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))
+
+    try:
+        web.run_app(create_app(server), host=config.host, port=config.port, print=listening,
+                    handle_signals=True, shutdown_timeout=5.0)  # fmt: skip
+    except OSError as error:  # the address is taken or not this machine's
+        print(f"cuvr-scene-server: cannot listen on {config.host}:{config.port}: "
+              f"{error.strerror} (choose another --listen)", file=sys.stderr)  # fmt: skip
+        return EXIT_CONFIG
     log("stopped")
     return EXIT_OK
 

@@ -1,0 +1,63 @@
+"""cuvr-scene-server started carelessly: a broken world among good ones, a taken or impossible
+address, a state file that is not a database."""
+
+import json
+import socket
+import subprocess
+import sys
+import urllib.request
+
+from tests.scene_server.conftest import REPO
+
+
+def start(*flags: object) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "tools.server_cli", "--mcast-if", "127.0.0.1", *flags]
+    return subprocess.run(list(map(str, command)), cwd=REPO, capture_output=True, text=True,
+                          timeout=60)  # fmt: skip
+
+
+def assert_one_line(result: subprocess.CompletedProcess, *words: str) -> None:
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert lines[-1].startswith("cuvr-scene-server: "), result.stderr
+    assert all(w in lines[-1] for w in words), lines[-1]
+    assert not any(line.startswith("cuvr-scene-server") for line in lines[:-1]), result.stderr
+
+
+def test_a_broken_world_is_named_and_the_good_ones_served(gallery_dir, server_process):
+    (gallery_dir / "broken.usda").write_bytes(b"#usda 1.0\n(\nnot a world\x00")
+    server = server_process(gallery_dir)
+    with urllib.request.urlopen(f"{server.url}/worlds", timeout=10) as reply:
+        served = [w["id"] for w in json.load(reply)["worlds"]]
+    assert served == ["gallery"]
+    events = [json.loads(line) for line in server.log.read_text().splitlines()]
+    skipped = [e for e in events if e["event"] == "world skipped"]
+    assert [e["path"] for e in skipped] == [str(gallery_dir / "broken.usda")]
+    assert skipped[0]["level"] == "warning" and "broken.usda" in skipped[0]["reason"]
+
+
+def test_a_taken_port_is_one_line(gallery_dir, tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = start("--worlds", gallery_dir, "--state", tmp_path / "s.sqlite",
+                       "--listen", f"127.0.0.1:{port}")  # fmt: skip
+    assert_one_line(result, f"127.0.0.1:{port}", "--listen")
+    assert '"event": "listening"' not in result.stderr
+
+
+def test_an_impossible_port_is_one_line(gallery_dir, tmp_path):
+    for port in (99999, -1):
+        result = start("--worlds", gallery_dir, "--state", tmp_path / "s.sqlite",
+                       "--listen", f"127.0.0.1:{port}")  # fmt: skip
+        assert_one_line(result, str(port), "0..65535")
+
+
+def test_a_state_file_that_is_not_a_database_is_one_line(gallery_dir, tmp_path):
+    (tmp_path / "notes.sqlite").write_text("my notes, not a database")
+    (tmp_path / "folder.sqlite").mkdir()
+    for state in ("notes.sqlite", "folder.sqlite"):
+        result = start("--worlds", gallery_dir, "--state", tmp_path / state)
+        assert_one_line(result, state, "--state")
+    assert (tmp_path / "notes.sqlite").read_text() == "my notes, not a database"
