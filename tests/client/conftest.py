@@ -13,13 +13,15 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
+from client.session import Session
 from tools.demo import free_port, wait_for_server
 from worlds.builder import RoomSpec, WallOverride, build_world, cylinder, spawn
 from worlds.model import WallFlag, World
@@ -62,6 +64,20 @@ def server_command(worlds: Path, state: Path, port: int) -> list[str]:
     return [sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds), "--state",
             str(state), "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
             "--mcast-range", MCAST_RANGE, "--token", f"{EDITOR}:editor"]  # fmt: skip
+
+
+def step_sessions(
+    sessions: list[Session], timeout: float, done: Callable[[], object] = lambda: False
+) -> bool:
+    """Step in-process sessions in real time until `done()` holds (True) or `timeout` passes."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for session in sessions:
+            session.step(time.monotonic())
+        if done():
+            return True
+        time.sleep(0.01)
+    return False
 
 
 def stop(process: subprocess.Popen) -> None:

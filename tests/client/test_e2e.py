@@ -27,6 +27,7 @@ from protocol.chat import is_chat
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.scene import SetHeights
+from tests.client.conftest import step_sessions
 from tools.demo import free_port
 
 pytestmark = pytest.mark.slow
@@ -42,18 +43,7 @@ def _in_process(url: str, world: str, name: str = "bob") -> Session:
 
 
 def _run_until(session: Session, done, timeout: float) -> bool:
-    return _step_all([session], timeout, done)
-
-
-def _step_all(sessions: list[Session], timeout: float, done=lambda: False) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for session in sessions:
-            session.step(time.monotonic())
-        if done():
-            return True
-        time.sleep(0.01)
-    return False
+    return step_sessions([session], timeout, done)
 
 
 def _kinds(events: list[dict], kind: str) -> list[dict]:
@@ -176,7 +166,7 @@ def test_video_is_decoded_within_the_radius_and_the_budget_only(server, client) 
     for session in sessions:
         session.connect(time.monotonic)
     try:
-        _step_all(sessions, 0.2)
+        step_sessions(sessions, 0.2)
         places = {"ada": (5, 3), "cleo": (8, 4), "dan": (28, 3)}  # dan: 25 m away, in east
         for seed, (name, place) in enumerate(places.items(), start=1):
             client(server.url, "budget", name, [{"goto": list(place)}, {"wait": 30}], "--spawn",
@@ -189,10 +179,10 @@ def test_video_is_decoded_within_the_radius_and_the_budget_only(server, client) 
                 math.dist(where[n], places[n]) < 0.35 for n in places
             )
 
-        assert _step_all(sessions, 40, lambda: all(map(placed, sessions))), "not arrived"
+        assert step_sessions(sessions, 40, lambda: all(map(placed, sessions))), "not arrived"
         # While they walked the ranking changed; standing, it holds.
         before = [_frames_decoded(session) for session in sessions]
-        _step_all(sessions, 2.0)  # 20 frames sent by each
+        step_sessions(sessions, 2.0)  # 20 frames sent by each
         bob, bea = ({name: count - was[name] for name, count in _frames_decoded(session).items()}
                     for session, was in zip(sessions, before, strict=True))  # fmt: skip
         assert bob["ada"] >= 5 and bob["cleo"] == bob["dan"] == 0, bob  # the best-ranked only

@@ -28,6 +28,7 @@ from client.session import Session, SessionConfig, world_digest
 from client.video.capture import SyntheticScene, SyntheticSource
 from protocol import scene
 from protocol.edit_batch import encode_batch
+from tests.client.conftest import step_sessions
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.usd_store import save_world
 
@@ -81,17 +82,6 @@ def _edit(port: int, ceiling: float) -> int:
         return int(json.load(reply)["seq"])
 
 
-def _step_until(sessions: list[Session], done, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for session in sessions:
-            session.step(time.monotonic())
-        if done():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def _kinds(session: Session, kind: str) -> list:
     return [e for e in session.events if e.kind == kind]
 
@@ -103,13 +93,13 @@ def test_the_stream_comes_back_after_the_server_is_killed_and_restarted(served) 
     try:
         processes[0].send_signal(signal.SIGKILL)
         processes[0].wait()
-        assert _step_until([bob], lambda: _kinds(bob, "scene-lost"), 10)
+        assert step_sessions([bob], 10, lambda: _kinds(bob, "scene-lost"))
         processes.append(_start_server(folder, port))
-        assert _step_until([bob], lambda: _kinds(bob, "scene-reconnected"), 15)
+        assert step_sessions([bob], 15, lambda: _kinds(bob, "scene-reconnected"))
         seq = _edit(port, 4.25)
-        assert _step_until([bob], lambda: bob.assembled.version == seq, 10)
+        assert step_sessions([bob], 10, lambda: bob.assembled.version == seq)
         assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.25)
-        assert _step_until([bob], lambda: _kinds(bob, "stats")[-1].stats.version == seq, 3)
+        assert step_sessions([bob], 3, lambda: _kinds(bob, "stats")[-1].stats.version == seq)
         stats = _kinds(bob, "stats")[-1].stats
         assert stats.connected
         assert stats.digest == world_digest(bob.assembled.world)
@@ -126,7 +116,7 @@ def test_first_frame_and_running_totals_are_reported(served) -> None:
     for session in (ada, bob):
         session.connect(time.monotonic)
     try:
-        assert _step_until([ada, bob], lambda: len(_kinds(bob, "stats")) >= 3, 20)
+        assert step_sessions([ada, bob], 20, lambda: len(_kinds(bob, "stats")) >= 3)
         seen = _kinds(bob, "participant-seen")
         firsts = _kinds(bob, "first-frame")
         assert [e.ssrc for e in firsts] == [ada.outgoing.ssrc] == [e.ssrc for e in seen]
@@ -158,7 +148,7 @@ def test_a_late_older_manifest_or_a_failed_fetch_does_not_wedge_the_world(served
         _edit(port, 3.5)
         older = _served_manifest(port)
         seq = _edit(port, 3.75)
-        assert _step_until([bob], lambda: bob.assembled.version == seq, 10)
+        assert step_sessions([bob], 10, lambda: bob.assembled.version == seq)
         bob.link.install(older)  # the slow refresh answering last
         assert bob.link.shared.manifest.version == seq
         # A newer version whose geometry cannot be fetched is not taken as held.
@@ -169,7 +159,7 @@ def test_a_late_older_manifest_or_a_failed_fetch_does_not_wedge_the_world(served
             fetch.result(timeout=10)
         assert bob.link.shared.version == seq
         final = _edit(port, 4.0)
-        assert _step_until([bob], lambda: bob.assembled.version == final, 10)
+        assert step_sessions([bob], 10, lambda: bob.assembled.version == final)
         assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.0)
     finally:
         bob.close(time.monotonic())
