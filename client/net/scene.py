@@ -301,11 +301,14 @@ class SceneLink:
             body = await reply.json()
         key = scene.public_key_from_hex(self.shared.manifest.server_key)
         for hex_update in body.get("updates", ()):
-            with contextlib.suppress(ProtocolError, ValueError):
+            try:
                 update = scene.decode_update(bytes.fromhex(hex_update), key)
-                if update.seq not in self.shared.updates_seen:
-                    self.shared.updates_seen.append(update.seq)
-                    self.shared.repairs += 1
+            except (ProtocolError, ValueError):
+                self.shared.updates_rejected += 1  # as on the group: counted, not trusted
+                continue
+            if update.seq not in self.shared.updates_seen:
+                self.shared.updates_seen.append(update.seq)
+                self.shared.repairs += 1
 
 
 def _room_chunk(manifest: scene.Manifest, room: int) -> str | None:
