@@ -86,17 +86,23 @@ def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.
 
 
 @njit(cache=True, nogil=True)
+def _packed_byte(distance: np.ndarray, y: int, b: int, threshold: int) -> int:
+    """Byte b of row y: bit i is distance[y, 8 b + i] > threshold."""
+    byte = 0
+    for i in range(8):
+        if distance[y, 8 * b + i] > threshold:
+            byte |= 1 << i
+    return byte
+
+
+@njit(cache=True, nogil=True)
 def threshold_packed(distance: np.ndarray, threshold: int) -> np.ndarray:
     """distance > threshold, packed 8 pixels to a byte (bit i of byte b is pixel 8 b + i)."""
     height, width = distance.shape
     out = np.zeros((height, width // 8), np.uint8)
     for y in range(height):
         for b in range(width // 8):
-            byte = 0
-            for i in range(8):
-                if distance[y, 8 * b + i] > threshold:
-                    byte |= 1 << i
-            out[y, b] = byte
+            out[y, b] = _packed_byte(distance, y, b, threshold)
     return out
 
 
@@ -139,11 +145,7 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
                 if hits == 9:
                     out[y, bx] = 0xFF
                 elif hits > 0:
-                    byte = 0
-                    for i in range(8):
-                        if distance[y, BLOCK * bx + i] > threshold:
-                            byte |= 1 << i
-                    out[y, bx] = byte
+                    out[y, bx] = _packed_byte(distance, y, bx, threshold)
     return out
 
 
