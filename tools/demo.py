@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -145,7 +146,6 @@ def print_outputs(folder: Path) -> None:
 
 
 def run(folder: Path, duration: float, windowed: bool) -> int:
-    folder.mkdir(parents=True, exist_ok=True)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     processes = Processes()
@@ -173,7 +173,8 @@ def run(folder: Path, duration: float, windowed: bool) -> int:
         code = client.wait()
         if not windowed:
             print((folder / "tour.log").read_text(), end="")
-            print_outputs(folder)
+            if code == 0:
+                print_outputs(folder)
         return code
     except KeyboardInterrupt:
         print("\ninterrupted: stopping the server and the bots")
@@ -193,6 +194,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _interrupt)
     windowed = bool(os.environ.get("DISPLAY")) and not args.headless
+    if not 0 < args.duration < math.inf:
+        print(f"demo: --duration {args.duration:g} is not a length in seconds (use e.g. 55)",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        reason = "it is a file" if isinstance(error, FileExistsError) else error.strerror
+        print(f"demo: cannot make the output folder {args.out}: {reason} "
+              "(choose another --out)", file=sys.stderr)  # fmt: skip
+        return 2
     try:
         return run(args.out.resolve(), args.duration, windowed)
     except RuntimeError as error:

@@ -146,3 +146,19 @@ def test_client_names_a_script_that_is_not_json(tmp_path):
     script.write_bytes(b"\xff\xfe not json")
     result = run("cuvr-client", *CLIENT, "--duration", "1", "--script", script)
     assert_one_line(result, "cuvr-client: ", "walk.json", "not a JSON walk script")
+
+
+def test_demo_refuses_a_bad_output_folder_or_duration(tmp_path):
+    (tmp_path / "plain").write_text("")
+    cases = {
+        "it is a file": ("--out", tmp_path / "plain"),
+        "Not a directory": ("--out", tmp_path / "plain" / "demo"),
+        "--duration nan": ("--duration", "nan", "--out", tmp_path / "d"),
+        "--duration -5": ("--duration=-5", "--out", tmp_path / "d"),
+    }
+    for words, args in cases.items():
+        result = subprocess.run([str(BIN / "python"), "-m", "tools.demo", "--headless",
+                                 *map(str, args)], capture_output=True, text=True, cwd=ROOT,
+                                timeout=60)  # fmt: skip
+        assert_one_line(result, "demo: ", words)
+    assert not (tmp_path / "d").exists()
