@@ -15,12 +15,21 @@ from client.render.kernels import mip_level
 from client.render.renderer import TEXELS_PER_METRE
 from scene_server.schedule import COARSE_SIDE, ViewPose, schedule, visible_rooms
 from worlds.builder import RoomSpec, WallOverride, build_world
-from worlds.chunks import ROOM, TEXTURE_MIP, WORLD, pack_world
-from worlds.compiled import compile_world
+from worlds.chunks import ROOM, TEXTURE_MIP, WORLD, PackedWorld, pack_world
+from worlds.compiled import CompiledWorld, compile_world
+from worlds.model import World
 
 VISIBLE = {"hub", "east", "north"}
 HIDDEN = {"bend", "hidden_a", "hidden_b"}
 SPAWN = ViewPose(9.0, 2.0, 0.0, 1.0)
+
+
+def _noise_textured(world: World, seed: int, side: int = 64) -> tuple[CompiledWorld, PackedWorld]:
+    """The world compiled with random square textures, and packed into chunks."""
+    rng = np.random.default_rng(seed)
+    images = {n: rng.integers(0, 256, (side, side, 3), np.uint8) for n in world.texture_names}
+    compiled = compile_world(world, images)
+    return compiled, pack_world(compiled)
 
 
 def _rooms_in_order(packed, world, order):
@@ -111,10 +120,7 @@ def test_the_detail_the_view_needs_comes_before_detail_it_cannot_show():
         RoomSpec("hall", [(8, 3), (60, 3), (60, 5), (8, 5)]),
         RoomSpec("far", [(60, 0), (70, 0), (70, 8), (60, 8)], **far),
     ])  # fmt: skip
-    rng = np.random.default_rng(4)
-    images = {n: rng.integers(0, 256, (256, 256, 3), np.uint8) for n in world.texture_names}
-    compiled = compile_world(world, images)
-    packed = pack_world(compiled)
+    compiled, packed = _noise_textured(world, seed=4, side=256)
     order = schedule(ViewPose(4.0, 4.0, 1.0, 0.0, math.radians(45)), compiled, packed)
     # What the renderer (client.render) samples: level-0 texels per pixel = depth * density /
     # focal length, one level per doubling from sqrt(2). The far room is 56 m off.
@@ -138,10 +144,7 @@ def test_the_view_ahead_is_complete_before_the_rooms_behind_begin():
                       floor_tex=f"{n}_floor", ceiling_tex=f"{n}_ceiling")
              for n, x in (("west", 0), ("middle", 4), ("east", 8))]  # fmt: skip
     world = build_world(rooms)
-    rng = np.random.default_rng(5)
-    images = {n: rng.integers(0, 256, (64, 64, 3), np.uint8) for n in world.texture_names}
-    compiled = compile_world(world, images)
-    packed = pack_world(compiled)
+    compiled, packed = _noise_textured(world, seed=5)
     order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
     west, east = world.room_names.index("west"), world.room_names.index("east")
     # East is 2 m off, so every level of its textures shows; none of west's comes first.
@@ -156,10 +159,7 @@ def test_detail_behind_the_viewer_waits_for_the_view_ahead():
              RoomSpec("ahead", [(8, 0), (12, 0), (12, 4), (8, 4)], wall_tex="ahead_wall",
                       floor_tex="ahead_floor", ceiling_tex="ahead_ceiling")]  # fmt: skip
     world = build_world(rooms, overrides=[WallOverride((4.0, 2.0), texture="behind")])
-    rng = np.random.default_rng(7)
-    images = {n: rng.integers(0, 256, (64, 64, 3), np.uint8) for n in world.texture_names}
-    compiled = compile_world(world, images)
-    packed = pack_world(compiled)
+    compiled, packed = _noise_textured(world, seed=7)
     order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
     ahead = world.room_names.index("ahead")
     view = [order.index(c) for t in packed.room_textures[ahead] for c in packed.texture_levels[t]]
