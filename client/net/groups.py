@@ -62,8 +62,3 @@ def wanted_rooms(
     keep = {room for room in current if room in distances}
     join = {room for room, distance in distances.items() if distance <= reach.inner}
     return frozenset(keep | join)
-
-
-def channels_of(compiled: CompiledWorld, rooms: frozenset[int]) -> frozenset[int]:
-    """Rooms may share a channel: the channel indices that cover `rooms`."""
-    return frozenset(int(compiled.world.rooms["channel"][room]) for room in rooms)

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from client.net.budget import Candidates, choose_decoded
-from client.net.groups import Reach, channels_of, wanted_rooms
+from client.net.groups import Reach, wanted_rooms
 from worlds.builder import RoomSpec, build_world
 from worlds.compiled import compile_world
 
@@ -61,16 +61,6 @@ def test_the_next_room_is_joined_before_its_portal_is_crossed():
         joined = wanted_rooms(compiled, float(x), 1.5, joined, reach)
     assert 1 in joined
     assert compiled.room_at(3.99, 1.5) == 0  # still on this side of it
-
-
-def test_rooms_sharing_a_channel_need_one_membership():
-    from worlds.model import Channel
-
-    shared = Channel("239.255.9.9", 50000)
-    rooms = [RoomSpec("a", [(0, 0), (4, 0), (4, 4), (0, 4)], channel=shared),
-             RoomSpec("b", [(4, 0), (8, 0), (8, 4), (4, 4)], channel=shared)]  # fmt: skip
-    compiled = compile_world(build_world(rooms))
-    assert len(channels_of(compiled, frozenset({0, 1}))) == 1
 
 
 def people(positions, facings, first_seen=None):
