@@ -41,7 +41,7 @@ def channel_key(world: World, room: int) -> str:
     return f"channel:{channel.group}:{channel.port}"
 
 
-def requested(world: World, key: str) -> Channel | None:
+def requested(key: str) -> Channel | None:
     if not key.startswith("channel:"):
         return None
     group, port = key.removeprefix("channel:").rsplit(":", 1)
@@ -75,7 +75,7 @@ class Allocator:
         Every grantable request is honoured before anything is allocated freely, so a free
         allocation never takes a group some world asks for."""
         missing = [
-            (world_id, key, requested(world, key))
+            (world_id, key, requested(key))
             for world_id, world in worlds
             for key in (
                 UPDATES_KEY,

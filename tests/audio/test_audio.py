@@ -148,7 +148,7 @@ def test_a_wall_lowers_the_level_by_its_absorption_and_an_open_door_restores_it(
     assert opened / free == pytest.approx(1.0, rel=1e-3)
 
 
-def test_gains_ramp_without_a_step_when_a_wall_comes_between(tmp_path):
+def test_gains_ramp_without_a_step_when_a_wall_comes_between():
     compiled = door_world(True, 0.9)
     mixer = SpatialMixer(SpatialModel(directivity=Directivity.NONE), compiled)
     tone = np.full((1, FRAME), 0.5, np.float32)  # DC makes any gain step visible

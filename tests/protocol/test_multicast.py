@@ -83,7 +83,7 @@ def test_sender_sends_on_loopback_with_ttl_one(sender: socket.socket) -> None:
         multicast.open_sender(ttl=256)
 
 
-def test_receive_buffer_is_large(sender: socket.socket) -> None:
+def test_receive_buffer_is_large() -> None:
     with multicast.open_receiver(free_port()) as sock:
         # Linux reports twice the requested size (bookkeeping overhead); root may exceed rmem_max
         assert (
