@@ -11,6 +11,9 @@ against each other are wall time.
 Peers: Embree (trimesh) casting one primary ray per pixel of the same view, `np.copyto` of a
 frame, Chocolate Doom's `-timedemo demo1` under Xvfb (its own wall-clock figure). One thread,
 and two (numba prange over columns).
+Two synthetic 100k-wall worlds against MAP01: `lattice_world(50, 50, segments=20)`, one open
+field where every wall is a portal (the worst case: no column closes before the world's
+edge), and `building_world(50, 50, segments=8)`, rooms behind solid walls joined by doorways.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from client.render.sprites import Sprite, default_bitmap
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.geometry import room_meshes
 from worlds.model import ThingKind
-from worlds.synthetic import lattice_world
+from worlds.synthetic import building_world, lattice_world
 
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 SIZES = ((320, 200), (640, 480), (1280, 720))
@@ -235,6 +238,7 @@ class SizeFigures:
     two_threads: float
     people: float
     lattice: float
+    building: float
     painter: float
     interlaced: float
     embree: float
@@ -258,6 +262,7 @@ def measure_size(worlds, paths, width: int, height: int) -> SizeFigures:
         "map12": along("MAP12"),
         "people": along("MAP01", sprites_for=participants(20)),
         "lattice": along("lattice100k"),
+        "building": along("building100k"),
         "painter": along("MAP01", painter=True),
         "interlaced": along("MAP01", interlace_phase=0),
     })  # fmt: skip
@@ -282,8 +287,9 @@ def report_size(f: SizeFigures) -> None:
           f"{f.one_thread_beside_two:.2f} ms timed alongside)")  # fmt: skip
     print(f"  +20 masked 160x120 participants: {f.people:.2f} ms ({f.people_added * 100:+.0f}%,"
           " target <= +30%)")  # fmt: skip
-    print(f"  lattice 100k walls {f.lattice:.2f} ms; lattice/MAP01 {f.lattice / f.map01:.2f}x "
-          "(target <= 2x)")  # fmt: skip
+    print(f"  100k walls, open-field lattice (worst case) {f.lattice:.2f} ms, lattice/MAP01 "
+          f"{f.lattice / f.map01:.2f}x; building (rooms and doorways) {f.building:.2f} ms, "
+          f"building/MAP01 {f.building / f.map01:.2f}x (target <= 2x)")  # fmt: skip
     print(f"  painter's {f.painter:.2f} ms; painter/front-to-back {f.painter / f.map01:.2f}x")
     print(f"  interlaced field {f.interlaced:.2f} ms; field/full {f.interlaced / f.map01:.2f}x")
     rays = f.width * f.height
@@ -302,7 +308,8 @@ def main() -> None:
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores shared with other jobs)")
 
     worlds = {"MAP01": freedoom_map("MAP01"), "MAP12": freedoom_map("MAP12"),
-              "lattice100k": compile_world(lattice_world(50, 50, segments=20))}  # fmt: skip
+              "lattice100k": compile_world(lattice_world(50, 50, segments=20)),
+              "building100k": compile_world(building_world(50, 50, segments=8))}  # fmt: skip
     paths = {name: camera_path(w, frames, DOOM_EYE if name.startswith("MAP") else 1.6)
              for name, w in worlds.items()}  # fmt: skip
     for name, w in worlds.items():
@@ -314,12 +321,15 @@ def main() -> None:
 
     probe = Renderer(640, 480)
     seen = {name: walls_crossed(worlds[name], probe, paths[name])
-            for name in ("MAP01", "lattice100k")}  # fmt: skip
+            for name in ("MAP01", "lattice100k", "building100k")}  # fmt: skip
     f640 = figures[640, 480]
-    per_wall = (f640.lattice / seen["lattice100k"]) / (f640.map01 / seen["MAP01"])
-    print(f"\nwalls an eye ray crosses per column: lattice {seen['lattice100k']:.1f}, MAP01 "
-          f"{seen['MAP01']:.1f}; 640x480 frame time per wall crossed, lattice/MAP01 "
-          f"{per_wall:.2f}x (cost follows what is visible)")  # fmt: skip
+    big = {"lattice100k": f640.lattice, "building100k": f640.building}
+    per_wall = {name: (ms / seen[name]) / (f640.map01 / seen["MAP01"])
+                for name, ms in big.items()}  # fmt: skip
+    print(f"\nwalls an eye ray crosses per column: lattice {seen['lattice100k']:.1f}, building "
+          f"{seen['building100k']:.1f}, MAP01 {seen['MAP01']:.1f}; 640x480 frame time per wall "
+          f"crossed against MAP01: lattice {per_wall['lattice100k']:.2f}x, building "
+          f"{per_wall['building100k']:.2f}x (cost follows what is visible)")  # fmt: skip
 
     doom_fps = math.nan
     if args.quick:
@@ -336,7 +346,8 @@ def main() -> None:
         f"SUMMARY render 640x480: MAP01 {1000 / f640.map01:.0f} fps 1 thread (target >= 300), "
         f"{1000 / f640.two_threads:.0f} fps 2 threads; +20 participants "
         f"{f640.people_added * 100:+.0f}% (<= +30%); MAP12/MAP01 {f640.map12 / f640.map01:.2f}x "
-        f"(<= 1.5); 100k walls/MAP01 {f640.lattice / f640.map01:.2f}x (<= 2); Embree/ours "
+        f"(<= 1.5); 100k walls/MAP01 lattice {f640.lattice / f640.map01:.2f}x, building "
+        f"{f640.building / f640.map01:.2f}x (<= 2); Embree/ours "
         f"{f640.embree / f640.ours_same_view:.0f}x (>= 20); painter/f2b "
         f"{f640.painter / f640.map01:.2f}x; frame = {f640.map01 / f640.copy:.0f} np.copyto; "
         f"Chocolate Doom {doom_fps:.0f} fps vs ours {ours_320:.0f} at 320x200"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from worlds.model import (
@@ -52,26 +54,35 @@ def lattice_world(columns: int, rows: int, segments: int = 1, size: float = 4.0)
     v_end = np.column_stack([i * size, np.where(flip, a, b)])
     v_front, v_back = np.where(flip, left, right), np.where(flip, NO_INDEX, left)
 
-    ends = np.concatenate([h_start, v_start, h_end, v_end])
-    points, index = np.unique(np.round(ends, 9), axis=0, return_inverse=True)
-    count = len(ends) // 2
+    room_count = columns * rows
+    cell = np.arange(room_count)
+    rooms = empty(ROOM_DTYPE, room_count)
+    rooms["floor"] = 0.25 * ((cell // rows + cell % rows) % 3)
+    rooms["ceiling"] = rooms["floor"] + 3.0
+    names = tuple(f"cell_{k // rows}_{k % rows}" for k in range(room_count))
+    return _world(np.concatenate([h_start, v_start]), np.concatenate([h_end, v_end]),
+                  np.concatenate([h_front, v_front]), np.concatenate([h_back, v_back]), rooms,
+                  names, size, f"lattice-{columns}x{rows}x{segments}")  # fmt: skip
+
+
+def _world(starts, ends, fronts, backs, rooms, names, size: float, name: str) -> World:
+    """A world of the walls starts[k] -> ends[k] between rooms (floors and ceilings set):
+    portals show their upper and lower parts, solid walls their middle, one texture each."""
+    points, index = np.unique(np.round(np.concatenate([starts, ends]), 9), axis=0,
+                              return_inverse=True)  # fmt: skip
+    count = len(starts)
     vertices = np.zeros(len(points), dtype=VERTEX_DTYPE)
     vertices["x"], vertices["y"] = points[:, 0], points[:, 1]
 
     walls = empty(WALL_DTYPE, count)
     walls["v0"], walls["v1"] = index.ravel()[:count], index.ravel()[count:]
-    walls["front"] = np.concatenate([h_front, v_front])
-    walls["back"] = np.concatenate([h_back, v_back])
+    walls["front"], walls["back"] = fronts, backs
     portal = walls["back"] != NO_INDEX
     walls["front_middle"][~portal] = 0
     for side in ("front_upper", "front_lower", "back_upper", "back_lower"):
         walls[side][portal] = 0
 
-    room_count = columns * rows
-    rooms = empty(ROOM_DTYPE, room_count)
-    cell = np.arange(room_count)
-    rooms["floor"] = 0.25 * ((cell // rows + cell % rows) % 3)
-    rooms["ceiling"] = rooms["floor"] + 3.0
+    cell = np.arange(len(rooms))
     rooms["floor_tex"], rooms["ceiling_tex"] = 1, 2
     rooms["light"], rooms["absorption"] = 0.8, 0.6
     rooms["channel"] = cell
@@ -82,8 +93,82 @@ def lattice_world(columns: int, rows: int, segments: int = 1, size: float = 4.0)
         walls=walls,
         rooms=rooms,
         things=things,
-        room_names=tuple(f"cell_{k // rows}_{k % rows}" for k in range(room_count)),
+        room_names=names,
         textures=tuple(Texture(n, f"textures/{n}.png") for n in ("wall", "floor", "ceiling")),
         channels=tuple(Channel(f"239.255.{1 + k // 250}.{1 + k % 250}", 50000) for k in cell),
-        name=f"lattice-{columns}x{rows}x{segments}",
+        name=name,
     )
+
+
+def _edge(start, end, pieces: int, door: float | None):
+    """The walls of one room side from `start` to `end`: `pieces` solid walls, split around a
+    centred doorway `door` metres wide (None: no doorway). Yields (a, b, is_door)."""
+    a, b = np.asarray(start, float), np.asarray(end, float)
+    length = float(np.hypot(*(b - a)))
+    if door is None:
+        cuts = [(np.linspace(0.0, 1.0, pieces + 1), False)]
+    else:
+        half = 0.5 * door / length
+        cuts = [(np.linspace(0.0, 0.5 - half, pieces // 2 + 1), False),
+                (np.array([0.5 - half, 0.5 + half]), True),
+                (np.linspace(0.5 + half, 1.0, pieces - pieces // 2 + 1), False)]  # fmt: skip
+    for fractions, is_door in cuts:
+        for f0, f1 in itertools.pairwise(fractions):
+            yield tuple(a + f0 * (b - a)), tuple(a + f1 * (b - a)), is_door
+
+
+def building_world(columns: int, rows: int, segments: int = 8, size: float = 4.0,
+                   wall: float = 0.2, door: float = 1.0) -> World:  # fmt: skip
+    """A columns x rows block of square rooms behind solid walls `wall` thick, each side cut
+    into `segments` walls around a centred doorway `door` wide; a doorway is a small room of
+    its own (lower lintel) joining the two rooms. Unlike `lattice_world`, views end at the
+    nearest solid wall, as in a building."""
+    g = wall / 2
+    starts, ends, fronts, backs = [], [], [], []
+
+    def add(a, b, front: int, back: int = NO_INDEX) -> None:
+        starts.append(a)
+        ends.append(b)
+        fronts.append(front)
+        backs.append(back)
+
+    room_count = columns * rows
+    door_room = {}  # (cell, "x" or "y") -> the doorway room east or north of that cell
+    for i in range(columns):
+        for j in range(rows):
+            if i + 1 < columns:
+                door_room[i * rows + j, "x"] = room_count + len(door_room)
+            if j + 1 < rows:
+                door_room[i * rows + j, "y"] = room_count + len(door_room)
+    for i in range(columns):
+        for j in range(rows):
+            cell = i * rows + j
+            x0, y0, x1, y1 = i * size + g, j * size + g, (i + 1) * size - g, (j + 1) * size - g
+            # Clockwise (interior on the right): west up, north east, east down, south west.
+            west = door_room.get((cell - rows, "x")) if i > 0 else None
+            south = door_room.get((cell - 1, "y")) if j > 0 else None
+            north, east = door_room.get((cell, "y")), door_room.get((cell, "x"))
+            sides = (((x0, y0), (x0, y1), west), ((x0, y1), (x1, y1), north),
+                     ((x1, y1), (x1, y0), east), ((x1, y0), (x0, y0), south))  # fmt: skip
+            for a, b, doorway in sides:
+                width = None if doorway is None else door
+                for p, q, is_door in _edge(a, b, segments, width):
+                    add(p, q, cell, doorway if is_door else NO_INDEX)
+    for (cell, axis), room in door_room.items():
+        i, j = divmod(cell, rows)
+        if axis == "x":  # between this cell and the one east of it, along x = (i+1)*size
+            x, yc = (i + 1) * size, (j + 0.5) * size
+            add((x + g, yc - door / 2), (x - g, yc - door / 2), room)
+            add((x - g, yc + door / 2), (x + g, yc + door / 2), room)
+        else:
+            xc, y = (i + 0.5) * size, (j + 1) * size
+            add((xc - door / 2, y - g), (xc - door / 2, y + g), room)
+            add((xc + door / 2, y + g), (xc + door / 2, y - g), room)
+    rooms = empty(ROOM_DTYPE, room_count + len(door_room))
+    rooms["ceiling"] = 3.0
+    rooms["ceiling"][room_count:] = 2.2  # a doorway's lintel
+    names = tuple(f"cell_{k // rows}_{k % rows}" for k in range(room_count)) + tuple(
+        f"door_{k}" for k in range(len(door_room))
+    )
+    return _world(np.array(starts), np.array(ends), np.array(fronts), np.array(backs), rooms,
+                  names, size, f"building-{columns}x{rows}x{segments}")  # fmt: skip

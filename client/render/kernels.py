@@ -28,13 +28,17 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from worlds.compiled import _room_at
+
 SHADE_LEVELS = 32
 MIN_BRIGHTNESS = 0.2
 BIG_ROW = 1 << 20
 SQRT2 = 1.4142135623730951
 WALK_EPSILON = 1e-7  # metres: walls this far behind the entry point still count (vertex hits)
 U_EPSILON = 1e-9
+U_MARGIN = 1e-6  # far wider than U_EPSILON plus a divide's rounding
 NEAR_SPRITE = 0.05  # metres: sprite planes nearer than this are not drawn
+COLUMN_MARGIN = 2  # columns: rounding never moves a plane's projected end this far
 ROOM_SCAN_LIMIT = 24  # rooms with more walls find their exit wall through the blockmap
 MIN_DEPTH = 1e-6  # metres: a wall the eye touches is drawn at this depth
 MISSING_TEXEL = 150  # grey for a surface without a texture
@@ -203,7 +207,7 @@ def draw_sprite_span(out, c, y0, y1, step, phase, j, s_fraction, t, sprites, vid
                      grey, lut, cam, falloff_inv):  # fmt: skip
     """One column of sprite j's plane: a 4-bit frame (value 0 transparent when segmented) or
     an atlas image, stretched over the plane's width and height."""
-    (_, _, _, _, z_bottom, z_top, kind, ref, seg, light) = sprites
+    z_bottom, z_top, kind, ref, seg, light = sprites[4:10]
     buffer, frame_offset, frame_width, frame_height = video
     texels, level_offset, level_width, level_height, tex_first, tex_count = atlas
     _, _, eye, _, _, _, _, focal, horizon = cam
@@ -361,11 +365,53 @@ def dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y):
 
 
 @inlined
-def blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo, blockmap):
+def cell_hits(c, cell_id, slot, cx, cy, dx, dy, geo, blockmap, cells):
+    """The walls of blockmap cell `cell_id` that column c's ray line crosses, with their t, in
+    the column's cache slot `slot`: tested once per column, though the walk comes back to a
+    cell for each room it holds. Returns their count, or -1 when more than CELL_HITS."""
+    keys, counts, hit_wall, hit_t = cells
+    if keys[c, slot] == cell_id:
+        return counts[c, slot]
+    x0, y0, ex, ey = geo[0], geo[1], geo[2], geo[3]
+    cell_start, cell_walls = blockmap[5], blockmap[6]
+    n = 0
+    for k in range(cell_start[cell_id], cell_start[cell_id + 1]):
+        w = cell_walls[k]
+        denom = dx * ey[w] - dy * ex[w]
+        if denom == 0.0:
+            continue
+        qx = x0[w] - cx
+        qy = y0[w] - cy
+        along = qx * dy - qy * dx  # u * denom
+        # Most walls of a cell miss the ray's line by far: rejected without a divide, with a
+        # margin so that only the divide below decides the close calls.
+        scaled = along if denom > 0.0 else -along
+        size = abs(denom)
+        if scaled < -U_MARGIN * size or scaled > (1.0 + U_MARGIN) * size:
+            continue
+        u = along / denom
+        if u < -U_EPSILON or u > 1.0 + U_EPSILON:
+            continue
+        if n == hit_wall.shape[2]:
+            n = -1
+            break
+        hit_wall[c, slot, n] = w
+        hit_t[c, slot, n] = (qx * ey[w] - qy * ex[w]) / denom
+        n += 1
+    keys[c, slot] = cell_id
+    counts[c, slot] = n
+    return n
+
+
+@inlined
+def blockmap_next_wall(c, room, t_enter, previous, cx, cy, dx, dy, geo, blockmap, cells):
     """`nearest_wall_of_room` for a room with many walls: a grid DDA over the blockmap from
-    where the ray enters the room tests only the room's walls in the cells the ray crosses."""
+    where the ray enters the room tests only the room's walls in the cells the ray crosses.
+    `cells` caches column c's hits per cell (reset it with `forget_cells` per column)."""
     front, back = geo[5], geo[6]
+    x0, y0, ex, ey = geo[0], geo[1], geo[2], geo[3]
     nx, ny, cell_start, cell_walls = blockmap[3], blockmap[4], blockmap[5], blockmap[6]
+    hit_wall, hit_t = cells[2], cells[3]
     # Start where the room scan's tolerance starts, so vertex hits just behind count too.
     t_start = t_enter - WALK_EPSILON
     gx, gy, step_x, step_y, t_next_x, t_next_y, t_step_x, t_step_y = dda_start(
@@ -373,25 +419,45 @@ def blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo, blockmap):
     )
     best_t = np.inf
     best_w = -1
-    best_u = 0.0
-    best_denom = 0.0
     while 0 <= gx < nx and 0 <= gy < ny:
         cell_id = gy * nx + gx
-        for k in range(cell_start[cell_id], cell_start[cell_id + 1]):
-            w = cell_walls[k]
+        slot = (gx & 1) | ((gy & 1) << 1)  # cells the DDA visits in a row never share a slot
+        count = cell_hits(c, cell_id, slot, cx, cy, dx, dy, geo, blockmap, cells)
+        for k in range(count):
+            w = hit_wall[c, slot, k]
+            t = hit_t[c, slot, k]
+            if t <= t_enter - WALK_EPSILON or t >= best_t:
+                continue
             if w == previous or (front[w] != room and back[w] != room):
                 continue
-            t, u, denom = exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo)
-            if t < best_t:
-                best_t, best_w, best_u, best_denom = t, w, u, denom
+            best_t, best_w = t, w
+        if count < 0:  # too many to cache: test the cell's walls in place
+            for k in range(cell_start[cell_id], cell_start[cell_id + 1]):
+                w = cell_walls[k]
+                if w == previous or (front[w] != room and back[w] != room):
+                    continue
+                t, _, _ = exit_candidate(w, t_enter, best_t, cx, cy, dx, dy, geo)
+                if t < best_t:
+                    best_t, best_w = t, w
         # Every wall the ray meets before leaving this cell is listed in a cell crossed so
         # far; a nearer one than the best found may still lie in a later cell otherwise. The
         # best carries over, so rounding at a cell's edge cannot lose it.
         if best_t <= min(t_next_x, t_next_y):
-            return best_w, best_t, best_u, best_denom
+            break
         gx, gy, t_next_x, t_next_y = dda_step(gx, gy, step_x, step_y, t_next_x, t_next_y,
                                               t_step_x, t_step_y)  # fmt: skip
-    return best_w, best_t, best_u, best_denom
+    if best_w < 0:
+        return -1, np.inf, 0.0, 0.0
+    # u and denom as `exit_candidate` computes them, for the wall found.
+    denom = dx * ey[best_w] - dy * ex[best_w]
+    u = ((x0[best_w] - cx) * dy - (y0[best_w] - cy) * dx) / denom
+    return best_w, best_t, u, denom
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def forget_cells(c, cells):
+    for slot in range(cells[0].shape[1]):
+        cells[0][c, slot] = -1
 
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
@@ -509,7 +575,8 @@ def draw_segment(out, c, i, t_prev, clip_top, clip_bottom, step, phase, cam, dx,
 
 @inlined
 def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, grey, lut,
-                row_distance, params, seg, clips, out_height, step, phase, out):  # fmt: skip
+                row_distance, params, seg, clips, cells, out_height, step, phase,
+                out):  # fmt: skip
     """Front to back: walk rooms from the camera's, drawing each segment inside the rows its
     nearer portals left open, until the column is closed. Returns the segment count."""
     cx, cy = cam[0], cam[1]
@@ -521,10 +588,11 @@ def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, 
     previous = -1
     top, bottom = 0, out_height
     n = 0
+    forget_cells(c, cells)
     while True:
         if room_start[room + 1] - room_start[room] > ROOM_SCAN_LIMIT:
-            w, t, u, denom = blockmap_next_wall(room, t_enter, previous, cx, cy, dx, dy, geo,
-                                                blockmap)  # fmt: skip
+            w, t, u, denom = blockmap_next_wall(c, room, t_enter, previous, cx, cy, dx, dy, geo,
+                                                blockmap, cells)  # fmt: skip
         else:
             w, t, u, denom = nearest_wall_of_room(room, t_enter, previous, cx, cy, dx, dy, geo)
         if w < 0 or n == capacity - 1:
@@ -545,13 +613,67 @@ def walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, 
         previous, t_enter, room = w, t, seg[4][c, i]
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def pack_sprites(rows, cam_x, cam_y, default_row, world, light, floats, ints):
+    """The sprite table from one row per sprite (x, y, yaw, width, z_bottom, height, frame
+    row, exhibit texture or -1, segmented): plane ends as `Sprite.edge_points` puts them, the
+    light of the room at the plane's centre, and what it shows: an exhibit's texture, its
+    frame from the front, else the default bitmap (cut out)."""
+    x0, y0, x1, y1, front, back, ox, oy, cell, nx, ny, cell_start, cell_walls = world
+    for j in range(rows.shape[0]):
+        x, y, yaw, width, z_bottom, height, ref, texture, segmented = rows[j]
+        normal_x, normal_y = math.cos(yaw), math.sin(yaw)
+        half = width / 2
+        floats[0, j] = x + half * normal_y
+        floats[1, j] = y - half * normal_x
+        floats[2, j] = x - half * normal_y
+        floats[3, j] = y + half * normal_x
+        floats[4, j] = z_bottom
+        floats[5, j] = z_bottom + height
+        room = _room_at(x, y, x0, y0, x1, y1, front, back, ox, oy, cell, nx, ny, cell_start,
+                        cell_walls)  # fmt: skip
+        floats[6, j] = light[room] if room >= 0 else 1.0
+        facing = normal_x * (cam_x - x) + normal_y * (cam_y - y) > 0
+        if texture >= 0:
+            ints[0, j], ints[1, j], ints[2, j] = 1, int(texture), 0
+        elif facing and int(ref) != default_row:
+            ints[0, j], ints[1, j], ints[2, j] = 0, int(ref), int(segmented)
+        else:
+            ints[0, j], ints[1, j], ints[2, j] = 0, default_row, 1
+
+
+@njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
+def sprite_columns(sprites, cam, width):
+    """Per sprite, the screen columns its plane may cover (a margin wide each side, all of
+    them when an end is near or behind the eye), so that a column tests only those planes."""
+    ax, ay, bx, by = sprites[:4]
+    first, last = sprites[10:12]
+    cx, cy, _, fx, fy, lx, ly, focal, _ = cam
+    for j in range(ax.shape[0]):
+        za = (ax[j] - cx) * fx + (ay[j] - cy) * fy
+        zb = (bx[j] - cx) * fx + (by[j] - cy) * fy
+        first[j], last[j] = 0, width - 1
+        if za > NEAR_SPRITE and zb > NEAR_SPRITE:
+            # Column c's ray has k = (width/2 - c - 0.5) / focal lateral metres per metre.
+            ka = ((ax[j] - cx) * lx + (ay[j] - cy) * ly) / za
+            kb = ((bx[j] - cx) * lx + (by[j] - cy) * ly) / zb
+            lo = width * 0.5 - 0.5 - focal * max(ka, kb)
+            hi = width * 0.5 - 0.5 - focal * min(ka, kb)
+            first[j] = max(math.floor(max(lo, -1.0)) - COLUMN_MARGIN, 0)
+            last[j] = min(math.ceil(min(hi, width)) + COLUMN_MARGIN, width - 1)
+
+
 @inlined
-def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
-    """Sprites whose plane column c's ray meets, farthest first: returns their count."""
-    ax, ay, bx, by = sprites[0], sprites[1], sprites[2], sprites[3]
+def collect_sprites(c, cx, cy, dx, dy, t_limit, sprites, hits):
+    """Sprites whose plane column c's ray meets nearer than t_limit, farthest first: returns
+    their count."""
+    ax, ay, bx, by = sprites[:4]
+    first, last = sprites[10:12]
     hit_id, hit_t, hit_s = hits
     m = 0
     for j in range(ax.shape[0]):
+        if c < first[j] or c > last[j]:
+            continue
         ex = bx[j] - ax[j]
         ey = by[j] - ay[j]
         denom = dx * ey - dy * ex
@@ -560,8 +682,10 @@ def collect_sprites(c, cx, cy, dx, dy, sprites, hits):
         qx = ax[j] - cx
         qy = ay[j] - cy
         t = (qx * ey - qy * ex) / denom
+        if t <= NEAR_SPRITE or t > t_limit:
+            continue
         u = (qx * dy - qy * dx) / denom
-        if t <= NEAR_SPRITE or u < 0.0 or u >= 1.0:
+        if u < 0.0 or u >= 1.0:
             continue
         i = m
         while i > 0 and hit_t[c, i - 1] < t:
@@ -606,7 +730,7 @@ def eye_depth(c, n, eye, rooms, seg):
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
-                  row_distance, params, seg, clips, hits):  # fmt: skip
+                  row_distance, params, seg, clips, cells, hits):  # fmt: skip
     cx, cy, eye, fx, fy, lx, ly, focal, _ = cam
     start_room, painter, phase, _, falloff_inv = params
     out_height = out.shape[1]
@@ -619,15 +743,20 @@ def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprite
             out[c, y, 0] = out[c, y, 1] = out[c, y, 2] = 0
         depth[c] = np.inf
         return
-    m = collect_sprites(c, cx, cy, dx, dy, sprites, hits)
     if painter:
+        m = collect_sprites(c, cx, cy, dx, dy, np.inf, sprites, hits)
         n = blockmap_hits(c, start_room, cx, cy, dx, dy, geo, blockmap, video, seg)
         paint_column(c, n, m, out, cam, dx, dy, geo, rooms, atlas, video, sprites, grey, lut,
                      row_distance, params, seg, hits, step, phase)  # fmt: skip
     else:
         n = walk_column(c, start_room, cam, dx, dy, geo, blockmap, rooms, atlas, video, grey, lut,
-                        row_distance, params, seg, clips, out_height, step, phase, out)  # fmt: skip
+                        row_distance, params, seg, clips, cells, out_height, step, phase,
+                        out)  # fmt: skip
         clip_top, clip_bottom = clips
+        # Planes behind the wall that closes the column would draw nothing.
+        closed = clip_top[c, n - 1] >= clip_bottom[c, n - 1]
+        m = collect_sprites(c, cx, cy, dx, dy, seg[1][c, n - 1] if closed else np.inf, sprites,
+                            hits)  # fmt: skip
         for p in range(m):
             t = hits[1][c, p]
             top, bottom = 0, out_height
@@ -671,19 +800,21 @@ def fill_row_distances(row_distance, focal, horizon):
 
 @njit(cache=True, nogil=True, _nrt=False, error_model="numpy")
 def render_frame(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey, lut,
-                 row_distance, params, seg, clips, hits):  # fmt: skip
+                 row_distance, params, seg, clips, cells, hits):  # fmt: skip
     """Every column on the calling thread."""
     fill_row_distances(row_distance, cam[7], cam[8])
+    sprite_columns(sprites, cam, out.shape[0])
     for c in range(out.shape[0]):
         render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                      lut, row_distance, params, seg, clips, hits)  # fmt: skip
+                      lut, row_distance, params, seg, clips, cells, hits)  # fmt: skip
 
 
 @njit(cache=True, nogil=True, parallel=True, _nrt=False, error_model="numpy")
 def render_frame_parallel(out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                          lut, row_distance, params, seg, clips, hits):  # fmt: skip
+                          lut, row_distance, params, seg, clips, cells, hits):  # fmt: skip
     """Columns spread over numba's threads; each column owns its scratch rows."""
     fill_row_distances(row_distance, cam[7], cam[8])
+    sprite_columns(sprites, cam, out.shape[0])
     for c in prange(out.shape[0]):
         render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprites, grey,
-                      lut, row_distance, params, seg, clips, hits)  # fmt: skip
+                      lut, row_distance, params, seg, clips, cells, hits)  # fmt: skip

@@ -23,6 +23,8 @@ from worlds.compiled import CompiledWorld
 TEXELS_PER_METRE = 32.0
 FALLOFF_METRES = 48.0  # distance at which shading reaches its floor
 MAX_SEGMENTS = 256  # rooms one column may cross
+CELL_SLOTS = 4  # blockmap cells a column remembers the hits of: the DDA's (gx & 1, gy & 1)
+CELL_HITS = 32  # walls a remembered cell may hold that the ray line crosses
 DEFAULT_EYE_HEIGHT = 1.6
 
 
@@ -62,6 +64,14 @@ def _capacity(array: np.ndarray, axis: int, needed: int) -> np.ndarray:
     return np.zeros(shape, array.dtype)
 
 
+def cell_scratch(columns: int) -> tuple[np.ndarray, ...]:
+    """Per column, the walls its ray line crosses in the last blockmap cells the walk visited:
+    cell id per slot (-1: none), hit count, wall, depth (see kernels.cell_hits)."""
+    return (np.full((columns, CELL_SLOTS), -1, np.int64), np.zeros((columns, CELL_SLOTS), np.int64),
+            np.zeros((columns, CELL_SLOTS, CELL_HITS), np.int32),
+            np.zeros((columns, CELL_SLOTS, CELL_HITS)))  # fmt: skip
+
+
 class Renderer:
     def __init__(self, width: int, height: int, threads: int = 1,
                  texels_per_metre: float = TEXELS_PER_METRE) -> None:  # fmt: skip
@@ -84,11 +94,13 @@ class Renderer:
         )
         self._clips = (np.zeros((width, MAX_SEGMENTS), np.int32),
                        np.zeros((width, MAX_SEGMENTS), np.int32))  # fmt: skip
+        self._cells = cell_scratch(width)
         # Per column, the sprites its ray meets: id, depth, fraction along the plane.
         self._hits = (np.zeros((width, 8), np.int32), np.zeros((width, 8)),
                       np.zeros((width, 8)))  # fmt: skip
         self._sprite_floats = np.zeros((7, 8))  # ax ay bx by z_bottom z_top light
-        self._sprite_ints = np.zeros((3, 8), np.int64)  # kind (0 video, 1 atlas) ref segmented
+        # kind (0 video, 1 atlas), ref, segmented; the kernel's first and last screen column
+        self._sprite_ints = np.zeros((5, 8), np.int64)
         self._frame_table = np.zeros((3, 8), np.int64)  # offset width height
         self._default = default_bitmap()
         self._video = np.zeros(self._default.size * 8, np.uint8)
@@ -137,7 +149,7 @@ class Renderer:
             kernel = kernels.render_frame_parallel
         kernel(self._columns, self._depth, cam, tables.geo, tables.blockmap, tables.rooms,
                tables.atlas, video, sprite_table, GREY_LUT, self._lut, self._row_distance,
-               params, self._seg, self._clips, self._hits)  # fmt: skip
+               params, self._seg, self._clips, self._cells, self._hits)  # fmt: skip
         cv2.transpose(self._columns, out)
         return self._depth
 
@@ -164,9 +176,10 @@ class Renderer:
         total = sum(f.size for f in frames if f is not None)
         self._video = buffer = _capacity(self._video, 0, total)
         offset = 0
-        for row, frame in enumerate(frames):
+        rows = []
+        for frame in frames:
             if frame is None:
-                table[:, row] = (-1, 0, 0)
+                rows.append((-1, 0, 0))
                 continue
             if frame.ndim != 2 or frame.dtype != np.uint8 or frame.size == 0:
                 raise ValueError(f"video frames must be non-empty 2-D uint8 4-bit values, got "
@@ -174,32 +187,31 @@ class Renderer:
             h, w = frame.shape
             # Column-major: the kernels read a frame one column per screen column.
             cv2.transpose(frame, buffer[offset : offset + frame.size].reshape(w, h))
-            table[:, row] = (offset, w, h)
+            rows.append((offset, w, h))
             offset += frame.size
+        table[:, : len(rows)] = np.array(rows).T
         return (buffer, table[0], table[1], table[2]), refs
 
     def _pack_sprites(self, compiled, tables, camera, sprites, refs) -> tuple:
+        """The kernels' sprite table: plane ends, heights, room light and what each shows."""
         count = len(sprites)
         self._sprite_floats = floats = _capacity(self._sprite_floats, 1, count)
         self._sprite_ints = ints = _capacity(self._sprite_ints, 1, count)
-        default_row = len(compiled.world.sources)
-        light = compiled.world.rooms["light"]
-        for j, (sprite, ref) in enumerate(zip(sprites, refs, strict=True)):
-            (ax, ay), (bx, by) = sprite.edge_points()
-            nx, ny = sprite.normal
-            facing = nx * (camera.x - sprite.x) + ny * (camera.y - sprite.y) > 0
-            room = compiled.room_at(sprite.x, sprite.y)
-            floats[:, j] = (ax, ay, bx, by, sprite.z_bottom, sprite.z_bottom + sprite.height,
-                         float(light[room]) if room >= 0 else 1.0)  # fmt: skip
-            texture = tables.texture_index.get(sprite.texture) if sprite.texture else None
-            if sprite.kind == SpriteKind.EXHIBIT and texture is not None:
-                ints[:, j] = (1, texture, 0)
-            elif facing and ref != default_row:
-                ints[:, j] = (0, ref, int(sprite.segmented))
-            else:
-                ints[:, j] = (0, default_row, 1)
+        index = tables.texture_index
+        # One row per sprite for the packing kernel: pose, frame row, exhibit texture (-1:
+        # none), segmented. Row building is the only per-sprite Python left.
+        rows = np.array([(s.x, s.y, s.yaw, s.width, s.z_bottom, s.height, ref,
+                          index.get(s.texture, -1) if s.kind == SpriteKind.EXHIBIT else -1,
+                          s.segmented) for s, ref in zip(sprites, refs, strict=True)],
+                        np.float64).reshape(count, 9)  # fmt: skip
+        b = compiled.blockmap
+        kernels.pack_sprites(rows, float(camera.x), float(camera.y), len(compiled.world.sources),
+                             (compiled.x0, compiled.y0, compiled.x1, compiled.y1, compiled.front,
+                              compiled.back, b.origin_x, b.origin_y, b.cell, b.nx, b.ny,
+                              b.cell_start, b.cell_walls),
+                             tables.rooms[4], floats, ints)  # fmt: skip
         f, i = floats[:, :count], ints[:, :count]
-        return (f[0], f[1], f[2], f[3], f[4], f[5], i[0], i[1], i[2], f[6])
+        return (f[0], f[1], f[2], f[3], f[4], f[5], i[0], i[1], i[2], f[6], i[3], i[4])
 
 
 _shared: dict[tuple[int, int], Renderer] = {}

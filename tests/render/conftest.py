@@ -11,7 +11,7 @@ from client.render.renderer import Camera
 from worlds.builder import RoomSpec, WallOverride, build_world, spawn
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.model import WallFlag
-from worlds.synthetic import lattice_world
+from worlds.synthetic import building_world, lattice_world
 
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 DOOM_EYE_HEIGHT = 41 / 32  # Doom's view height, 41 units, at the importer's 32 units/m
@@ -47,7 +47,8 @@ def rotated_star():
 @pytest.fixture(scope="session")
 def builder_worlds() -> dict[str, CompiledWorld]:
     worlds = {"stepped": stepped_rooms(), "star": rotated_star(), "lattice": lattice_world(6, 5),
-              "fine_lattice": lattice_world(5, 4, segments=10)}  # fmt: skip
+              "fine_lattice": lattice_world(5, 4, segments=10),
+              "building": building_world(5, 4, segments=30)}  # fmt: skip
     return {name: compile_world(world) for name, world in worlds.items()}
 
 

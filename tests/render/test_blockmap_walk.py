@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from client.render import kernels
+from client.render.renderer import cell_scratch
 from client.render.scene import SceneTables, scene_tables
 from worlds.compiled import CompiledWorld
 from worlds.model import NO_INDEX
@@ -29,9 +30,12 @@ def walk_both(tables, room: int, x: float, y: float, yaw: float) -> None:
     dx, dy = math.cos(yaw), math.sin(yaw)
     front, back = geo[5], geo[6]
     t_enter, previous = 0.0, -1
+    cells = cell_scratch(1)  # kept over the walk, as the renderer keeps a column's
+    kernels.forget_cells(0, cells)
     for _ in range(MAX_STEPS):
         scan = kernels.nearest_wall_of_room(room, t_enter, previous, x, y, dx, dy, geo)
-        dda = kernels.blockmap_next_wall(room, t_enter, previous, x, y, dx, dy, geo, blockmap)
+        dda = kernels.blockmap_next_wall(0, room, t_enter, previous, x, y, dx, dy, geo, blockmap,
+                                         cells)  # fmt: skip
         assert dda[1] == scan[1], (room, t_enter, scan, dda)
         if dda[0] != scan[0]:  # only a tie where both walls end at the point the ray meets
             assert at_an_end(scan[2]) and at_an_end(dda[2]), (room, scan, dda)

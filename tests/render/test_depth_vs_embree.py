@@ -109,7 +109,7 @@ def check_world(compiled: CompiledWorld, cameras) -> list[float]:
     return scores
 
 
-@pytest.mark.parametrize("name", ["stepped", "star", "lattice", "fine_lattice"])
+@pytest.mark.parametrize("name", ["stepped", "star", "lattice", "fine_lattice", "building"])
 def test_depth_matches_embree_in_builder_worlds(builder_worlds, cameras, name):
     compiled = builder_worlds[name]
     scores = check_world(compiled, cameras(compiled, 40, seed=len(name)))

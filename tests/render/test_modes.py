@@ -35,7 +35,7 @@ def some_sprites(camera: Camera) -> list[Sprite]:
     return sprites
 
 
-@pytest.mark.parametrize("name", ["stepped", "star", "lattice", "fine_lattice"])
+@pytest.mark.parametrize("name", ["stepped", "star", "lattice", "fine_lattice", "building"])
 def test_painter_reference_draws_the_same_image(builder_worlds, cameras, name):
     compiled = builder_worlds[name]
     for camera in cameras(compiled, 15, seed=7):
