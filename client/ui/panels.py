@@ -128,7 +128,7 @@ class Panels:
 
     # -- input ---------------------------------------------------------------------------
 
-    def handle(self, event: pygame.event.Event, now: float) -> None:
+    def handle(self, event: pygame.event.Event) -> None:
         """Mouse events for the controls (the window handles keys)."""
         session, audio = self.session, self.session.audio
         self.arrows.handle(event)

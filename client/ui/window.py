@@ -88,7 +88,7 @@ class Window:
         elif event.type in (pygame.MOUSEBUTTONDOWN, pygame.MOUSEBUTTONUP, pygame.MOUSEMOTION):
             if event.type == pygame.MOUSEBUTTONDOWN:
                 self.panels.chat_focused = self.layout.chat.collidepoint(event.pos)
-            self.panels.handle(event, now)
+            self.panels.handle(event)
 
     def _key(self, event: pygame.event.Event, now: float) -> None:
         panels = self.panels
