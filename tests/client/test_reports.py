@@ -29,6 +29,7 @@ from client.video.capture import SyntheticScene, SyntheticSource
 from protocol import scene
 from protocol.edit_batch import encode_batch
 from tests.client.conftest import step_sessions
+from tools.demo import wait_for_server
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.usd_store import save_world
 
@@ -42,17 +43,11 @@ def _start_server(folder: Path, port: int) -> subprocess.Popen:
                "--state", str(folder / "state.sqlite"), "--listen", f"127.0.0.1:{port}",
                "--mcast-if", "127.0.0.1", "--mcast-range", "239.255.240.0/24",
                "--token", f"{EDITOR}:editor"]  # fmt: skip
-    with (folder / "server.log").open("ab") as log:
-        process = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1).close()
-            return process
-        except OSError:
-            assert process.poll() is None, (folder / "server.log").read_text()[-2000:]
-            time.sleep(0.1)
-    raise AssertionError("the scene server did not come up")
+    log = folder / "server.log"
+    with log.open("ab") as out:  # appended: a restarted server logs after the killed one
+        process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+    wait_for_server(f"http://127.0.0.1:{port}", process, log)
+    return process
 
 
 @pytest.fixture
