@@ -9,29 +9,21 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
+from tools.demo import free_port, wait_for_server
 from worlds.builder import RoomSpec, build_world, exhibit, spawn
 from worlds.usd_store import save_world
 
 REPO = Path(__file__).resolve().parents[2]
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 EDITOR, VISITOR = "editor-token", "visitor-token"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass
@@ -58,18 +50,13 @@ def launch(command: list[str], port: int, log: Path) -> ServerProcess:
         process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
     server = ServerProcess(process, port, log)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if not server.alive():
-            raise RuntimeError(f"server exited {process.returncode}: {log.read_text()[-2000:]}")
-        try:
-            with urllib.request.urlopen(f"{server.url}/healthz", timeout=1) as reply:
-                if reply.status == 200:
-                    return server
-        except OSError:
-            time.sleep(0.1)
-    server.kill()
-    raise RuntimeError(f"server did not come up: {log.read_text()[-2000:]}")
+    try:
+        wait_for_server(server.url, process, log)
+    except RuntimeError:
+        if server.alive():
+            server.kill()
+        raise
+    return server
 
 
 class Launcher:
