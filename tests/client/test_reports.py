@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,7 +28,7 @@ from client.video.capture import SyntheticScene, SyntheticSource
 from protocol import scene
 from protocol.edit_batch import encode_batch
 from tests.client.conftest import step_sessions
-from tools.demo import wait_for_server
+from tools.demo import free_port, wait_for_server
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.usd_store import save_world
 
@@ -57,9 +56,7 @@ def served(tmp_path: Path):
     world = build_world(rooms, [spawn(3, 3, 0.0), spawn(6, 3, math.pi)], name="reports",
                         base_group="239.255.240.0")  # fmt: skip
     save_world(world, tmp_path / "worlds" / "reports.usda")
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     processes = [_start_server(tmp_path, port)]
     yield tmp_path, port, processes
     for process in processes:
