@@ -9,8 +9,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
 
 from worlds.errors import WorldError
+from worlds.staged import check_writable_target
 
 # Exit codes, shared by every subcommand.
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
@@ -28,6 +30,17 @@ COMMAND_MODULES: tuple[str, ...] = (
     "render",
     "flythrough",
 )
+
+
+def add_force_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-f", "--force", action="store_true", help="overwrite an existing file")
+
+
+def refuse_existing(path: Path, force: bool) -> None:
+    """A world someone may have edited by hand is only replaced when they say so."""
+    check_writable_target(path)
+    if path.exists() and not force:
+        raise WorldError(str(path), "already exists", "pass --force to overwrite it")
 
 
 def build_parser() -> argparse.ArgumentParser:

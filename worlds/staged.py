@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import cv2
+
 from worlds.errors import WorldError
 
 
@@ -31,6 +33,13 @@ def check_writable_target(target: Path) -> None:
                          "choose a folder you can write to") from None  # fmt: skip
     if not os.access(folder, os.W_OK):
         raise WorldError(str(folder), "is not writable", "choose a folder you can write to")
+
+
+def check_image_target(target: Path) -> None:
+    """`check_writable_target`, and the name must be one OpenCV can encode (.png, .jpg ...)."""
+    if not cv2.haveImageWriter(str(target)):
+        raise WorldError(str(target), "is not an image name OpenCV can write", "name it .png")
+    check_writable_target(target)
 
 
 @contextmanager

@@ -10,6 +10,8 @@ import subprocess
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from worlds import samples
@@ -64,7 +66,7 @@ def test_world_written_over_a_folder_or_under_a_file_is_one_line(tmp_path):
 def test_a_saved_world_replaces_the_old_one_whole(tmp_path):
     target = tmp_path / "w.usda"
     assert run("cuvr-world", "new", target).returncode == 0
-    converted = run("cuvr-world", "convert", OFFICE, target)
+    converted = run("cuvr-world", "convert", OFFICE, target, "--force")
     assert converted.returncode == 0, converted.stderr
     info = json.loads(run("cuvr-world", "info", target, "--json").stdout)
     office = json.loads(run("cuvr-world", "info", OFFICE, "--json").stdout)
@@ -162,3 +164,37 @@ def test_demo_refuses_a_bad_output_folder_or_duration(tmp_path):
                                 timeout=60)  # fmt: skip
         assert_one_line(result, "demo: ", words)
     assert not (tmp_path / "d").exists()
+
+
+def test_importers_and_convert_keep_an_existing_world_unless_forced(tmp_path):
+    target = tmp_path / "mine.usda"
+    assert run("cuvr-world", "new", target, "--name", "hand-edited").returncode == 0
+    before = target.read_bytes(), rooms_layer_path(target).read_bytes()
+    textures = sorted((tmp_path / "textures").iterdir())
+    plan = tmp_path / "plan.png"
+    image = np.full((300, 400), 255, np.uint8)
+    cv2.rectangle(image, (40, 40), (360, 260), 0, 8)
+    cv2.imwrite(str(plan), image)
+    for command, *args in (
+        ("convert", OFFICE, target),
+        ("import-doom", FREEDOOM2, "MAP01", "-o", target),
+        ("import-plan", plan, "--scale", "50", "-o", target),
+    ):
+        result = run("cuvr-world", command, *args)
+        assert_one_line(result, f"cuvr-world {command}: ", "mine.usda", "--force")
+    assert (target.read_bytes(), rooms_layer_path(target).read_bytes()) == before
+    assert sorted((tmp_path / "textures").iterdir()) == textures  # refused before any work
+    forced = run("cuvr-world", "convert", OFFICE, target, "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads(run("cuvr-world", "info", target, "--json").stdout)["name"] == "office"
+
+
+def test_import_plan_checks_the_preview_name_before_saving(tmp_path):
+    plan = tmp_path / "plan.png"
+    image = np.full((300, 400), 255, np.uint8)
+    cv2.rectangle(image, (40, 40), (360, 260), 0, 8)
+    cv2.imwrite(str(plan), image)
+    result = run("cuvr-world", "import-plan", plan, "--scale", "50", "-o", tmp_path / "w.usda",
+                 "--preview", tmp_path / "p.txt")  # fmt: skip
+    assert_one_line(result, "cuvr-world import-plan: ", "p.txt", ".png")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png"]

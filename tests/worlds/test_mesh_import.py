@@ -292,7 +292,7 @@ def test_progress_shows_on_a_terminal_and_not_in_a_pipe(tmp_path):
     assert "━" in shown and any(s in shown for s in ("reading", "cutting storey", "saving"))
     assert "2 storeys" in shown
     piped = subprocess.run(
-        [sys.executable, "-m", "tools.world_cli", *argv],
+        [sys.executable, "-m", "tools.world_cli", *argv, "--force"],  # over the first run's
         capture_output=True, text=True, cwd=REPO, timeout=120, check=True,
     )  # fmt: skip
     assert piped.stderr == "" and "2 storeys" in piped.stdout

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 
 from tools.progress import progress_bar
-from tools.world_cli import EXIT_OK
+from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds.compare import world_differences
 from worlds.errors import WorldError
 
@@ -24,6 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("source", type=Path, help="world to read (.usda or .usdc)")
     parser.add_argument("output", type=Path, help="world to write (.usda or .usdc)")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -32,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.source.resolve() == args.output.resolve():
         raise WorldError(str(args.output), "is the source file", "choose another output name")
+    refuse_existing(args.output, args.force)
     with progress_bar() as progress:
         step = progress.add_task(f"reading {args.source.name}", total=3)
         world = load_world(args.source)

@@ -10,6 +10,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from tools.world_cli import add_force_option, refuse_existing
 from worlds import doom
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
@@ -40,12 +41,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"Doom map units per metre (default {doom.UNITS_PER_METRE:g})",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="list every repair")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.output.suffix not in WORLD_SUFFIXES:
         raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
+    refuse_existing(args.output, args.force)
     console = Console(stderr=True)
     with Progress(
         TextColumn("{task.description}"),

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from tools.progress import progress_bar
+from tools.world_cli import add_force_option, refuse_existing
 from worlds import mesh_import
 from worlds.errors import WorldError
 from worlds.mesh_import import Note
@@ -46,12 +47,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--up", choices=("y", "z"), help="the model's up axis (default y for glTF, else z)"
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="list every note")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.output.suffix not in FORMATS:
         raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
+    refuse_existing(args.output, args.force)
     with progress_bar() as progress:
         task = progress.add_task("importing", total=None)
 

@@ -9,10 +9,12 @@ from pathlib import Path
 import cv2
 
 from tools.progress import progress_bar
+from tools.world_cli import add_force_option, refuse_existing
 from tools.world_commands.import_mesh import print_notes
 from worlds import plan_import
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
+from worlds.staged import check_image_target, staged
 from worlds.usd_store import FORMATS, save_world
 from worlds.validate import has_errors
 
@@ -46,15 +48,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--preview", type=Path, help="preview image (default: OUTPUT with .preview.png)"
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="list every note")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.output.suffix not in FORMATS:
         raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
+    refuse_existing(args.output, args.force)
     preview_path = args.preview or args.output.with_suffix(".preview.png")
     if not preview_path.parent.is_dir():
         raise WorldError(str(preview_path), "has no folder to go in", "create it first")
+    check_image_target(preview_path)
     with progress_bar() as progress:
         task = progress.add_task(f"reading {args.plan.name}", total=None)
 
@@ -67,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
         )
         report(f"saving {args.output.name}", 3, 3)
         save_world(result.world, args.output)
-        if not cv2.imwrite(str(preview_path), plan_import.preview(grey, result, args.scale)):
-            raise WorldError(str(preview_path), "could not be written", "name it .png")
+        with staged(preview_path) as (partial,):
+            if not cv2.imwrite(str(partial), plan_import.preview(grey, result, args.scale)):
+                raise WorldError(str(preview_path), "could not be written", "is the disk full?")
     _print_summary(result, args.output, preview_path, args.verbose)
     return 1 if has_errors(result.findings) else 0
 

@@ -9,10 +9,9 @@ import argparse
 import shutil
 from pathlib import Path
 
-from tools.world_cli import EXIT_OK
+from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds import samples
 from worlds.builder import RoomSpec, build_world, spawn
-from worlds.errors import WorldError
 from worlds.model import Texture, World
 
 EMPTY = "empty"
@@ -28,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("output", type=Path, help="world file to create (.usda or .usdc)")
     parser.add_argument("-t", "--template", default=EMPTY, choices=(EMPTY, *samples.list_samples()))
     parser.add_argument("--name", help="the world's name (default: the file name)")
-    parser.add_argument("-f", "--force", action="store_true", help="overwrite an existing file")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -53,8 +52,7 @@ def template_world(template: str, name: str) -> tuple[World, Path]:
 def run(args: argparse.Namespace) -> int:
     from worlds.usd_store import save_world
 
-    if args.output.exists() and not args.force:
-        raise WorldError(str(args.output), "already exists", "pass --force to overwrite it")
+    refuse_existing(args.output, args.force)
     world, source = template_world(args.template, args.name or args.output.stem)
     world = world.with_changes(textures=_copy_textures(world, source, args.output.parent))
     save_world(world, args.output)

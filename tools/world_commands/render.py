@@ -18,7 +18,7 @@ from client.render.sprites import Sprite, exhibit_sprites
 from tools.world_cli import EXIT_OK
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.errors import WorldError
-from worlds.staged import staged
+from worlds.staged import check_image_target, staged
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -61,11 +61,6 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     return x, y, yaw
 
 
-def check_image_name(path: Path) -> None:
-    if not cv2.haveImageWriter(str(path)):
-        raise WorldError(str(path), "is not an image name OpenCV can write", "name it .png")
-
-
 def load_compiled(path: Path) -> CompiledWorld:
     from worlds.usd_store import load_textures, load_world  # USD start-up is slow
 
@@ -104,7 +99,7 @@ def placed_camera(compiled: CompiledWorld, x: float, y: float, yaw_degrees: floa
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
     x, y, yaw = parse_pose(args.at)
-    check_image_name(args.output)
+    check_image_target(args.output)
     compiled = load_compiled(args.world)
     frame = np.zeros((height, width, 3), np.uint8)
     camera = placed_camera(compiled, x, y, yaw, args)
