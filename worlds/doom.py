@@ -537,7 +537,14 @@ class _TextureNames:
     flat_names: tuple[str, ...]  # the world's names for `flats`
 
     @classmethod
-    def of(cls, wad: Wad, lumps: MapLumps, side_names, sector_of_room, report: _Report):
+    def of(
+        cls,
+        wad: Wad,
+        lumps: MapLumps,
+        side_names: np.ndarray,
+        sector_of_room: np.ndarray,
+        report: _Report,
+    ) -> _TextureNames:
         library = wad.library
         wall_names = _names(np.concatenate([side_names[c] for c in SIDE_NAME_DTYPE.names]))
         sectors = lumps.sectors[sector_of_room]

@@ -27,56 +27,56 @@ def _noise(rng: np.random.Generator, scale: int) -> np.ndarray:
     return cv2.resize(coarse, (SIZE, SIZE), interpolation=cv2.INTER_CUBIC).clip(0, 1)
 
 
-def _tint(value: np.ndarray, dark: tuple[int, int, int], light: tuple[int, int, int]):
+def _tint(value: np.ndarray, dark: tuple[int, int, int], light: tuple[int, int, int]) -> np.ndarray:
     dark_rgb, light_rgb = np.array(dark, np.float32), np.array(light, np.float32)
     return (dark_rgb + value[..., None] * (light_rgb - dark_rgb)).astype(np.uint8)
 
 
-def brick(rng):
+def brick(rng: np.random.Generator) -> np.ndarray:
     y, x = np.mgrid[:SIZE, :SIZE]
     row = y // 8
     mortar = (y % 8 == 0) | ((x + 8 * (row % 2)) % 16 == 0)
     return _tint(np.where(mortar, 0.9, 0.25 + 0.3 * _noise(rng, 4)), (110, 40, 30), (230, 220, 200))
 
 
-def wood(rng):
+def wood(rng: np.random.Generator) -> np.ndarray:
     y, x = np.mgrid[:SIZE, :SIZE]
     grain = 0.5 + 0.5 * np.sin(x / 2.0 + 6 * _noise(rng, 16))
     plank = (y % 16 == 0).astype(np.float32)
     return _tint(np.clip(0.3 + 0.5 * grain - plank, 0, 1), (90, 55, 25), (190, 140, 80))
 
 
-def tiles(rng):
+def tiles(rng: np.random.Generator) -> np.ndarray:
     y, x = np.mgrid[:SIZE, :SIZE]
     grout = (x % 16 == 0) | (y % 16 == 0)
     checker = ((x // 16 + y // 16) % 2).astype(np.float32)
     return _tint(np.where(grout, 0.1, 0.6 + 0.3 * checker), (60, 60, 70), (235, 235, 225))
 
 
-def carpet(rng):
+def carpet(rng: np.random.Generator) -> np.ndarray:
     return _tint(0.4 * _noise(rng, 8) + 0.6 * rng.random((SIZE, SIZE)), (60, 20, 40), (150, 60, 90))
 
 
-def marble(rng):
+def marble(rng: np.random.Generator) -> np.ndarray:
     y, x = np.mgrid[:SIZE, :SIZE]
     veins = np.abs(np.sin((x + y) / 6.0 + 8 * _noise(rng, 16)))
     return _tint(0.55 + 0.45 * veins, (120, 120, 125), (245, 245, 240))
 
 
-def stone(rng):
+def stone(rng: np.random.Generator) -> np.ndarray:
     return _tint(0.5 * _noise(rng, 8) + 0.3 * _noise(rng, 2) + 0.2, (50, 50, 55), (150, 145, 140))
 
 
-def plaster(rng):
+def plaster(rng: np.random.Generator) -> np.ndarray:
     return _tint(0.8 + 0.2 * _noise(rng, 4), (200, 195, 185), (250, 248, 240))
 
 
-def metal(rng):
+def metal(rng: np.random.Generator) -> np.ndarray:
     y, _ = np.mgrid[:SIZE, :SIZE]
     return _tint(0.5 + 0.3 * np.sin(y / 1.5) * _noise(rng, 32), (80, 85, 95), (200, 205, 215))
 
 
-def painting(rng):
+def painting(rng: np.random.Generator) -> np.ndarray:
     """A little abstract canvas: coloured discs on a wash, in a frame."""
     canvas = _tint(
         _noise(rng, 32), tuple(rng.integers(0, 128, 3)), tuple(rng.integers(128, 256, 3))
