@@ -100,7 +100,8 @@ async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
             request.app[SERVER_KEY].metrics.reject(str(error.status))
         raise
     except Exception as error:
-        log("request failed", path=request.path, error=repr(error), level=40)
+        # The client gets one line; the operator's log keeps the traceback to fix it by.
+        log("request failed", path=request.path, error=repr(error), level=40, exc_info=True)
         raise _problem(web.HTTPInternalServerError, "internal error; see the server log") from None
 
 

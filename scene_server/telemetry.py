@@ -56,7 +56,7 @@ class JsonLines(logging.Formatter):
             **getattr(record, "fields", {}),
         }
         if record.exc_info:
-            entry["error"] = self.formatException(record.exc_info)
+            entry["traceback"] = self.formatException(record.exc_info)
         return json.dumps(entry, default=str)
 
 
@@ -71,5 +71,6 @@ def setup_logging(level: int = logging.INFO) -> None:
     LOG.propagate = False
 
 
-def log(event: str, level: int = logging.INFO, **fields: object) -> None:
-    LOG.log(level, event, extra={"fields": fields})
+def log(event: str, level: int = logging.INFO, exc_info: bool = False, **fields: object) -> None:
+    """One structured line; `exc_info` adds the exception being handled, as its traceback."""
+    LOG.log(level, event, exc_info=exc_info, extra={"fields": fields})
