@@ -85,6 +85,7 @@ class Stats:
     heard: int  # participants heard now
     concealed: int  # audio frames concealed, over the participants heard now
     updates_rejected: int  # scene updates that failed the server's signature, or did not parse
+    scene_malformed: int  # scene stream frames and texture chunks that did not decode
     repairs: int  # scene updates missed on the group and fetched from the server's journal
     version: int
     digest: str  # world_digest of the world as assembled now
@@ -455,6 +456,7 @@ class Session:
             try:
                 events = self.chat.receive(chat_bytes, now)
             except ProtocolError:
+                self.table.malformed += 1
                 continue
             for event in events:
                 if isinstance(event, chat.ChatMessage):
@@ -537,7 +539,8 @@ class Session:
             self.net.received_packets, self.net.received_bytes, table.malformed, table.spoofed,
             table.unvalidated, table.frames_decoded, len(table.decode_video or ()), len(people),
             sum(p.jitter.stats().concealed for p in people), shared.updates_rejected,
-            shared.repairs, self.assembled.version if self.assembled else 0, self.world_digest,
+            shared.scene_malformed, shared.repairs,
+            self.assembled.version if self.assembled else 0, self.world_digest,
             shared.connected, round(time.process_time(), 3),
         )  # fmt: skip
 

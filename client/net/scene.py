@@ -74,6 +74,7 @@ class _Shared:
     updates_seen: list[int] = field(default_factory=list)
     repairs: int = 0
     updates_rejected: int = 0  # not signed by our server, or not an update at all
+    scene_malformed: int = 0  # stream frames and texture chunks that did not decode
     connected: bool = True  # the stream is up (or being set up for the first time)
     error: str | None = None
     serial: int = 0  # bumped whenever something new arrived
@@ -244,6 +245,7 @@ class SceneLink:
         try:
             frame = scene.decode_server_frame(data)
         except ProtocolError:
+            self.shared.scene_malformed += 1
             return
         if isinstance(frame, scene.Chunk):
             self.shared.chunks[frame.ref.id] = frame.data

@@ -117,6 +117,7 @@ def test_first_frame_and_running_totals_are_reported(served) -> None:
         ada_heard = bob.table.participants[ada.outgoing.ssrc]
         assert totals.frames == ada_heard.frame_serial > 0
         assert totals.heard == 1 and totals.malformed == 0 and totals.updates_rejected == 0
+        assert totals.scene_malformed == 0
         assert 0 < totals.datagrams <= bob.net.received_packets
         assert totals.bytes >= totals.datagrams * 12  # every one an RTP/RTCP packet at least
     finally:
