@@ -19,6 +19,7 @@ import numpy as np
 
 from client import movement
 from client.audio.mixer import Sources, SpatialMixer
+from client.audio.reverb import Reverb, RoomAcoustics
 from client.audio.spatial import Listener
 from client.mapview import MapMarker, draw_map
 from client.net.budget import Candidates, choose_decoded
@@ -68,6 +69,7 @@ class SessionConfig:
     spawn: int = 0
     walk_speed: float = 2.0  # metres per second
     turn_speed: float = math.radians(90)
+    reverb: bool = False  # a room tail on the mix, from the listener's room size and absorption
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,7 @@ class Stats:
     heard: int  # participants heard now
     concealed: int  # audio frames concealed, over the participants heard now
     updates_rejected: int  # scene updates that failed the server's signature, or did not parse
-    scene_malformed: int  # scene stream frames and texture chunks that did not decode
+    scene_malformed: int  # scene stream frames that did not decode
     repairs: int  # scene updates missed on the group and fetched from the server's journal
     version: int
     digest: str  # world_digest of the world as assembled now
@@ -149,6 +151,7 @@ class Session:
         self.net = MediaNet(config.interface, config.ttl)
         self.renderer = Renderer(config.width, config.height)
         self.mixer = SpatialMixer()
+        self._reverb: tuple[tuple[int, int], Reverb] | None = None  # per room and world
         self.events: list[Event] = []
         self.chat_log: list[tuple[str, str]] = []
         self.motion = Motion()
@@ -414,7 +417,17 @@ class Session:
                 self.audio_sink(block)
 
     def mix_block(self, now: float) -> np.ndarray:
-        """One stereo 20 ms block of everyone heard, placed where they stand."""
+        """One stereo 20 ms block of everyone heard, placed where they stand (and, if asked,
+        with the listener's room's reverb: its tail goes on after they stop)."""
+        block = self._mix_people(now)
+        if not self.config.reverb or self.compiled is None or self.room == NO_INDEX:
+            return block
+        where = (self.room, id(self.compiled))  # a new room, or the same one edited
+        if self._reverb is None or self._reverb[0] != where:
+            self._reverb = (where, Reverb(RoomAcoustics.of(self.compiled, self.room)))
+        return self._reverb[1].process(block)
+
+    def _mix_people(self, now: float) -> np.ndarray:
         people = [p for p in self.table.participants.values() if p.heard_audio >= 0]
         if not people:
             return np.zeros((mulaw.SAMPLES_PER_PACKET, 2), np.float32)

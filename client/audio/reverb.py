@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from client.audio.jitter import SAMPLE_RATE
+from worlds.compiled import CompiledWorld
 
 # Mutually prime delays (samples at 8 kHz), after Schroeder's classic 30-45 ms combs.
 COMB_DELAYS = (241, 283, 317, 359)
@@ -26,6 +27,14 @@ class RoomAcoustics:
     depth: float
     height: float
     absorption: float
+
+    @classmethod
+    def of(cls, compiled: CompiledWorld, room: int) -> RoomAcoustics:
+        """A room's box: its plan's bounding box, floor to ceiling, and its absorption."""
+        xmin, ymin, xmax, ymax = compiled.room_bounds[room]
+        row = compiled.world.rooms[room]
+        height = float(row["ceiling"] - row["floor"])
+        return cls(float(xmax - xmin), float(ymax - ymin), height, float(row["absorption"]))
 
     def rt60(self) -> float:
         volume = self.width * self.depth * self.height
