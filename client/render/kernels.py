@@ -710,8 +710,9 @@ def draw_sprite(out, c, p, clip_top, clip_bottom, step, phase, cam, sprites, hit
     top, bottom = clipped(screen_row(sprites[5][j], inv_t, eye, focal, horizon),
                           screen_row(sprites[4][j], inv_t, eye, focal, horizon), clip_top,
                           clip_bottom)  # fmt: skip
-    draw_sprite_span(out, c, top, bottom, step, phase, j, hits[2][c, p], t, sprites, video,
-                     atlas, grey, lut, cam, falloff_inv)  # fmt: skip
+    if top < bottom:  # most planes in a busy room are hidden by walls: skip their set-up
+        draw_sprite_span(out, c, top, bottom, step, phase, j, hits[2][c, p], t, sprites, video,
+                         atlas, grey, lut, cam, falloff_inv)  # fmt: skip
 
 
 @inlined
@@ -764,8 +765,9 @@ def render_column(c, out, depth, cam, geo, blockmap, rooms, atlas, video, sprite
                 if seg[1][c, i] < t:
                     top, bottom = clip_top[c, i], clip_bottom[c, i]
                     break
-            draw_sprite(out, c, p, top, bottom, step, phase, cam, sprites, hits, video, atlas,
-                        grey, lut, falloff_inv)  # fmt: skip
+            if top < bottom:
+                draw_sprite(out, c, p, top, bottom, step, phase, cam, sprites, hits, video,
+                            atlas, grey, lut, falloff_inv)  # fmt: skip
     depth[c] = eye_depth(c, n, eye, rooms, seg)
 
 
