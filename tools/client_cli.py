@@ -151,6 +151,7 @@ def _config(args: argparse.Namespace) -> SessionConfig:
     for output in (args.record, args.audio_out, args.events, args.contact_sheet):
         if output is not None:
             check_writable_target(output)
+            output.parent.mkdir(parents=True, exist_ok=True)
     return SessionConfig(args.server, args.world, args.name, width, height,
                          Reach(args.radius, args.radius * 4 / 3), args.budget,
                          interface=args.mcast_if, spawn=args.spawn)  # fmt: skip

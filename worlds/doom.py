@@ -92,6 +92,8 @@ from worlds.model import (
 from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
 
 UNITS_PER_METRE = 32.0
+# Beyond these a map's +-32768 units is a world of tens of kilometres, or of millimetres.
+SCALES = (1.0, 1024.0)
 VERTEX_MERGE_DISTANCE = 0.5  # map units
 # Line specials that open the sector behind the line when used (EV_VerticalDoor).
 DOOR_SPECIALS = frozenset({1, 26, 27, 28, 31, 32, 33, 34, 117, 118})
@@ -231,8 +233,9 @@ class _Report:
 def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomMap:
     """The map as a World (textures referenced, not yet decoded) plus its repairs.
     `scale` is map units per metre."""
-    if not scale > 0:
-        raise WorldError(f"{wad.where} {map_name}", f"scale {scale} is not positive")
+    if not SCALES[0] <= scale <= SCALES[1]:
+        raise WorldError(f"{wad.where} {map_name}", f"scale {scale:g} is out of range",
+                         f"give {SCALES[0]:g}..{SCALES[1]:g} map units per metre")  # fmt: skip
     lumps = wad.map_lumps(map_name)
     where = f"{wad.where} {lumps.name}"
     _check_references(lumps, where)

@@ -51,6 +51,7 @@ from worlds.validate import Finding, validate
 FORMATS = (".glb", ".gltf", ".obj", ".stl", ".ply")
 DOOR_HEIGHT = 1.0  # metres above a storey's floor: doorways are open here
 CLOSED_HEIGHT = 2.3  # metres above a storey's floor: doorways are closed here
+MODEL_SCALES = (1e-6, 1e6)  # metres per unit: micrometres .. thousands of kilometres
 GRID = 0.001  # metres
 WELD = 1e-6  # metres: corners of one mesh this close are one
 GAP_TOLERANCE = 0.02  # metres
@@ -177,8 +178,10 @@ def model_of(meshes: Sequence[trimesh.Trimesh], scale: float = 1.0, up: str = "z
     """Meshes (each split into its connected bodies) as one z-up mesh in metres."""
     if up not in ("y", "z"):
         raise WorldError("model", f"unknown up axis {up!r}", "use y or z")
-    if not scale > 0:
-        raise WorldError("model", f"scale {scale} is not positive", "give metres per model unit")
+    if not MODEL_SCALES[0] <= scale <= MODEL_SCALES[1]:
+        low, high = MODEL_SCALES
+        raise WorldError("model", f"scale {scale:g} is out of range",
+                         f"give {low:g}..{high:g} metres per model unit")  # fmt: skip
     counts = [len(m.vertices) for m in meshes]
     points = np.concatenate([np.asarray(m.vertices, dtype=float) for m in meshes]) * scale
     starts = np.cumsum([0, *counts[:-1]])

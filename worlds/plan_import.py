@@ -55,6 +55,8 @@ CEILING = 3.0  # metres
 DOOR_HEAD = 2.1  # metres: a doorway room's ceiling
 MIN_WALL_LENGTH = 0.25  # metres: shorter segments are noise
 MIN_SIDE_PX = 16
+PX_PER_M = (0.1, 100_000.0)  # a pixel of 10 m .. of 10 um: outside, a scanning mistake
+MAX_METRES = 1000.0  # no grid step or ceiling is a kilometre
 # Thinner lines are drawing marks (door swings, leaves, hatching), whatever the scale.
 MARK_PX = 4.0  # pixels
 MIN_WALL_WIDTH = 0.05  # metres
@@ -493,9 +495,10 @@ def import_plan(
     if min(grey.shape[:2]) < MIN_SIDE_PX:
         raise WorldError(name, f"the image is {grey.shape[1]} x {grey.shape[0]} pixels",
                          f"a plan needs at least {MIN_SIDE_PX} pixels a side")  # fmt: skip
-    if not px_per_m > 0:
-        raise WorldError(name, f"scale {px_per_m} is not positive", "give pixels per metre")
-    if not (grid > 0 and ceiling > DOOR_HEAD):
+    if not PX_PER_M[0] <= px_per_m <= PX_PER_M[1]:
+        raise WorldError(name, f"scale {px_per_m:g} is out of range",
+                         f"give {PX_PER_M[0]:g}..{PX_PER_M[1]:g} pixels per metre")  # fmt: skip
+    if not (0 < grid < MAX_METRES and DOOR_HEAD < ceiling < MAX_METRES):
         raise WorldError(name, "grid must be positive and the ceiling above the door head")
     notes: list[Note] = []
     if progress:

@@ -20,17 +20,17 @@ from worlds.errors import WorldError
 
 
 def check_writable_target(target: Path) -> None:
-    """Refuse, before any work, a target that is a folder or whose folder cannot be made."""
+    """Refuse, before any work, a target that is a folder or whose folder cannot be made.
+
+    Nothing is created here: a command refused later for another reason leaves no folder.
+    """
     if target.is_dir():
         raise WorldError(str(target), "is a folder", "give a file name inside it")
-    folder = target.parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise WorldError(str(folder), "is a file, not a folder", "choose another path") from None
-    except OSError as error:
-        raise WorldError(str(folder), f"cannot be created ({error.strerror})",
-                         "choose a folder you can write to") from None  # fmt: skip
+    folder = target.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise WorldError(str(folder), "is a file, not a folder", "choose another path")
     if not os.access(folder, os.W_OK):
         raise WorldError(str(folder), "is not writable", "choose a folder you can write to")
 
@@ -47,6 +47,7 @@ def staged(*targets: Path) -> Iterator[tuple[Path, ...]]:
     """Temporary paths for `targets`; on success they replace the targets, else vanish."""
     for target in targets:
         check_writable_target(target)
+        target.parent.mkdir(parents=True, exist_ok=True)
     temps = tuple(t.with_name(f".{t.name}.{os.getpid()}.partial{t.suffix}") for t in targets)
     try:
         yield temps

@@ -198,3 +198,13 @@ def test_import_plan_checks_the_preview_name_before_saving(tmp_path):
                  "--preview", tmp_path / "p.txt")  # fmt: skip
     assert_one_line(result, "cuvr-world import-plan: ", "p.txt", ".png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png"]
+
+
+@pytest.mark.parametrize("scale", ["inf", "1e-300", "1e300"])
+def test_importers_refuse_a_scale_no_drawing_has(tmp_path, scale):
+    plan = tmp_path / "plan.png"
+    cv2.imwrite(str(plan), np.full((64, 64), 255, np.uint8))
+    for command, source in (("import-doom", (FREEDOOM2, "MAP01")), ("import-plan", (plan,))):
+        result = run("cuvr-world", command, *source, "--scale", scale, "-o", tmp_path / "o/w.usda")
+        assert_one_line(result, f"cuvr-world {command}: ", "out of range")
+    assert not (tmp_path / "o").exists()

@@ -57,8 +57,6 @@ def run(args: argparse.Namespace) -> int:
         raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
     refuse_existing(args.output, args.force)
     preview_path = args.preview or args.output.with_suffix(".preview.png")
-    if not preview_path.parent.is_dir():
-        raise WorldError(str(preview_path), "has no folder to go in", "create it first")
     check_image_target(preview_path)
     with progress_bar() as progress:
         task = progress.add_task(f"reading {args.plan.name}", total=None)
