@@ -15,6 +15,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -137,7 +138,19 @@ def _warn(text: str) -> None:
     print(f"cuvr-client: {text}", file=sys.stderr)
 
 
+def _is_http_url(text: str) -> bool:
+    parts = urlsplit(text)
+    try:
+        parts.port  # noqa: B018 -- urlsplit checks the port's range only when asked
+    except ValueError:
+        return False
+    return parts.scheme in ("http", "https") and bool(parts.hostname)
+
+
 def _config(args: argparse.Namespace) -> SessionConfig:
+    if not _is_http_url(args.server):
+        raise ValueError(f"--server {args.server!r} is not a scene server URL "
+                         "(write http://HOST:PORT, e.g. http://127.0.0.1:8700)")  # fmt: skip
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:

@@ -323,6 +323,8 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
 
 
 def _existing(path: Path) -> Path:
+    if path.is_dir():
+        raise WorldError(str(path), "is a folder, not a world file", "name the .usda inside it")
     if not path.is_file():
         raise WorldError(str(path), "no such file", "is the path right?")
     return path

@@ -6,6 +6,7 @@ harm the file that was there before.
 
 import json
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -208,3 +209,27 @@ def test_importers_refuse_a_scale_no_drawing_has(tmp_path, scale):
         result = run("cuvr-world", command, *source, "--scale", scale, "-o", tmp_path / "o/w.usda")
         assert_one_line(result, f"cuvr-world {command}: ", "out of range")
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("url", ["garbage", "ftp://127.0.0.1:8700", "http://127.0.0.1:99999"])
+def test_client_refuses_a_server_url_that_is_not_one(url):
+    result = run("cuvr-client", "--server", url, *CLIENT[2:], "--duration", "1")
+    assert_one_line(result, "cuvr-client: ", repr(url), "http://HOST:PORT")
+
+
+def test_client_says_which_server_did_not_answer():
+    with socket.socket() as probe:  # a port nobody listens on once this closes
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    url = f"http://127.0.0.1:{port}"
+    result = run("cuvr-client", "--server", url, *CLIENT[2:], "--duration", "1")
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1 and "Traceback" not in result.stderr
+    assert url in lines[0] and "is the scene server running?" in lines[0]
+
+
+def test_a_folder_given_as_a_world_is_named_as_one(tmp_path):
+    (tmp_path / "w.usda").mkdir()
+    for command in ("info", "validate"):
+        result = run("cuvr-world", command, tmp_path / "w.usda")
+        assert_one_line(result, f"cuvr-world {command}: ", "w.usda", "is a folder")
