@@ -7,6 +7,7 @@ so `cuvr-scene-server --worlds DIR` is a complete working server.
 from __future__ import annotations
 
 import ipaddress
+import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -67,6 +68,17 @@ class ServerConfig:
     tokens: tuple[TokenGrant, ...] = ()
     limits: Limits = field(default_factory=Limits)
 
+    def __post_init__(self) -> None:
+        throttle = self.throttle_bytes_per_second
+        if not (isinstance(throttle, int | float) and 0 <= throttle < math.inf):
+            raise ConfigError(f"throttle {throttle!r} is not 0 (off) or a number of bytes/s")
+        try:
+            ipaddress.IPv4Address(self.mcast_interface)
+        except ValueError:
+            address = self.mcast_interface
+            raise ConfigError(f"multicast interface {address!r} is not an IPv4 address "
+                              "(give this machine's, e.g. 127.0.0.1)") from None  # fmt: skip
+
     @property
     def snapshot_dir(self) -> Path:
         return self.state_path.parent / f"{self.state_path.stem}-snapshots"
@@ -93,7 +105,7 @@ def load_toml(path: Path) -> dict:
     try:
         with path.open("rb") as handle:
             return tomllib.load(handle)
-    except (OSError, tomllib.TOMLDecodeError) as error:
+    except (OSError, ValueError) as error:  # TOMLDecodeError and UnicodeDecodeError are
         raise ConfigError(f"{path}: cannot read the configuration ({error})") from None
 
 

@@ -61,3 +61,17 @@ def test_a_state_file_that_is_not_a_database_is_one_line(gallery_dir, tmp_path):
         result = start("--worlds", gallery_dir, "--state", tmp_path / state)
         assert_one_line(result, state, "--state")
     assert (tmp_path / "notes.sqlite").read_text() == "my notes, not a database"
+
+
+def test_nonsense_flags_and_a_binary_config_are_one_line(gallery_dir, tmp_path):
+    (tmp_path / "binary.toml").write_bytes(b"\xff\xfe\x00 not text")
+    state = ("--state", tmp_path / "s.sqlite")
+    cases = {
+        "throttle nan": ("--worlds", gallery_dir, *state, "--throttle", "nan"),
+        "throttle -5": ("--worlds", gallery_dir, *state, "--throttle=-5"),
+        "'garbage' is not an IPv4 address": ("--worlds", gallery_dir, *state,
+                                             "--mcast-if", "garbage"),
+        "binary.toml": ("--config", tmp_path / "binary.toml"),
+    }  # fmt: skip
+    for words, flags in cases.items():
+        assert_one_line(start(*flags), words)
