@@ -34,7 +34,7 @@ from scene_server.server import SceneServer
 from scene_server.telemetry import log, setup_logging
 from worlds.errors import WorldError
 
-EXIT_OK, EXIT_CONFIG = 0, 2
+EXIT_OK, EXIT_CONFIG, EXIT_INTERRUPTED = 0, 2, 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_CONFIG
+    except KeyboardInterrupt:  # before serving there is nothing to shut down but the process
+        print("cuvr-scene-server: interrupted while loading the worlds", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
     def listening(_banner: str) -> None:  # aiohttp calls this once the socket is bound
         log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))

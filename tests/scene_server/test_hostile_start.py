@@ -2,12 +2,15 @@
 address, a state file that is not a database."""
 
 import json
+import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
 
-from tests.scene_server.conftest import REPO
+from tests.scene_server.conftest import REPO, free_port, gallery_world
+from worlds.usd_store import save_world
 
 
 def start(*flags: object) -> subprocess.CompletedProcess:
@@ -75,3 +78,39 @@ def test_nonsense_flags_and_a_binary_config_are_one_line(gallery_dir, tmp_path):
     }  # fmt: skip
     for words, flags in cases.items():
         assert_one_line(start(*flags), words)
+
+
+def test_ctrl_c_while_loading_the_worlds_is_one_line_and_the_state_survives(tmp_path):
+    worlds = tmp_path / "worlds"
+    for i in range(12):  # loading a dozen takes seconds: the signal lands between two
+        save_world(gallery_world(f"g{i:02d}", base_group=f"239.255.{i + 1}.0"),
+                   worlds / f"g{i:02d}.usda")  # fmt: skip
+    flags = ("--worlds", worlds, "--state", tmp_path / "s.sqlite", "--listen", "127.0.0.1:0")
+    command = [sys.executable, "-m", "tools.server_cli", "--mcast-if", "127.0.0.1", *flags]
+    process = subprocess.Popen(list(map(str, command)), cwd=REPO, stderr=subprocess.PIPE,
+                               text=True)  # fmt: skip
+    for line in process.stderr:
+        if '"world loaded"' in line:
+            process.send_signal(signal.SIGINT)
+            break
+    rest = process.stderr.read()
+    assert process.wait(timeout=30) == 130, rest
+    assert "Traceback" not in rest and rest.strip().splitlines()[-1] == (
+        "cuvr-scene-server: interrupted while loading the worlds"
+    )
+    port = free_port()
+    again = subprocess.Popen(list(map(str, [*command[:-1], f"127.0.0.1:{port}"])), cwd=REPO,
+                             stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/worlds", timeout=1) as reply:
+                    served = json.load(reply)["worlds"]
+                break
+            except OSError:
+                time.sleep(0.1)
+        assert sorted(w["id"] for w in served) == [f"g{i:02d}" for i in range(12)]
+    finally:
+        again.send_signal(signal.SIGTERM)
+        again.wait(timeout=30)
