@@ -172,7 +172,11 @@ async def list_worlds(request: web.Request) -> web.Response:
 
 
 async def get_manifest(request: web.Request) -> web.Response:
-    return web.json_response(_manifest(request, _hosted(request)))
+    response = web.json_response(_manifest(request, _hosted(request)))
+    # Nothing streams before the manifest has arrived, and a big world's is mostly repeated
+    # chunk ids (Freedoom MAP12: 3.7 MB, gzip 0.7 MB): on a slow link that is the whole wait.
+    response.enable_compression()
+    return response
 
 
 async def links(request: web.Request) -> web.Response:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gzip
 import json
 import math
 import random
@@ -205,6 +206,27 @@ def test_chunks_are_immutable_http_resources(gallery_dir, server_process):
 
 
 # -- edits -------------------------------------------------------------------------------------
+
+
+def test_manifest_is_gzipped_for_clients_that_accept_it(gallery_dir, server_process):
+    """Nothing streams before the manifest arrives; on a slow link its size is the wait."""
+    server = server_process(gallery_dir, *_mcast_range())
+    url = f"{server.url}/worlds/gallery"
+
+    async def fetch(encoding: str) -> tuple[str, bytes]:
+        headers = {"Accept-Encoding": encoding}
+        async with (
+            aiohttp.ClientSession(auto_decompress=False) as session,
+            session.get(url, headers=headers) as reply,
+        ):
+            assert reply.status == 200
+            return reply.headers.get("Content-Encoding", ""), await reply.read()
+
+    (zipped_as, zipped), (plain_as, plain) = run(fetch("gzip")), run(fetch("identity"))
+    assert (zipped_as, plain_as) == ("gzip", "")
+    assert gzip.decompress(zipped) == plain
+    assert len(zipped) < len(plain)
+    assert scene.decode_manifest(plain).world == "gallery"
 
 
 def _receiver(group: str, port: int):
