@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import assume, example, given, settings
+from hypothesis import strategies as st
 
 from client.render.renderer import Camera, Renderer
 from client.render.sprites import (
@@ -199,3 +201,42 @@ def test_exhibit_is_a_plane_showing_its_image():
     shown = (frame[..., 0] > 0) & (frame[..., 1] == 0) & (frame[..., 2] == 0)
     assert list(np.flatnonzero(shown.any(axis=0))) == list(expected_columns(1.0, -1.0, 8.0))
     assert list(np.flatnonzero(shown.any(axis=1))) == list(expected_rows(2.0, 1.0, 8.0))
+
+
+def columns_meeting(camera: Camera, plane: Sprite) -> tuple[set[int], set[int]]:
+    """Columns whose ray meets the plane in front of the eye, by the pinhole model, and the
+    columns too close to call (the ray passes within a hair of a plane end or the near
+    limit)."""
+    (ax, ay), (bx, by) = plane.edge_points()
+    fx, fy = math.cos(camera.yaw), math.sin(camera.yaw)
+    hit, unsure = set(), set()
+    for c in range(W):
+        k = (W / 2 - c - 0.5) / FOCAL
+        d = np.array([fx - k * fy, fy + k * fx])
+        # camera + t d = a + u (b - a), solved as a 2x2 system
+        t, u = np.linalg.solve(np.column_stack([d, [ax - bx, ay - by]]),
+                               [ax - camera.x, ay - camera.y])  # fmt: skip
+        if min(abs(u), abs(1 - u)) < 1e-6 or abs(t - 0.05) < 1e-3:
+            unsure.add(c)
+        elif t > 0.05 and 0 <= u < 1:
+            hit.add(c)
+    return hit, unsure
+
+
+@settings(max_examples=60, deadline=None)
+@given(cx=st.floats(1, 19), cy=st.floats(1, 9), yaw=st.floats(-math.pi, math.pi),
+       px=st.floats(1, 19), py=st.floats(1, 9), width=st.floats(0.3, 3.0),
+       turn=st.floats(-1.3, 1.3))  # fmt: skip
+@example(cx=5.0, cy=5.0, yaw=0.0, px=5.5, py=5.8, width=3.0, turn=0.56)  # passes beside the eye
+def test_plane_shows_in_exactly_the_columns_its_pose_meets(cx, cy, yaw, px, py, width, turn):
+    """Anywhere in the view, half behind the eye or off screen: per-frame column culling
+    must keep every column the plane's pose says it covers."""
+    camera = Camera(cx, cy, EYE, yaw)
+    assume(math.hypot(px - cx, py - cy) > 0.3)
+    facing = math.atan2(cy - py, cx - px) + turn  # its front towards the eye
+    plane = Sprite(px, py, 0.5, width, 2.0, facing, BLACK_FRAME)  # spans the eye's height
+    ends = plane.edge_points()
+    assume(all(0.1 < x < 19.9 and 0.1 < y < 9.9 for x, y in ends))
+    shown = set(np.flatnonzero(black(draw(hall(), [plane], camera)).any(axis=0)))
+    hit, unsure = columns_meeting(camera, plane)
+    assert shown - unsure == hit - unsure
