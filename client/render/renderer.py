@@ -64,12 +64,13 @@ def _capacity(array: np.ndarray, axis: int, needed: int) -> np.ndarray:
     return np.zeros(shape, array.dtype)
 
 
-def cell_scratch(columns: int) -> tuple[np.ndarray, ...]:
+def cell_scratch(columns: int, hits: int = CELL_HITS) -> tuple[np.ndarray, ...]:
     """Per column, the walls its ray line crosses in the last blockmap cells the walk visited:
-    cell id per slot (-1: none), hit count, wall, depth (see kernels.cell_hits)."""
+    cell id per slot (-1: none), hit count, wall, depth (see kernels.cell_hits); a cell with
+    more than `hits` of them is not remembered."""
     return (np.full((columns, CELL_SLOTS), -1, np.int64), np.zeros((columns, CELL_SLOTS), np.int64),
-            np.zeros((columns, CELL_SLOTS, CELL_HITS), np.int32),
-            np.zeros((columns, CELL_SLOTS, CELL_HITS)))  # fmt: skip
+            np.zeros((columns, CELL_SLOTS, hits), np.int32),
+            np.zeros((columns, CELL_SLOTS, hits)))  # fmt: skip
 
 
 class Renderer:

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from client.render import kernels
-from client.render.renderer import cell_scratch
+from client.render.renderer import CELL_HITS, cell_scratch
 from client.render.scene import SceneTables, scene_tables
 from worlds.compiled import CompiledWorld
 from worlds.model import NO_INDEX
@@ -24,13 +24,14 @@ def at_an_end(u: float) -> bool:
     return min(abs(u), abs(1.0 - u)) < 1e-6
 
 
-def walk_both(tables, room: int, x: float, y: float, yaw: float) -> None:
-    """Walk the ray room by room, checking the DDA against the scan at each step."""
+def walk_both(tables, room: int, x: float, y: float, yaw: float, cell_hits: int) -> None:
+    """Walk the ray room by room, checking the DDA against the scan at each step. A cell
+    holding more than `cell_hits` walls on the ray's line is tested in place, uncached."""
     geo, blockmap = tables.geo, tables.blockmap
     dx, dy = math.cos(yaw), math.sin(yaw)
     front, back = geo[5], geo[6]
     t_enter, previous = 0.0, -1
-    cells = cell_scratch(1)  # kept over the walk, as the renderer keeps a column's
+    cells = cell_scratch(1, cell_hits)  # kept over the walk, as the renderer keeps a column's
     kernels.forget_cells(0, cells)
     for _ in range(MAX_STEPS):
         scan = kernels.nearest_wall_of_room(room, t_enter, previous, x, y, dx, dy, geo)
@@ -58,11 +59,12 @@ def big_rooms(freedoom, builder_worlds) -> dict[str, tuple[CompiledWorld, SceneT
     return tables
 
 
+@pytest.mark.parametrize("cell_hits", [CELL_HITS, 1])
 @pytest.mark.parametrize("name", ["MAP12", "fine_lattice"])
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(data=st.data())
-def test_blockmap_walk_finds_the_room_scans_wall(big_rooms, cameras, name, data):
+def test_blockmap_walk_finds_the_room_scans_wall(big_rooms, cameras, name, cell_hits, data):
     compiled, tables = big_rooms[name]
     camera = cameras(compiled, 1, data.draw(st.integers(0, 2**31), label="seed"))[0]
     yaw = data.draw(st.floats(-math.pi, math.pi), label="yaw")
-    walk_both(tables, compiled.room_at(camera.x, camera.y), camera.x, camera.y, yaw)
+    walk_both(tables, compiled.room_at(camera.x, camera.y), camera.x, camera.y, yaw, cell_hits)
