@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="decode the video of at most N participants in range (best ranked)",
     )
     parser.add_argument("--size", default="640x480", help="3D view size WxH")
+    parser.add_argument(
+        "--reverb", action="store_true", help="room reverb on what you hear (size, absorption)"
+    )
     parser.add_argument("--mcast-if", default="127.0.0.1", help="multicast interface address")
     return parser  # fmt: skip
 
@@ -167,7 +170,8 @@ def _config(args: argparse.Namespace) -> SessionConfig:
             output.parent.mkdir(parents=True, exist_ok=True)
     return SessionConfig(args.server, args.world, args.name, width, height,
                          Reach(args.radius, args.radius * 4 / 3), args.budget,
-                         interface=args.mcast_if, spawn=args.spawn)  # fmt: skip
+                         interface=args.mcast_if, spawn=args.spawn,
+                         reverb=args.reverb)  # fmt: skip
 
 
 def _run_headless(args: argparse.Namespace, session: Session) -> None:

@@ -46,3 +46,13 @@ def test_reverb_leaves_a_tail_the_dry_mix_does_not_have():
     wet_talk, wet_tail = _tail_energy(reverb=True)
     assert dry_talk > 0 and dry_tail == 0.0
     assert wet_talk > dry_talk * 0.5 and 0 < wet_tail < wet_talk
+
+
+@pytest.mark.parametrize(("flags", "wanted"), [((), False), (("--reverb",), True)])
+def test_cuvr_client_reverb_flag_reaches_the_session(flags, wanted):
+    from tools.client_cli import _config, build_parser
+
+    args = build_parser().parse_args(
+        ["--server", "http://127.0.0.1:8700", "--world", "hall", "--name", "me", *flags]
+    )
+    assert _config(args).reverb is wanted
