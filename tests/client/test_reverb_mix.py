@@ -10,6 +10,7 @@ from client.audio.reverb import RoomAcoustics
 from client.net.media import AUDIO, Datagram
 from client.outgoing import Outgoing
 from client.session import BLOCK_S, Session, SessionConfig
+from tools.client_cli import _config, build_parser
 from worlds.builder import RoomSpec, build_world
 from worlds.compiled import compile_world
 
@@ -50,8 +51,6 @@ def test_reverb_leaves_a_tail_the_dry_mix_does_not_have():
 
 @pytest.mark.parametrize(("flags", "wanted"), [((), False), (("--reverb",), True)])
 def test_cuvr_client_reverb_flag_reaches_the_session(flags, wanted):
-    from tools.client_cli import _config, build_parser
-
     args = build_parser().parse_args(
         ["--server", "http://127.0.0.1:8700", "--world", "hall", "--name", "me", *flags]
     )
