@@ -33,11 +33,21 @@ from protocol.edit_batch import encode_batch
 
 IP_PKTINFO = 8
 WATCH_PORT_SPAN = 6  # audio, video, pose and their RTCP
+RATE_LIMITED_S = 0.05  # the server refills its request bucket at 200 a second
 
 
 def _get(url: str, timeout: float = 5.0) -> bytes:
-    with urllib.request.urlopen(url, timeout=timeout) as reply:
-        return reply.read()
+    """The body at `url`, waiting out the server's per-address rate limit (429): a big world
+    has more chunks than the request burst."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as reply:
+                return reply.read()
+        except urllib.error.HTTPError as error:
+            if error.code != 429 or time.monotonic() > deadline:
+                raise
+            time.sleep(RATE_LIMITED_S)
 
 
 def watch(seconds: float, ports: list[int]) -> dict:

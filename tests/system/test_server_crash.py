@@ -16,7 +16,7 @@ import signal
 import time
 
 import pytest
-from trial import EDITOR, WORLD, agent_result, wait_for
+from trial import EDITOR, WORLD, agent_result, frames_between, wait_for
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
@@ -30,11 +30,6 @@ def _acks(path) -> list[dict]:
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
-
-
-def _frames_between(stats: list[dict], start: float, end: float) -> int:
-    inside = [e["stats"]["frames"] for e in stats if start <= e["time"] <= end]
-    return inside[-1] - inside[0] if len(inside) >= 2 else 0
 
 
 def test_server_crash_during_an_edit_burst(trial):
@@ -86,7 +81,7 @@ def test_server_crash_during_an_edit_burst(trial):
         assert lost and back and killed <= lost[0] < relaunched <= back[-1], (client.name, lost)
         stats = client.kinds("stats")
         converged = next(e["time"] for e in stats if e["stats"]["version"] == served["version"])
-        decoded_while_down = _frames_between(stats, killed, relaunched)
+        decoded_while_down = frames_between(stats, killed, relaunched)
         assert decoded_while_down > 0, f"{client.name}'s video stopped with the server"
         departures = [e for e in client.kinds("participant-left") if e["time"] < edits_done]
         assert not departures, f"{client.name} lost people while the server was down"

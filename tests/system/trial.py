@@ -88,6 +88,8 @@ class Trial:
     started: list[subprocess.Popen] = field(default_factory=list)
     server_process: subprocess.Popen | None = None
     server_answered: float = 0.0  # when the server last started answering /healthz
+    world: str = WORLD  # the world the clients visit (the server hosts every world in worlds/)
+    mcast_range: str = ""  # the server's range; by default a /24 of the lab's own
 
     @property
     def server_host(self):
@@ -111,7 +113,7 @@ class Trial:
         worlds = self.folder / "worlds"
         if not (worlds / f"{WORLD}.usda").exists():
             save_world(world or row_world(), worlds / f"{WORLD}.usda")
-        lab_range = f"239.255.{self.lab.lab_id}.0/24"
+        lab_range = self.mcast_range or f"239.255.{self.lab.lab_id}.0/24"
         command = [sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds),
                    "--state", str(self.folder / "state.sqlite"),
                    "--listen", f"{self.server_host.address}:{PORT}",
@@ -128,7 +130,8 @@ class Trial:
         return log.read_text()[-2000:] if log.exists() else ""
 
     def manifest(self) -> dict:
-        return json.loads(self.run(self.lab.hosts[1], "curl", "-sf", f"{self.url}/worlds/{WORLD}"))
+        url = f"{self.url}/worlds/{self.world}"
+        return json.loads(self.run(self.lab.hosts[1], "curl", "-sf", url))
 
     def room_channels(self) -> dict[str, tuple[str, int]]:
         rooms = self.manifest()["rooms"]
@@ -142,8 +145,8 @@ class Trial:
         script.write_text(json.dumps({"steps": steps}))
         events, log = self.folder / f"{name}.jsonl", self.folder / f"{name}.log"
         media = ["--synthetic", str(len(self.started))] if video else ["--no-video"]
-        command = [sys.executable, "-m", "tools.client_cli", "--server", self.url, "--world", WORLD,
-                   "--name", name, "--headless", "--script", str(script),
+        command = [sys.executable, "-m", "tools.client_cli", "--server", self.url,
+                   "--world", self.world, "--name", name, "--headless", "--script", str(script),
                    "--events", str(events), "--size", "160x120", "--spawn", str(SPAWNS[room]),
                    "--mcast-if", host.address, *media, *extra]  # fmt: skip
         return Client(name, self._popen(host, command, log), events, log)
@@ -178,6 +181,12 @@ def wait_for(condition, timeout: float) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def frames_between(stats: list[dict], start: float, end: float) -> int:
+    """Video frames a client decoded between two instants, from its stats events."""
+    inside = [e["stats"]["frames"] for e in stats if start <= e["time"] <= end]
+    return inside[-1] - inside[0] if len(inside) >= 2 else 0
 
 
 def agent_result(process: subprocess.Popen, timeout: float = 120) -> dict:
