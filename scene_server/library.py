@@ -24,6 +24,7 @@ from worlds.chunks import ChunkError, png_size
 from worlds.errors import WorldError
 from worlds.model import World
 from worlds.usd_store import FORMATS, load_world, open_stage, read_texture, save_world
+from worlds.validate import require_usable
 
 ROOMS_LAYER = re.compile(r"\.rooms\.usd[ac]?$")
 
@@ -51,6 +52,7 @@ def load_hosted(path: Path, store: StateStore, limits: Limits) -> HostedWorld:
         world = apply_operations(world, decode_batch(entry.batch))
     version = entries[-1].seq if entries else base_seq
     world = world.with_changes(version=version)
+    require_usable(world, str(path))
     images = load_textures_limited(world, path, limits)
     log("world loaded", world=world_id, path=str(path), version=version, replayed=len(entries),
         rooms=len(world.rooms), walls=len(world.walls))  # fmt: skip

@@ -19,7 +19,10 @@ def world_differences(a: World, b: World) -> list[str]:
             differences.append(f"{table}: {len(left)} rows vs {len(right)}")
             continue
         for column in left.dtype.names:
-            rows = np.flatnonzero(left[column] != right[column])
+            differ = left[column] != right[column]
+            if left[column].dtype.kind == "f":  # a NaN kept is a NaN round-tripped
+                differ &= ~(np.isnan(left[column]) & np.isnan(right[column]))
+            rows = np.flatnonzero(differ)
             if len(rows):
                 differences.append(f"{table}.{column}: {len(rows)} rows differ, first {rows[0]}")
     for name in FIELDS:

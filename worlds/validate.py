@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from worlds.compiled import Blockmap, build_blockmap, compile_world
+from worlds.errors import WorldError
 from worlds.model import NO_INDEX, Channel, ThingKind, WallFlag, World
 from worlds.predicates import UNCERTAIN, orient_filtered, segments_cross
 
@@ -89,6 +90,25 @@ def validate(world: World) -> list[Finding]:
 
 def has_errors(findings: Iterable[Finding]) -> bool:
     return any(f.severity == Severity.ERROR for f in findings)
+
+
+# Errors after which the numbers themselves are unusable: compiling, meshing or drawing such a
+# world fails inside numpy or GEOS, so those steps refuse it up front. Other errors (a room
+# left open, a bad channel) still draw, which is what an author fixing them needs.
+UNUSABLE = frozenset({"coordinate-range", "value-not-finite", "wall-vertex-missing",
+                      "wall-no-front", "wall-room-missing", "room-height"})  # fmt: skip
+
+
+def unusable_findings(world: World) -> list[Finding]:
+    return [f for f in validate(world) if f.code in UNUSABLE]
+
+
+def require_usable(world: World, where: str) -> None:
+    """Raise WorldError naming the first finding in UNUSABLE, if there is one."""
+    broken = unusable_findings(world)
+    if broken:
+        raise WorldError(where, f"is damaged: {broken[0].message}",
+                         "cuvr-world validate lists every problem")  # fmt: skip
 
 
 # --- shared state -----------------------------------------------------------------------

@@ -9,6 +9,8 @@ import sys
 import time
 import urllib.request
 
+import numpy as np
+
 from tests.scene_server.conftest import REPO, free_port, gallery_world
 from worlds.usd_store import save_world
 
@@ -114,3 +116,17 @@ def test_ctrl_c_while_loading_the_worlds_is_one_line_and_the_state_survives(tmp_
     finally:
         again.send_signal(signal.SIGTERM)
         again.wait(timeout=30)
+
+
+def test_a_damaged_world_is_skipped_not_a_crash(gallery_dir, server_process):
+    damaged = gallery_world("damaged")
+    vertices = damaged.vertices.copy()
+    vertices["x"][0] = np.nan  # loads (USD keeps NaN) but cannot be compiled
+    save_world(damaged.with_changes(vertices=vertices), gallery_dir / "damaged.usda",
+               geometry=False)  # fmt: skip
+    server = server_process(gallery_dir)
+    with urllib.request.urlopen(f"{server.url}/worlds", timeout=10) as reply:
+        assert [w["id"] for w in json.load(reply)["worlds"]] == ["gallery"]
+    events = [json.loads(line) for line in server.log.read_text().splitlines()]
+    (skipped,) = [e for e in events if e["event"] == "world skipped"]
+    assert "damaged.usda: is damaged" in skipped["reason"] and "nan" in skipped["reason"]

@@ -233,3 +233,34 @@ def test_a_folder_given_as_a_world_is_named_as_one(tmp_path):
     for command in ("info", "validate"):
         result = run("cuvr-world", command, tmp_path / "w.usda")
         assert_one_line(result, f"cuvr-world {command}: ", "w.usda", "is a folder")
+
+
+def damaged_world(folder: Path, old: str, new: str) -> Path:
+    """A fresh world with one value replaced in its text, as a careless hand edit would."""
+    target = folder / "w.usda"
+    assert run("cuvr-world", "new", target).returncode == 0
+    for layer in (target, rooms_layer_path(target)):
+        layer.write_text(layer.read_text().replace(old, new))
+    return target
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "words"),
+    [
+        ("cuvr:vertices:x = [0,", "cuvr:vertices:x = [nan,", "vertex 0 at (nan, 0)"),
+        ("cuvr:walls:back = [-1,", "cuvr:walls:back = [7,", "refers to room 7"),
+        ("cuvr:ceiling = 3", "cuvr:ceiling = nan", "ceiling at nan"),
+    ],
+)
+def test_damaged_worlds_are_refused_by_what_draws_them_and_still_convert(tmp_path, old, new, words):
+    world = damaged_world(tmp_path, old, new)
+    for command, *args in (
+        ("render", "--at", "4,4,0", "-o", tmp_path / "r.png"),
+        ("map", tmp_path / "m.png"),
+        ("export", "-o", tmp_path / "e.glb"),
+    ):
+        result = run("cuvr-world", command, world, *args)
+        assert_one_line(result, f"cuvr-world {command}: ", "w.usda: is damaged", words)
+    converted = run("cuvr-world", "convert", world, tmp_path / "fixable.usdc")
+    assert converted.returncode == 0 and "no viewer geometry" in converted.stdout, converted
+    assert not {"r.png", "m.png", "e.glb"} & {p.name for p in tmp_path.iterdir()}

@@ -13,6 +13,7 @@ from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds.compare import world_differences
 from worlds.errors import WorldError
+from worlds.validate import unusable_findings
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
         step = progress.add_task(f"reading {args.source.name}", total=3)
         world = load_world(args.source)
         progress.update(step, advance=1, description=f"writing {args.output.name}")
-        save_world(world, args.output)
+        broken = unusable_findings(world)  # still converted, to be fixed by hand
+        save_world(world, args.output, geometry=not broken)
         progress.update(step, advance=1, description="checking")
         differences = world_differences(world, load_world(args.output))
         progress.update(step, advance=1)
@@ -46,4 +48,6 @@ def run(args: argparse.Namespace) -> int:
         raise WorldError(str(args.output), f"does not read back the same: {differences[0]}")
     size = args.output.stat().st_size
     print(f"{args.output}: {len(world.rooms)} rooms, {len(world.walls)} walls, {size} bytes")
+    if broken:
+        print(f"  no viewer geometry (it is damaged: {broken[0].message})")
     return EXIT_OK

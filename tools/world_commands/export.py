@@ -8,6 +8,7 @@ from pathlib import Path
 
 from worlds import export
 from worlds.usd_store import load_textures, load_world
+from worlds.validate import require_usable
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     export.check_format(args.output)
     world = load_world(args.world)
+    require_usable(world, str(args.world))
     result = export.world_solids(world, args.wall_thickness)
     scene = export.export_scene(world, load_textures(world, args.world), result)
     export.write_scene(scene, args.output)

@@ -9,6 +9,7 @@ from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target, staged
+from worlds.validate import require_usable
 
 MAP_SUFFIXES = (".png", ".svg")
 SIZES = range(64, 8193)  # below, the margins leave no map; above, the image is gigabytes
@@ -41,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     with progress_bar() as progress:
         step = progress.add_task(f"reading {args.world.name}", total=1 + len(args.outputs))
         world = load_world(args.world)
+        require_usable(world, str(args.world))
         for output in args.outputs:
             progress.update(step, advance=1, description=f"drawing {output.name}")
             with staged(output) as (partial,):

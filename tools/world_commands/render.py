@@ -19,6 +19,7 @@ from tools.world_cli import EXIT_OK
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.errors import WorldError
 from worlds.staged import check_image_target, staged
+from worlds.validate import require_usable
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -65,6 +66,7 @@ def load_compiled(path: Path) -> CompiledWorld:
     from worlds.usd_store import load_textures, load_world  # USD start-up is slow
 
     world = load_world(path)
+    require_usable(world, str(path))
     return compile_world(world, load_textures(world, path))
 
 
