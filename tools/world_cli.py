@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from worlds.staged import check_writable_target
 
 # Exit codes, shared by every subcommand.
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
+EXIT_BROKEN_PIPE = 128 + 13  # what a shell reports for a process SIGPIPE ended
 
 COMMAND_MODULES: tuple[str, ...] = (
     "import_doom",
@@ -60,10 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     except WorldError as error:
         print(f"cuvr-world {args.command}: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # the reader (head, less) had enough: end as SIGPIPE would, quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except OSError as error:
-        print(
-            f"cuvr-world {args.command}: {error.filename or ''}: {error.strerror}", file=sys.stderr
-        )
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"cuvr-world {args.command}: {where}{error.strerror or error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"cuvr-world {args.command}: interrupted", file=sys.stderr)

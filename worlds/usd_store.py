@@ -310,6 +310,7 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     _check_format(path)
     root = _open_layer(path)
     rooms_path = rooms_layer_path(path)
+    _check_payloads(root, path)
     # Parsing the rooms layer here, not inside composition, turns a broken one into a
     # WorldError instead of a USD warning and a world without rooms.
     rooms = _open_layer(rooms_path) if load_rooms else _existing(rooms_path)
@@ -320,6 +321,19 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
         raise WorldError(str(path), _usd_problem(error), "the file is damaged or not USD") from None
     del rooms  # the stage holds it now
     return stage
+
+
+def _check_payloads(root: Sdf.Layer, path: Path) -> None:
+    """A world renamed without its rooms layer names a file that is not there: say so in one
+    line, before USD composes the stage and warns once per room."""
+    rooms = root.GetPrimAtPath(ROOMS_PATH)
+    for stub in rooms.nameChildren if rooms else ():
+        for payload in stub.payloadList.GetAddedOrExplicitItems():
+            target = path.parent / payload.assetPath
+            if payload.assetPath and not target.is_file():
+                name = Path(payload.assetPath).name
+                hint = f"a renamed world still names {name} inside: put it back"
+                raise WorldError(str(path), f"its rooms are in {name}, not beside it", hint)
 
 
 def _existing(path: Path) -> Path:

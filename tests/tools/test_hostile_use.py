@@ -264,3 +264,21 @@ def test_damaged_worlds_are_refused_by_what_draws_them_and_still_convert(tmp_pat
     converted = run("cuvr-world", "convert", world, tmp_path / "fixable.usdc")
     assert converted.returncode == 0 and "no viewer geometry" in converted.stdout, converted
     assert not {"r.png", "m.png", "e.glb"} & {p.name for p in tmp_path.iterdir()}
+
+
+def test_a_renamed_world_names_the_rooms_layer_it_lost_in_one_line(tmp_path):
+    original = tmp_path / "office.usda"
+    assert run("cuvr-world", "convert", OFFICE, original).returncode == 0
+    renamed = tmp_path / "lobby.usda"
+    original.rename(renamed)
+    rooms_layer_path(original).rename(rooms_layer_path(renamed))
+    result = run("cuvr-world", "info", renamed)
+    assert_one_line(result, "cuvr-world info: ", "lobby.usda", rooms_layer_path(original).name)
+
+
+def test_a_reader_that_stops_early_gets_no_error_message():
+    process = subprocess.Popen([str(BIN / "cuvr-world"), "validate", OFFICE],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    process.stdout.close()  # as `| head -0` would, before the report is written
+    assert process.wait(timeout=60) == 141
+    assert process.stderr.read() == b""
