@@ -3,14 +3,19 @@
     .venv/bin/python benchmarks/scene_server.py [--throttle BYTES_PER_S] [--clients N] [--rounds R]
 
 1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
-   in-app throttled link (`--throttle` paces every stream frame and HTTP body):
-   - progressive: the WebSocket stream, until the complete view has arrived, measured two
-     ways (see CompleteView): `view`, the frame client.render draws facing the spawn's way
-     (exactly the texture levels it samples, found by inverting each level's texels and
-     re-rendering), and `panorama`, facing anywhere (every visible room's textures down to
-     the level its distance needs);
-   - plain: the manifest, then `world.usdc` and every texture's full-size level, one by one.
-   The floor is the complete view's bytes over the link rate.
+   throttled link (`--throttle`: the server paces every stream frame, `world.usdc` and chunk
+   body; it does not pace the manifest, so this client paces the manifest's wire bytes, gzip
+   as the server sends them, through the same token bucket at the same rate):
+   - progressive: the manifest (nothing streams before it), then the WebSocket stream from
+     the manifest's first spawn, until the complete view has arrived, measured two ways (see
+     CompleteView): `view`, the frame client.render draws facing the spawn's way (exactly the
+     texture levels it samples, found by inverting each level's texels and re-rendering), and
+     `panorama`, facing anywhere (every visible room's textures down to the level its
+     distance needs);
+   - plain: the server's `world.usdc` download, then every texture's full-size level, one by
+     one (the .usdc names its textures by path and holds none). A plain server would serve
+     those by path, so the plain side is not charged the manifest it here takes their ids from.
+   Two floors: the complete view's bytes over the link rate, and those plus the manifest's.
 2. N stream clients on loopback (a small world, every client fully loaded): time from an
    edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
    and edits; the server's resident memory per connected client.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gzip
 import math
 import random
 import resource
@@ -49,6 +55,7 @@ from client.render.renderer import TEXELS_PER_METRE, Renderer, camera_in_room  #
 from protocol import scene  # noqa: E402
 from protocol.edit_batch import encode_batch  # noqa: E402
 from scene_server.schedule import view_angles, visible_rooms  # noqa: E402
+from scene_server.stream import Throttle  # noqa: E402
 from worlds.builder import RoomSpec, build_world, spawn  # noqa: E402
 from worlds.compiled import compile_world  # noqa: E402
 from worlds.usd_store import load_textures, load_world, save_world  # noqa: E402
@@ -57,6 +64,7 @@ FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 TOKEN = "bench-token"
 GET_CONCURRENCY = 32
 GET_SECONDS = 5.0
+PIECE = 64 * 1024  # the server's own pacing step for bodies
 VIEW_WIDTH, VIEW_HEIGHT, VIEW_FOV_DEGREES = 640, 480, 90.0  # the client's window and view
 
 
@@ -225,18 +233,40 @@ def sampled_levels(compiled, x: float, y: float, yaw: float) -> set[tuple[int, i
     return found
 
 
+async def fetch_manifest(url: str, world: str, rate: float) -> tuple[scene.Manifest, int, int]:
+    """The manifest as a client gets it (gzip), its wire bytes paced at `rate` (0: unpaced);
+    with its wire and raw sizes."""
+    throttle, wire = Throttle(rate), bytearray()
+    headers = {"Accept-Encoding": "gzip"}
+    async with (
+        aiohttp.ClientSession(auto_decompress=False) as session,
+        session.get(f"{url}/worlds/{world}", headers=headers) as reply,
+    ):
+        async for piece in reply.content.iter_chunked(PIECE):
+            await throttle.spend(len(piece))
+            wire += piece
+        zipped = reply.headers.get("Content-Encoding") == "gzip"
+    raw = gzip.decompress(wire) if zipped else bytes(wire)
+    return scene.decode_manifest(raw), len(wire), len(raw)
+
+
+def spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
+    s = manifest.spawns[0]
+    return scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(VIEW_FOV_DEGREES), s.room)
+
+
 async def progressive_view(
-    url: str, world: str, pose: scene.PoseUpdate, wanted: dict[str, set[str]]
+    url: str, world: str, rate: float, wanted: dict[str, set[str]]
 ) -> dict[str, tuple[float, int]]:
-    """Per wanted set: when the stream had delivered all of it, and the bytes it had sent."""
+    """Per wanted set: when manifest and stream had delivered all of it, and the bytes sent."""
     start = time.perf_counter()
+    manifest, received, _ = await fetch_manifest(url, world, rate)
     missing = {name: set(ids) for name, ids in wanted.items()}
     complete: dict[str, tuple[float, int]] = {}
-    received = 0
     stream = f"{url}/worlds/{world}/stream"
     async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
         await ws.send_str(scene.encode_text_frame(scene.Hello(world)))
-        await ws.send_str(scene.encode_text_frame(pose))
+        await ws.send_str(scene.encode_text_frame(spawn_pose(manifest)))
         async for message in ws:
             frame = scene.decode_server_frame(message.data)
             if not isinstance(frame, scene.Chunk):
@@ -251,55 +281,61 @@ async def progressive_view(
     raise RuntimeError("stream ended before the view was complete")
 
 
-async def plain_view(url: str, world: str) -> tuple[float, int]:
+async def plain_view(url: str, world: str, textures: list[str]) -> tuple[float, int, float, int]:
+    """The .usdc download then the full-size textures: total time and bytes, usdc's alone."""
     start = time.perf_counter()
     async with aiohttp.ClientSession() as session:
-        async with session.get(f"{url}/worlds/{world}") as reply:
-            manifest = scene.decode_manifest(await reply.read())
         async with session.get(f"{url}/worlds/{world}/world.usdc") as reply:
-            received = len(await reply.read())
-        for chunk in manifest.chunks:
-            if chunk.kind == scene.ChunkKind.TEXTURE_MIP and chunk.level == 0:
-                async with session.get(f"{url}/chunks/{chunk.id}") as reply:
-                    received += len(await reply.read())
-    return time.perf_counter() - start, received
+            usdc = len(await reply.read())
+        usdc_time = time.perf_counter() - start
+        received = usdc
+        for chunk_id in textures:
+            async with session.get(f"{url}/chunks/{chunk_id}") as reply:
+                received += len(await reply.read())
+    return time.perf_counter() - start, received, usdc_time, usdc
 
 
 def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str, float]:
     process, url = start_server(folder, worlds, "--throttle", str(rate))
     try:
-        with urllib.request.urlopen(f"{url}/worlds/map12") as reply:
-            manifest = scene.decode_manifest(reply.read())
+        manifest, manifest_wire, raw = asyncio.run(fetch_manifest(url, "map12", 0.0))
         urllib.request.urlopen(f"{url}/worlds/map12/world.usdc").read()  # build the file once
         complete = CompleteView(manifest, worlds / "map12.usdc")
         wanted = {"view": complete.view(), "panorama": complete.panorama()}
-        s = manifest.spawns[0]
-        pose = scene.PoseUpdate(s.x, s.y, s.z, s.yaw, math.radians(VIEW_FOV_DEGREES), s.room)
+        textures = [c.id for c in manifest.chunks
+                    if c.kind == scene.ChunkKind.TEXTURE_MIP and c.level == 0]  # fmt: skip
         streams, plain = [], []
         for _ in range(rounds):
-            streams.append(asyncio.run(progressive_view(url, "map12", pose, wanted)))
-            plain.append(asyncio.run(plain_view(url, "map12")))
+            streams.append(asyncio.run(progressive_view(url, "map12", rate, wanted)))
+            plain.append(asyncio.run(plain_view(url, "map12", textures)))
     finally:
         stop(process)
-    slow, slow_bytes = _median(plain)
+    slow, slow_bytes, usdc_time, usdc_bytes = _median(plain)
     total = sum(c.size for c in manifest.chunks)
     print(f"MAP12 at {rate / 1e6:.2f} MB/s: {len(manifest.rooms)} rooms, {len(manifest.chunks)} "
-          f"chunks ({total / 1e6:.2f} MB), {len(complete.rooms)} rooms visible from the first "
-          f"spawn; medians of {rounds}")  # fmt: skip
-    print(f"  plain download (usdc + full-size textures) {slow:.2f} s ({slow_bytes / 1e6:.2f} MB;"
-          f" its bytes alone at the link rate take {slow_bytes / rate:.2f} s)")  # fmt: skip
-    result = {"plain": slow, "plain_bytes": slow_bytes / rate}
+          f"chunks ({total / 1e6:.2f} MB), manifest {raw / 1e6:.2f} MB ({manifest_wire / 1e6:.2f}"
+          f" MB gzip on the wire), {len(complete.rooms)} rooms visible from the first spawn; "
+          f"medians of {rounds}")  # fmt: skip
+    print(f"  plain download (usdc + {len(textures)} full-size textures) {slow:.2f} s "
+          f"({slow_bytes / 1e6:.2f} MB; its bytes alone at the link rate take "
+          f"{slow_bytes / rate:.2f} s); the usdc alone {usdc_time:.2f} s "
+          f"({usdc_bytes / 1e6:.2f} MB)")  # fmt: skip
+    result = {"plain": slow, "plain_bytes": slow_bytes / rate, "usdc": usdc_time}
     for name, ids in wanted.items():
         fast, fast_bytes = _median([run[name] for run in streams])
         floor = complete.size(ids) / rate
+        with_manifest = floor + manifest_wire / rate
         print(f"  {name}: {len(ids)} chunks, {complete.size(ids) / 1e6:.2f} MB, floor {floor:.2f}"
-              f" s; progressive complete at {fast:.2f} s ({fast_bytes / 1e6:.2f} MB sent): "
-              f"{fast / slow:.3f} of plain, {fast / floor:.2f} of the floor")  # fmt: skip
+              f" s, {with_manifest:.2f} s with the manifest; progressive (manifest + stream) "
+              f"complete at {fast:.2f} s ({fast_bytes / 1e6:.2f} MB sent): {fast / slow:.3f} of "
+              f"plain, {fast / usdc_time:.3f} of the usdc alone, {fast / floor:.2f} of the floor, "
+              f"{fast / with_manifest:.2f} of the floor with the manifest")  # fmt: skip
         result[name], result[f"{name}_floor"] = fast, floor
+        result[f"{name}_floor_manifest"] = with_manifest
     return result
 
 
-def _median(samples: list[tuple[float, int]]) -> tuple[float, int]:
+def _median(samples: list[tuple]) -> tuple:
     return sorted(samples)[len(samples) // 2]
 
 
@@ -490,9 +526,13 @@ def main() -> None:
     print(
         f"summary: first complete view progressive/plain {ratio:.3f} (target <= 0.2: "
         f"{'met' if ratio <= 0.2 else 'NOT met'}), against the plain bytes alone "
-        f"{view['view'] / view['plain_bytes']:.3f}, progressive/floor "
-        f"{view['view'] / view['view_floor']:.2f}; panorama {view['panorama'] / view['plain']:.3f}"
-        f" of plain, {view['panorama'] / view['panorama_floor']:.2f} of its floor; "
+        f"{view['view'] / view['plain_bytes']:.3f}, against the usdc alone "
+        f"{view['view'] / view['usdc']:.3f}, progressive/floor "
+        f"{view['view'] / view['view_floor']:.2f} "
+        f"({view['view'] / view['view_floor_manifest']:.2f} with the manifest); panorama "
+        f"{view['panorama'] / view['plain']:.3f} of plain, "
+        f"{view['panorama'] / view['panorama_floor']:.2f} of its floor "
+        f"({view['panorama'] / view['panorama_floor_manifest']:.2f} with the manifest); "
         f"{args.clients} streams fan-out p50 {fan['p50']:.1f} ms p99 {fan['p99']:.1f} ms, "
         f"{fan['per_client'] / 1024:.0f} KiB/client; chunk GETs ours/nginx "
         f"{gets['ours'] / gets['nginx']:.2f}"
