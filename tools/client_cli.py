@@ -195,9 +195,22 @@ def _run_headless(args: argparse.Namespace, session: Session) -> None:
         recorder.close(session)
 
 
+def _require_display() -> None:
+    """SDL falls back to an invisible offscreen window when it finds no display; a window
+    nobody can see, walk or quit is a hang, so say so unless that driver was asked for."""
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame
+
+    pygame.display.init()
+    if pygame.display.get_driver() == "offscreen" and "SDL_VIDEODRIVER" not in os.environ:
+        raise ValueError("no display to open the window on (DISPLAY is not set); "
+                         "run with --headless, or from a desktop session")  # fmt: skip
+
+
 def _run_window(args: argparse.Namespace, session: Session) -> None:
     from client.ui.window import run_window
 
+    _require_display()
     speaker = None
     if os.environ.get("SDL_AUDIODRIVER") != "dummy":
         try:

@@ -5,6 +5,7 @@ harm the file that was there before.
 """
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -282,3 +283,12 @@ def test_a_reader_that_stops_early_gets_no_error_message():
     process.stdout.close()  # as `| head -0` would, before the report is written
     assert process.wait(timeout=60) == 141
     assert process.stderr.read() == b""
+
+
+def test_a_window_with_no_display_is_refused_not_left_running_unseen():
+    hidden = {"DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER"}
+    env = {k: v for k, v in os.environ.items() if k not in hidden}
+    result = subprocess.run([str(BIN / "cuvr-client"), *CLIENT[:6], "--no-video", "--no-audio"],
+                            capture_output=True, text=True, timeout=60, env=env)  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("cuvr-client: no display")
