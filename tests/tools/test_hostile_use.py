@@ -292,3 +292,18 @@ def test_a_window_with_no_display_is_refused_not_left_running_unseen():
                             capture_output=True, text=True, timeout=60, env=env)  # fmt: skip
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("cuvr-client: no display")
+
+
+def test_new_never_replaces_another_worlds_texture(tmp_path):
+    (tmp_path / "textures").mkdir()
+    (tmp_path / "textures" / "wood.png").write_bytes(b"someone's own wood")
+    assert run("cuvr-world", "new", tmp_path / "a.usda").returncode == 0
+    assert run("cuvr-world", "new", tmp_path / "b.usda").returncode == 0
+    assert (tmp_path / "textures" / "wood.png").read_bytes() == b"someone's own wood"
+    from worlds.usd_store import load_world
+
+    for name in ("a.usda", "b.usda"):
+        world = load_world(tmp_path / name)
+        wood = next(t for t in world.textures if t.name == "wood")
+        assert wood.path != "textures/wood.png"
+        assert cv2.imread(str(tmp_path / wood.path)) is not None  # the template's, beside it

@@ -68,6 +68,17 @@ def _copy_textures(world: World, source_dir: Path, target_dir: Path) -> tuple[Te
         source = source_dir / texture.path
         target = Path("textures") / f"{texture.name}.png"
         if source.is_file():
+            target = _free_name(source, target_dir, texture.name)
             shutil.copyfile(source, target_dir / target)
         textures.append(Texture(texture.name, target.as_posix()))
     return tuple(textures)
+
+
+def _free_name(source: Path, target_dir: Path, name: str) -> Path:
+    """textures/NAME.png, unless another world's different NAME.png is there: never replace
+    it, take NAME-2.png (or the first free or identical one after) instead."""
+    data, target, number = source.read_bytes(), Path("textures") / f"{name}.png", 1
+    while (target_dir / target).exists() and (target_dir / target).read_bytes() != data:
+        number += 1
+        target = Path("textures") / f"{name}-{number}.png"
+    return target
