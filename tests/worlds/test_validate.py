@@ -437,7 +437,8 @@ def test_corrupted_tables_never_crash_the_validator(layout, data):
             value = data.draw(st.sampled_from([np.nan, np.inf, -np.inf, -1e9, 0.0, 1e5]))
         else:
             limits = np.iinfo(table.dtype[column])
-            value = data.draw(st.integers(-2, 12) | st.sampled_from([limits.min, limits.max]))
+            low = max(-2, int(limits.min))  # unsigned columns (flags) cannot hold -1
+            value = data.draw(st.integers(low, 12) | st.sampled_from([limits.min, limits.max]))
         table[column][row] = value
     findings = validate(world.with_changes(**tables))
     for finding in findings:
