@@ -6,12 +6,11 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 import urllib.request
 
 import numpy as np
 
-from tests.scene_server.conftest import REPO, free_port, gallery_world
+from tests.scene_server.conftest import REPO, free_port, gallery_world, launch
 from worlds.usd_store import save_world
 
 
@@ -95,27 +94,24 @@ def test_ctrl_c_while_loading_the_worlds_is_one_line_and_the_state_survives(tmp_
         if '"world loaded"' in line:
             process.send_signal(signal.SIGINT)
             break
-    rest = process.stderr.read()
-    assert process.wait(timeout=30) == 130, rest
+    try:
+        _, rest = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError(f"still running after Ctrl-C: {process.communicate()[1]}") from None
+    assert process.returncode == 130, rest
     assert "Traceback" not in rest and rest.strip().splitlines()[-1] == (
         "cuvr-scene-server: interrupted while loading the worlds"
     )
     port = free_port()
-    again = subprocess.Popen(list(map(str, [*command[:-1], f"127.0.0.1:{port}"])), cwd=REPO,
-                             stderr=subprocess.DEVNULL)  # fmt: skip
+    log = tmp_path / "again.log"
+    again = launch([*map(str, command[:-1]), f"127.0.0.1:{port}"], port, log)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/worlds", timeout=1) as reply:
-                    served = json.load(reply)["worlds"]
-                break
-            except OSError:
-                time.sleep(0.1)
+        with urllib.request.urlopen(f"{again.url}/worlds", timeout=10) as reply:
+            served = json.load(reply)["worlds"]
         assert sorted(w["id"] for w in served) == [f"g{i:02d}" for i in range(12)]
     finally:
-        again.send_signal(signal.SIGTERM)
-        again.wait(timeout=30)
+        again.kill(signal.SIGTERM)
 
 
 def test_a_damaged_world_is_skipped_not_a_crash(gallery_dir, server_process):
