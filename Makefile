@@ -9,7 +9,7 @@ SYSTEM_PACKAGES := freedoom ffmpeg tshark libportaudio2 xvfb chocolate-doom ngin
 # The Khronos glTF-Validator (npm) that the export tests run, kept outside the repository.
 NODE_TOOLS := $(HOME)/.cache/cuvr-node
 
-.PHONY: demo test lint system-packages node-tools
+.PHONY: demo test lint system-packages node-tools kernels
 
 $(VENV)/.installed: pyproject.toml
 	python3.11 -m venv $(VENV)
@@ -30,10 +30,15 @@ node-tools: system-packages
 	@test -d $(NODE_TOOLS)/node_modules/gltf-validator || \
 		npm install --prefix $(NODE_TOOLS) --no-audit --no-fund -q gltf-validator
 
-demo: system-packages $(VENV)/.installed
+# numba compiles the client's kernels on first use (about a minute here) and caches them:
+# doing it once at set-up keeps that minute out of the demo's tour and the tests' clocks.
+kernels: $(VENV)/.installed
+	$(PY) -m client.warmup
+
+demo: system-packages kernels
 	$(PY) -m tools.demo
 
-test: system-packages node-tools $(VENV)/.installed
+test: system-packages node-tools kernels
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -n 2 -q

@@ -34,6 +34,7 @@ from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
 from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
 from client.video.segmentation import SegmentationError
+from client.warmup import SLOW_S, warm_up
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
 
@@ -226,6 +227,14 @@ def _run_window(args: argparse.Namespace, session: Session) -> None:
         session.close(time.monotonic())
 
 
+def _warm_up() -> None:
+    """Kernels ready before joining, so no clock (a tour, a script) runs while they compile."""
+    seconds = warm_up()
+    if seconds > SLOW_S:
+        _warn(f"compiled the renderer and mixer in {seconds:.0f} s (a first run; later runs "
+              "load them from numba's cache)")  # fmt: skip
+
+
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends the run as Ctrl-C does: recordings are closed
 
@@ -235,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         session = Session(_config(args), _video(args), _voice(args))
+        _warm_up()
         if args.headless:
             _run_headless(args, session)
         else:
