@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from trial import REPO, Trial, frames_between, stop, wait_for
 
+from client.headless import FRAME_FPS
+
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
@@ -31,6 +33,7 @@ BITE = 0.9  # a limited transfer takes at least this share of bytes/rate (tbf's 
 WELL_BEFORE = 0.5  # the spawn room is in within this share of the whole world's floor
 MANIFEST_SHARE = 0.25  # at most this share of the world's bytes: everything waits for it
 STAY_S = 60.0  # the clients' scripts outlast the test; they are stopped at its end
+DETAILED_COLOURS = 8  # a view with more distinct colours than this is not flat
 
 
 @pytest.fixture
@@ -56,12 +59,21 @@ def _download(trial: Trial, host, path: str, *options: str) -> tuple[int, float]
     return int(size), float(seconds)
 
 
-def _first_frame_drawn(video: Path) -> np.ndarray:
+def _first_detailed_frame_s(video: Path) -> float | None:
+    """Seconds into the recording of the first frame with more than a few colours: the first
+    views may be flat, drawn from the coarsest mips that arrive first."""
     capture = cv2.VideoCapture(str(video))
-    ok, frame = capture.read()
-    capture.release()
-    assert ok, f"{video} has no frames"
-    return frame
+    index = 0
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                return None
+            if len(np.unique(frame.reshape(-1, 3), axis=0)) > DETAILED_COLOURS:
+                return index / FRAME_FPS
+            index += 1
+    finally:
+        capture.release()
 
 
 def test_progressive_streaming_over_a_slow_link(slow_trial):
@@ -114,8 +126,9 @@ def test_progressive_streaming_over_a_slow_link(slow_trial):
         f"the spawn room took {spawn_s:.2f} s, the whole world's floor is {floor:.2f} s"
     )
     assert all_rooms_s >= BITE * rooms_floor, "the rooms came faster than the link allows"
-    drawn = _first_frame_drawn(video)
-    assert len(np.unique(drawn.reshape(-1, 3), axis=0)) > 8, "the first view drawn is blank"
+    detailed = _first_detailed_frame_s(video)
+    assert detailed is not None, "the slow client never drew more than a flat view"
+    assert spawn_s + detailed < all_rooms_s, "the view had no detail until the world was whole"
 
     seen = [e["time"] - launched for e in slow.kinds("first-frame")]
     assert len(seen) == len(people) and max(seen) < all_rooms_s, (
@@ -128,7 +141,8 @@ def test_progressive_streaming_over_a_slow_link(slow_trial):
         f"(floor {usdc_floor:.2f} s, {unlimited_s:.3f} s unlimited); stream {world_bytes} B "
         f"(rooms {room_bytes} B), manifest {manifest_bytes} B: floor {floor:.2f} s "
         f"(rooms {rooms_floor:.2f} s); "
-        f"spawn room drawn {spawn_s:.2f} s after launch, all {len(manifest['rooms'])} rooms "
+        f"spawn room drawn {spawn_s:.2f} s after launch, with detail {spawn_s + detailed:.2f} s, "
+        f"all {len(manifest['rooms'])} rooms "
         f"{all_rooms_s:.2f} s; it saw both people's video {max(seen):.2f} s after launch; "
         f"video decoded by them meanwhile: {decoded}"
     )
