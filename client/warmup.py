@@ -19,7 +19,7 @@ from client.render.renderer import Camera, Renderer
 from client.render.sprites import Sprite
 from client.video.capture import SyntheticScene, SyntheticSource
 from protocol import cuseeme
-from worlds.compiled import compile_world
+from worlds.compiled import CompiledWorld, compile_world
 from worlds.synthetic import lattice_world
 
 SLOW_S = 2.0  # a warm-up longer than this was a compile, worth telling the user about
@@ -45,7 +45,7 @@ def warm_up() -> float:
     return time.perf_counter() - start
 
 
-def _render(compiled) -> None:
+def _render(compiled: CompiledWorld) -> None:
     renderer = Renderer(32, 24)
     frame = np.zeros((24, 32, 3), np.uint8)
     picture = np.full((120, 160), 5, np.uint8)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
+from worlds.usd_store import check_format
 
 # Exit codes, shared by every subcommand.
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
@@ -39,7 +40,9 @@ def add_force_option(parser: argparse.ArgumentParser) -> None:
 
 
 def refuse_existing(path: Path, force: bool) -> None:
-    """A world someone may have edited by hand is only replaced when they say so."""
+    """A world output: a USD file name, a place it can be written, and (since someone may
+    have edited the old one by hand) replaced only when they say so."""
+    check_format(path)
     check_writable_target(path)
     if path.exists() and not force:
         raise WorldError(str(path), "already exists", "pass --force to overwrite it")

@@ -86,7 +86,8 @@ def rooms_layer_path(world_path: Path | str) -> Path:
     return world_path.with_name(f"{world_path.stem}.rooms{world_path.suffix}")
 
 
-def _check_format(path: Path) -> None:
+def check_format(path: Path) -> None:
+    """A world path must name one of FORMATS."""
     if path.suffix not in FORMATS:
         raise WorldError(str(path), f"unknown world format {path.suffix!r}", "use .usda or .usdc")
 
@@ -98,7 +99,7 @@ def _check_format(path: Path) -> None:
 def save_world(world: World, path: Path | str, geometry: bool = True) -> None:
     """Write `world` as `path` plus its rooms layer; the format follows the extension."""
     path = Path(path)
-    _check_format(path)
+    check_format(path)
     root = Sdf.Layer.CreateAnonymous(path.suffix)
     rooms = Sdf.Layer.CreateAnonymous(path.suffix)
     prim_names = room_prim_names(world.room_names)
@@ -307,7 +308,7 @@ def _paste_spec(layer: Sdf.Layer, path: Sdf.Path, usda: str) -> None:
 def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     """Open a world's stage, every room loaded or (load_rooms=False) none."""
     path = Path(path)
-    _check_format(path)
+    check_format(path)
     root = _open_layer(path)
     rooms_path = rooms_layer_path(path)
     _check_payloads(root, path)

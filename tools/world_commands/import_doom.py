@@ -7,16 +7,12 @@ import collections
 import importlib
 from pathlib import Path
 
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from worlds import doom
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
 from worlds.wad import combine_wads, read_wad
-
-WORLD_SUFFIXES = (".usda", ".usdc", ".usd")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -46,19 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.output.suffix not in WORLD_SUFFIXES:
-        raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
     refuse_existing(args.output, args.force)
-    console = Console(stderr=True)
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=True,
-        disable=not console.is_terminal,  # off-terminal, rich would leave a stray blank line
-    ) as progress:
+    with progress_bar() as progress:
         step = progress.add_task(f"reading {args.wad.name}", total=None)
         wad = read_wad(args.wad)
         if args.iwad is not None:

@@ -11,10 +11,9 @@ from pathlib import Path
 from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from worlds import mesh_import
-from worlds.errors import WorldError
 from worlds.mesh_import import Note
 from worlds.model import NO_INDEX
-from worlds.usd_store import FORMATS, save_world
+from worlds.usd_store import save_world
 from worlds.validate import has_errors
 
 DROPS_SHOWN = 3  # notes of each kind of drop listed without --verbose
@@ -52,8 +51,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.output.suffix not in FORMATS:
-        raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
     refuse_existing(args.output, args.force)
     with progress_bar() as progress:
         task = progress.add_task("importing", total=None)

@@ -15,7 +15,7 @@ from worlds import plan_import
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX
 from worlds.staged import check_image_target, staged
-from worlds.usd_store import FORMATS, save_world
+from worlds.usd_store import save_world
 from worlds.validate import has_errors
 
 
@@ -53,8 +53,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.output.suffix not in FORMATS:
-        raise WorldError(str(args.output), "is not a USD file", "name it .usda or .usdc")
     refuse_existing(args.output, args.force)
     preview_path = args.preview or args.output.with_suffix(".preview.png")
     check_image_target(preview_path)
