@@ -10,6 +10,7 @@ they are renamed over the targets only when the block ends without an exception.
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -56,3 +57,22 @@ def staged(*targets: Path) -> Iterator[tuple[Path, ...]]:
     finally:
         for temp in temps:
             temp.unlink(missing_ok=True)
+
+
+@contextmanager
+def staged_together(*targets: Path) -> Iterator[tuple[Path, ...]]:
+    """`staged` for files that name each other (a world's root names its rooms layer), so
+    they must be written, and read back, under their own names: in a hidden folder beside
+    the targets (which share one folder), moved over them in order only when the block ends
+    without an exception."""
+    for target in targets:
+        check_writable_target(target)
+    partial = targets[-1].with_name(f".{targets[-1].name}.{os.getpid()}.partial")
+    partial.mkdir(parents=True, exist_ok=True)
+    try:
+        temps = tuple(partial / t.name for t in targets)
+        yield temps
+        for temp, target in zip(temps, targets, strict=True):
+            os.replace(temp, target)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)

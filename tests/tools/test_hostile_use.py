@@ -267,6 +267,21 @@ def test_damaged_worlds_are_refused_by_what_draws_them_and_still_convert(tmp_pat
     assert not {"r.png", "m.png", "e.glb"} & {p.name for p in tmp_path.iterdir()}
 
 
+def test_a_conversion_that_would_lose_data_replaces_nothing(tmp_path):
+    # Text can carry a NUL in a string (an escape a hand edit may bring in); .usdc cuts it.
+    source = damaged_world(tmp_path / "hand", 'cuvr:name = "w', 'cuvr:name = "w\\x00')
+    target = tmp_path / "w.usdc"
+    assert run("cuvr-world", "convert", OFFICE, target).returncode == 0
+    before = target.read_bytes(), rooms_layer_path(target).read_bytes()
+    result = run("cuvr-world", "convert", source, target, "--force")
+    assert_one_line(result, "cuvr-world convert: ", "w.usdc", "would not read back the same",
+                    "name differ", "nothing was replaced")  # fmt: skip
+    assert (target.read_bytes(), rooms_layer_path(target).read_bytes()) == before
+    fresh = run("cuvr-world", "convert", source, tmp_path / "fresh.usdc")
+    assert_one_line(fresh, "cuvr-world convert: ", "fresh.usdc", "nothing was written")
+    assert not (tmp_path / "fresh.usdc").exists() and leftovers(tmp_path) == []
+
+
 def test_a_renamed_world_names_the_rooms_layer_it_lost_in_one_line(tmp_path):
     original = tmp_path / "office.usda"
     assert run("cuvr-world", "convert", OFFICE, original).returncode == 0

@@ -1,7 +1,8 @@
 """`cuvr-world convert IN OUT`: rewrite a world in another format (.usda <-> .usdc).
 
 The written world is read back and compared column by column, so a conversion that would
-lose anything fails loudly instead.
+lose anything fails loudly instead. It is written and checked in a hidden folder beside the
+output and moved into place only once it passed, so a failed check leaves the old file as it was.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from tools.progress import progress_bar
 from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds.compare import world_differences
 from worlds.errors import WorldError
+from worlds.staged import staged_together
 from worlds.validate import unusable_findings
 
 
@@ -30,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from worlds.usd_store import load_world, save_world
+    from worlds.usd_store import load_world, rooms_layer_path, save_world
 
     if args.source.resolve() == args.output.resolve():
         raise WorldError(str(args.output), "is the source file", "choose another output name")
@@ -40,12 +42,18 @@ def run(args: argparse.Namespace) -> int:
         world = load_world(args.source)
         progress.update(step, advance=1, description=f"writing {args.output.name}")
         broken = unusable_findings(world)  # still converted, to be fixed by hand
-        save_world(world, args.output, geometry=not broken)
-        progress.update(step, advance=1, description="checking")
-        differences = world_differences(world, load_world(args.output))
+        untouched = "nothing was replaced" if args.output.exists() else "nothing was written"
+        with staged_together(rooms_layer_path(args.output), args.output) as (_, partial):
+            save_world(world, partial, geometry=not broken)
+            progress.update(step, advance=1, description="checking")
+            differences = world_differences(world, load_world(partial))
+            if differences:
+                raise WorldError(
+                    str(args.output),
+                    f"would not read back the same: {'; '.join(differences)}",
+                    untouched,
+                )
         progress.update(step, advance=1)
-    if differences:
-        raise WorldError(str(args.output), f"does not read back the same: {differences[0]}")
     size = args.output.stat().st_size
     print(f"{args.output}: {len(world.rooms)} rooms, {len(world.walls)} walls, {size} bytes")
     if broken:
