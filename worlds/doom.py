@@ -89,6 +89,7 @@ from worlds.model import (
     World,
     empty,
 )
+from worlds.staged import staged
 from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
 
 UNITS_PER_METRE = 32.0
@@ -700,8 +701,10 @@ def texture_images(wad: Wad, doom_map: DoomMap) -> Iterator[tuple[str, np.ndarra
 
 
 def write_texture(directory: Path, name: str, image: np.ndarray) -> Path:
+    """`textures/NAME.png` under `directory`, renamed into place whole: a world may already
+    point at that name, and a process killed midway must not leave it a truncated image."""
     path = directory / "textures" / f"{file_stem(name)}.png"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1])):
-        raise WorldError(str(path), "could not be written", "check the directory is writable")
+    with staged(path) as (partial,):
+        if not cv2.imwrite(str(partial), np.ascontiguousarray(image[:, :, ::-1])):
+            raise WorldError(str(path), "could not be written", "check the directory is writable")
     return path

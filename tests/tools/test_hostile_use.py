@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from worlds import samples
 from worlds.usd_store import rooms_layer_path
@@ -94,6 +95,28 @@ def test_interrupted_flythrough_keeps_the_video_that_was_there(tmp_path):
     assert process.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
     assert video.read_bytes() == b"the walk from yesterday"
     assert leftovers(tmp_path) == []
+
+
+def test_interrupted_doom_import_leaves_whole_textures_and_no_world(tmp_path):
+    world = tmp_path / "w.usda"
+    command = [BIN / "cuvr-world", "import-doom", FREEDOOM2, "MAP12", "-o", world]
+    process = subprocess.Popen(list(map(str, command)), stderr=subprocess.PIPE, text=True)
+    textures = tmp_path / "textures"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and process.poll() is None:
+        if textures.is_dir() and any(textures.glob("[!.]*.png")):
+            break
+        time.sleep(0.005)  # MAP12 has 200 textures and 1,661 rooms to save after them
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    assert not world.exists() and not rooms_layer_path(world).exists()
+    assert leftovers(tmp_path) == []
+    left = sorted(textures.iterdir())
+    assert left, "interrupted before any texture was written"
+    for png in left:  # each one whole: Pillow refuses a truncated PNG
+        with Image.open(png) as image:
+            image.load()
 
 
 @pytest.mark.parametrize("size", ["-5", "0", "100000000"])

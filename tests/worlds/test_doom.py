@@ -315,6 +315,7 @@ def test_texture_png_round_trips(tmp_path, wad, imported):
     path = write_texture(tmp_path, name, image)
     assert path == tmp_path / "textures" / f"{name}.png"
     assert (cv2.imread(str(path))[:, :, ::-1] == image).all()
+    assert list(path.parent.iterdir()) == [path]  # written beside, renamed, nothing left over
 
 
 def test_channels_are_sequential_admin_scoped_groups(imported):

@@ -1,4 +1,8 @@
-"""`cuvr-world import-doom WAD MAP -o out.usda`: a Doom-format map as a cuvr world."""
+"""`cuvr-world import-doom WAD MAP -o out.usda`: a Doom-format map as a cuvr world.
+
+Textures are written first, each renamed into place whole, then the world. Interrupted, it
+leaves the textures written so far (whole, and the same a rerun writes) and no world.
+"""
 
 from __future__ import annotations
 
