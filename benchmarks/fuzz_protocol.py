@@ -188,18 +188,21 @@ def edit_ops() -> tuple[scene.Op, ...]:
 
 
 def scene_seeds() -> tuple[list[bytes], list[bytes]]:
-    """(manifests, update bodies) covering every room field and every edit operation."""
-    data = b"room bytes"
+    """(manifests, update bodies) covering every room field, a texture table and every edit
+    operation."""
+    data, mip = b"room bytes", b"texels"
     ref = scene.ChunkRef(scene.chunk_id(data), len(data), scene.ChunkKind.ROOM, "hall", 2)
+    level = scene.ChunkRef(scene.chunk_id(mip), len(mip), scene.ChunkKind.TEXTURE_MIP, "brick", 3)
     rooms = (
         scene.RoomEntry("hall", (0, 0, 4, 4), (1,), scene.ChannelRef("239.255.0.2", 5004),
-                        (ref.id,)),
+                        (0,), (0,)),
         scene.RoomEntry("café", (4, 0, 8.5, 4), (0,), scene.ChannelRef("239.255.0.4", 5010), ()),
     )  # fmt: skip
     manifest = scene.Manifest(
-        "demo", 3, rooms, (scene.SpawnPoint(1, 1, 0, 0.5, 0),), (ref,),
+        "demo", 3, rooms, (scene.SpawnPoint(1, 1, 0, 0.5, 0),), (ref, level),
         scene.public_key_hex(SERVER_KEY.public_key()), scene.ChannelRef("239.255.0.1", 5000),
         (scene.FederationLink(7, 1, "https://far.example/worlds/lobby#hall"),),
+        (scene.TextureEntry("brick", (1,)),),
     )  # fmt: skip
     updates = [scene.SceneUpdate("demo", 4, 4, edit_ops()), scene.SceneUpdate("demo", 5, 5, ())]
     manifests = [scene.encode_manifest(manifest), scene.encode_manifest(

@@ -3,9 +3,8 @@
     .venv/bin/python benchmarks/scene_server.py [--throttle BYTES_PER_S] [--clients N] [--rounds R]
 
 1. Time to the first complete view of Freedoom2 MAP12 from its first spawn, over the same
-   throttled link (`--throttle`: the server paces every stream frame, `world.usdc` and chunk
-   body; it does not pace the manifest, so this client paces the manifest's wire bytes, gzip
-   as the server sends them, through the same token bucket at the same rate):
+   throttled link (`--throttle`: the server paces every body it sends, manifest, stream
+   frame, `world.usdc` and chunk, at that rate; the manifest goes gzipped, as clients take it):
    - progressive: the manifest (nothing streams before it), then the WebSocket stream from
      the manifest's first spawn, until the complete view has arrived, measured two ways (see
      CompleteView): `view`, the frame client.render draws facing the spawn's way (exactly the
@@ -55,7 +54,6 @@ from client.render.renderer import TEXELS_PER_METRE, Renderer, camera_in_room  #
 from protocol import scene  # noqa: E402
 from protocol.edit_batch import encode_batch  # noqa: E402
 from scene_server.schedule import view_angles, visible_rooms  # noqa: E402
-from scene_server.stream import Throttle  # noqa: E402
 from worlds.builder import RoomSpec, build_world, spawn  # noqa: E402
 from worlds.compiled import compile_world  # noqa: E402
 from worlds.usd_store import load_textures, load_world, save_world  # noqa: E402
@@ -64,7 +62,6 @@ FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 TOKEN = "bench-token"
 GET_CONCURRENCY = 32
 GET_SECONDS = 5.0
-PIECE = 64 * 1024  # the server's own pacing step for bodies
 VIEW_WIDTH, VIEW_HEIGHT, VIEW_FOV_DEGREES = 640, 480, 90.0  # the client's window and view
 
 
@@ -169,7 +166,7 @@ class CompleteView:
     def _base(self, rooms: set[int]) -> set[str]:
         ids = {c.id for c in self.manifest.chunks if c.kind == scene.ChunkKind.WORLD}
         for room in rooms:
-            ids.update(c for c in self.manifest.rooms[room].chunks if not self._texture(c))
+            ids.update(c.id for c in self.manifest.room_chunks(room) if not self._texture(c.id))
         return ids
 
     def _texture(self, chunk_id: str) -> bool:
@@ -185,10 +182,9 @@ class CompleteView:
             gap_x = max(xmin - self.spawn.x, self.spawn.x - xmax, 0.0)
             gap_y = max(ymin - self.spawn.y, self.spawn.y - ymax, 0.0)
             finest = needed_level(math.hypot(gap_x, gap_y))
-            for chunk_id in filter(self._texture, self.manifest.rooms[room].chunks):
-                ref = self.refs[chunk_id]
-                if ref.level >= min(finest, coarsest[ref.name]):
-                    ids.add(chunk_id)
+            for ref in self.manifest.room_chunks(room):
+                if self._texture(ref.id) and ref.level >= min(finest, coarsest[ref.name]):
+                    ids.add(ref.id)
         return ids
 
     def view(self) -> set[str]:
@@ -233,18 +229,14 @@ def sampled_levels(compiled, x: float, y: float, yaw: float) -> set[tuple[int, i
     return found
 
 
-async def fetch_manifest(url: str, world: str, rate: float) -> tuple[scene.Manifest, int, int]:
-    """The manifest as a client gets it (gzip), its wire bytes paced at `rate` (0: unpaced);
-    with its wire and raw sizes."""
-    throttle, wire = Throttle(rate), bytearray()
+async def fetch_manifest(url: str, world: str) -> tuple[scene.Manifest, int, int]:
+    """The manifest as a client gets it (gzip), with its wire and raw sizes."""
     headers = {"Accept-Encoding": "gzip"}
     async with (
         aiohttp.ClientSession(auto_decompress=False) as session,
         session.get(f"{url}/worlds/{world}", headers=headers) as reply,
     ):
-        async for piece in reply.content.iter_chunked(PIECE):
-            await throttle.spend(len(piece))
-            wire += piece
+        wire = await reply.read()
         zipped = reply.headers.get("Content-Encoding") == "gzip"
     raw = gzip.decompress(wire) if zipped else bytes(wire)
     return scene.decode_manifest(raw), len(wire), len(raw)
@@ -256,11 +248,11 @@ def spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
 
 
 async def progressive_view(
-    url: str, world: str, rate: float, wanted: dict[str, set[str]]
+    url: str, world: str, wanted: dict[str, set[str]]
 ) -> dict[str, tuple[float, int]]:
     """Per wanted set: when manifest and stream had delivered all of it, and the bytes sent."""
     start = time.perf_counter()
-    manifest, received, _ = await fetch_manifest(url, world, rate)
+    manifest, received, _ = await fetch_manifest(url, world)
     missing = {name: set(ids) for name, ids in wanted.items()}
     complete: dict[str, tuple[float, int]] = {}
     stream = f"{url}/worlds/{world}/stream"
@@ -298,7 +290,7 @@ async def plain_view(url: str, world: str, textures: list[str]) -> tuple[float, 
 def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str, float]:
     process, url = start_server(folder, worlds, "--throttle", str(rate))
     try:
-        manifest, manifest_wire, raw = asyncio.run(fetch_manifest(url, "map12", 0.0))
+        manifest, manifest_wire, raw = asyncio.run(fetch_manifest(url, "map12"))
         urllib.request.urlopen(f"{url}/worlds/map12/world.usdc").read()  # build the file once
         complete = CompleteView(manifest, worlds / "map12.usdc")
         wanted = {"view": complete.view(), "panorama": complete.panorama()}
@@ -306,7 +298,7 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
                     if c.kind == scene.ChunkKind.TEXTURE_MIP and c.level == 0]  # fmt: skip
         streams, plain = [], []
         for _ in range(rounds):
-            streams.append(asyncio.run(progressive_view(url, "map12", rate, wanted)))
+            streams.append(asyncio.run(progressive_view(url, "map12", wanted)))
             plain.append(asyncio.run(plain_view(url, "map12", textures)))
     finally:
         stop(process)

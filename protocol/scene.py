@@ -44,7 +44,8 @@ MAX_URL_BYTES = 2048
 FRAGMENT_PAYLOAD = 1200
 MAX_FRAGMENTS = math.ceil(MAX_UPDATE_BYTES / FRAGMENT_PAYLOAD)
 SIGNATURE_BYTES = 64
-MANIFEST_FORMAT = 1
+MANIFEST_FORMAT = 2
+MAX_LEVELS = 16  # mip levels 0..15
 
 _CHUNK_ID = re.compile(r"[0-9a-f]{64}")
 _WORLD_ID = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
@@ -175,15 +176,28 @@ class RoomEntry:
     bbox: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax in metres
     portals: tuple[int, ...]  # indices of the rooms this one opens into
     channel: ChannelRef
-    chunks: tuple[str, ...]  # ids of the chunks needed to show this room
+    # Indices, not ids: a room names its chunks by place in Manifest.chunks and its textures by
+    # place in Manifest.textures, so a big world's manifest does not repeat 64-digit ids
+    # (Freedoom MAP12's 1,661 rooms name 44k chunks: 3.2 MB of ids, 0.54 MB gzipped).
+    chunks: tuple[int, ...]  # its geometry and exhibits
+    textures: tuple[int, ...] = ()  # the textures its surfaces show
 
     def __post_init__(self) -> None:
         _check_string("scene.room.name", self.name)
         xmin, ymin, xmax, ymax = (_check_finite("scene.room.bbox", v) for v in self.bbox)
         if xmin > xmax or ymin > ymax:
             raise ProtocolError("scene.room.bbox", f"{self.bbox} has min above max")
-        for chunk in self.chunks:
-            check_chunk_id(chunk, "scene.room.chunks")
+
+
+@dataclass(frozen=True)
+class TextureEntry:
+    name: str
+    levels: tuple[int, ...]  # indices into Manifest.chunks of its mip levels, coarse to fine
+
+    def __post_init__(self) -> None:
+        _check_string("scene.texture.name", self.name)
+        if len(self.levels) > MAX_LEVELS:
+            raise ProtocolError("scene.texture.levels", f"more than {MAX_LEVELS} mip levels")
 
 
 @dataclass(frozen=True)
@@ -224,27 +238,45 @@ class Manifest:
     server_key: str  # Ed25519 public key, raw 32 bytes as hex
     update_group: ChannelRef
     links: tuple[FederationLink, ...] = ()
+    textures: tuple[TextureEntry, ...] = ()
 
     def __post_init__(self) -> None:
         check_world_id(self.world)
         _check_range("scene.manifest.version", self.version, 0, 2**63 - 1)
         public_key_from_hex(self.server_key)
-        known = {chunk.id for chunk in self.chunks}
-        if len(known) != len(self.chunks):
+        if len({chunk.id for chunk in self.chunks}) != len(self.chunks):
             raise ProtocolError("scene.manifest.chunks", "a chunk id is listed twice")
+        last_chunk, last_room = len(self.chunks) - 1, len(self.rooms) - 1
         for index, room in enumerate(self.rooms):
-            if not known.issuperset(room.chunks):
-                raise ProtocolError(
-                    f"scene.manifest.rooms[{index}]", "lists a chunk not in the manifest"
-                )
+            where = f"scene.manifest.rooms[{index}]"
+            for chunk in room.chunks:
+                _check_range(f"{where}.chunks", chunk, 0, last_chunk)
+            for texture in room.textures:
+                _check_range(f"{where}.textures", texture, 0, len(self.textures) - 1)
             for portal in room.portals:
-                _check_range(
-                    f"scene.manifest.rooms[{index}].portals", portal, 0, len(self.rooms) - 1
-                )
+                _check_range(f"{where}.portals", portal, 0, last_room)
+        for index, texture in enumerate(self.textures):
+            for chunk in texture.levels:
+                _check_range(f"scene.manifest.textures[{index}].levels", chunk, 0, last_chunk)
+                if self.chunks[chunk].kind != ChunkKind.TEXTURE_MIP:
+                    raise ProtocolError(
+                        f"scene.manifest.textures[{index}]", "names a chunk that is no mip level"
+                    )
         for spawn in self.spawns:
-            _check_range("scene.manifest.spawns.room", spawn.room, 0, len(self.rooms) - 1)
+            _check_range("scene.manifest.spawns.room", spawn.room, 0, last_room)
         for link in self.links:
-            _check_range("scene.manifest.links.room", link.room, 0, len(self.rooms) - 1)
+            _check_range("scene.manifest.links.room", link.room, 0, last_room)
+
+    def room_chunks(self, room: int) -> tuple[ChunkRef, ...]:
+        """Everything that shows `room`: its geometry and exhibits, then every mip level of
+        every texture it shows, coarse to fine."""
+        entry = self.rooms[room]
+        levels = (c for t in entry.textures for c in self.textures[t].levels)
+        return tuple(self.chunks[c] for c in (*entry.chunks, *levels))
+
+    def room_geometry(self, room: int) -> ChunkRef | None:
+        kinds = (self.chunks[c] for c in self.rooms[room].chunks)
+        return next((c for c in kinds if c.kind == ChunkKind.ROOM), None)
 
 
 def _channel_json(channel: ChannelRef) -> dict[str, Any]:
@@ -270,9 +302,11 @@ def manifest_json(manifest: Manifest) -> dict[str, Any]:
                 "portals": list(room.portals),
                 "channel": _channel_json(room.channel),
                 "chunks": list(room.chunks),
+                "textures": list(room.textures),
             }
             for room in manifest.rooms
         ],
+        "textures": [{"name": t.name, "levels": list(t.levels)} for t in manifest.textures],
         "spawns": [dataclasses.asdict(spawn) for spawn in manifest.spawns],
         "chunks": [_chunk_json(chunk) for chunk in manifest.chunks],
         "server_key": manifest.server_key,
@@ -343,7 +377,7 @@ def _channel_from(where: str, value: object) -> ChannelRef:
 
 def _room_from(value: object) -> RoomEntry:
     where = "scene.manifest.rooms"
-    room = _object(where, value, ("name", "bbox", "portals", "channel", "chunks"))
+    room = _object(where, value, ("name", "bbox", "portals", "channel", "chunks", "textures"))
     bbox = tuple(_array(f"{where}.bbox", room["bbox"], 4))
     if len(bbox) != 4:
         raise ProtocolError(f"{where}.bbox", "expected [xmin, ymin, xmax, ymax]")
@@ -353,7 +387,15 @@ def _room_from(value: object) -> RoomEntry:
         tuple(_array(f"{where}.portals", room["portals"], 65536)),
         _channel_from(f"{where}.channel", room["channel"]),
         tuple(_array(f"{where}.chunks", room["chunks"], MAX_HAVE)),
+        tuple(_array(f"{where}.textures", room["textures"], 65536)),
     )
+
+
+def _texture_from(value: object) -> TextureEntry:
+    where = "scene.manifest.textures"
+    texture = _object(where, value, ("name", "levels"))
+    levels = tuple(_array(f"{where}.levels", texture["levels"], MAX_LEVELS))
+    return _built(where, lambda: TextureEntry(texture["name"], levels))
 
 
 def _spawn_from(value: object) -> SpawnPoint:
@@ -376,7 +418,7 @@ def _link_from(value: object) -> FederationLink:
 def decode_manifest(data: bytes) -> Manifest:
     where = "scene.manifest"
     keys = ("format", "world", "version", "rooms", "spawns", "chunks", "server_key",
-            "update_group", "links")  # fmt: skip
+            "update_group", "links", "textures")  # fmt: skip
     manifest = _object(where, _load_json(data, where, MAX_MANIFEST_BYTES), keys)
     _check_range(f"{where}.format", manifest["format"], MANIFEST_FORMAT, MANIFEST_FORMAT)
     if not isinstance(manifest["server_key"], str):
@@ -390,6 +432,7 @@ def decode_manifest(data: bytes) -> Manifest:
         manifest["server_key"],
         _channel_from(f"{where}.update_group", manifest["update_group"]),
         tuple(_link_from(k) for k in _array(f"{where}.links", manifest["links"], 65536)),
+        tuple(_texture_from(t) for t in _array(f"{where}.textures", manifest["textures"], 65536)),
     )
 
 

@@ -22,7 +22,7 @@ from protocol.errors import ProtocolError
 from scene_server.config import Limits
 from scene_server.edits import EditError
 from scene_server.hosting import HostedWorld
-from scene_server.manifest import federation_links, manifest
+from scene_server.manifest import encoded_manifest, federation_links, manifest
 from scene_server.server import EditRejected, SceneServer
 from scene_server.stream import RateBucket, StreamSession, Throttle
 from scene_server.telemetry import log
@@ -32,6 +32,7 @@ SAP_TASK = web.AppKey("sap", asyncio.Task)
 CHUNK_ID = re.compile(r"[0-9a-f]{64}")
 EDITING_ROLES = ("editor", "owner")
 MAX_TRACKED_PEERS = 10_000
+PACING_PIECE = 64 * 1024  # bytes per throttled write of a paced body
 REJECTION_STATUS = {400: web.HTTPBadRequest, 409: web.HTTPConflict,
                     422: web.HTTPUnprocessableEntity}  # fmt: skip
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
@@ -171,12 +172,28 @@ async def list_worlds(request: web.Request) -> web.Response:
     return web.json_response({"worlds": worlds})
 
 
-async def get_manifest(request: web.Request) -> web.Response:
-    response = web.json_response(_manifest(request, _hosted(request)))
-    # Nothing streams before the manifest has arrived, and a big world's is mostly repeated
-    # chunk ids (Freedoom MAP12: 3.7 MB, gzip 0.7 MB): on a slow link that is the whole wait.
-    response.enable_compression()
-    return response
+async def get_manifest(request: web.Request) -> web.StreamResponse:
+    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    # Nothing streams before the manifest has arrived, so on a slow link every byte of it
+    # delays the first view: send it gzipped (about a quarter the size) to whoever takes that.
+    coding = "gzip" if _accepts_gzip(request) else "identity"
+    body = encoded_manifest(hosted, server.allocator, server.public_key_hex, coding)
+    headers = {"Content-Type": "application/json", "Vary": "Accept-Encoding"}
+    if coding == "gzip":
+        headers["Content-Encoding"] = "gzip"
+    return await _send_paced(request, body, headers)
+
+
+def _accepts_gzip(request: web.Request) -> bool:
+    for offer in request.headers.get("Accept-Encoding", "").split(","):
+        coding, _, parameters = offer.partition(";")
+        if coding.strip().lower() == "gzip":
+            quality = parameters.strip().removeprefix("q=") or "1"
+            try:
+                return float(quality) > 0  # "gzip;q=0" refuses it
+            except ValueError:
+                return False
+    return False
 
 
 async def links(request: web.Request) -> web.Response:
@@ -205,12 +222,17 @@ async def get_chunk(request: web.Request) -> web.Response:
 async def download_world(request: web.Request) -> web.StreamResponse:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
     data = await server.usdc(hosted)
-    response = web.StreamResponse(headers={"Content-Type": "application/octet-stream",
-                                           "Content-Length": str(len(data))})  # fmt: skip
+    return await _send_paced(request, data, {"Content-Type": "application/octet-stream"})
+
+
+async def _send_paced(request: web.Request, data: bytes, headers: dict) -> web.StreamResponse:
+    """A body sent in pieces at the server's throttle (unlimited unless configured)."""
+    server = request.app[SERVER_KEY]
+    response = web.StreamResponse(headers={**headers, "Content-Length": str(len(data))})
     await response.prepare(request)
     throttle = Throttle(server.config.throttle_bytes_per_second)
-    for start in range(0, len(data), 64 * 1024):
-        piece = data[start : start + 64 * 1024]
+    for start in range(0, len(data), PACING_PIECE):
+        piece = data[start : start + PACING_PIECE]
         await throttle.spend(len(piece))
         await response.write(piece)
     server.metrics.bytes_sent += len(data)

@@ -20,8 +20,9 @@ from worlds.model import World
 
 @dataclass(frozen=True, eq=False)
 class WorldState:
-    """One version of a world. The caches hold what streams derive from it (chunk orders by
-    pose, as futures, and encoded chunk frames), so they go when the version does."""
+    """One version of a world. The caches hold what clients derive from it (chunk orders by
+    pose, as futures, encoded chunk frames, and the encoded manifest by content coding), so
+    they go when the version does."""
 
     world: World
     compiled: CompiledWorld
@@ -29,6 +30,7 @@ class WorldState:
     version: int
     orders: dict[object, asyncio.Future] = field(default_factory=dict, repr=False)
     frames: dict[str, bytes] = field(default_factory=dict, repr=False)
+    manifests: dict[str, bytes] = field(default_factory=dict, repr=False)
 
 
 def build_state(world: World, images: Mapping[str, np.ndarray], version: int) -> WorldState:

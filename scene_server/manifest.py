@@ -1,12 +1,15 @@
 """A world's manifest (`protocol.scene.Manifest`): what a client needs before its first chunk.
 
 Version; per room its bounding box, the rooms its portals open into, the channel in force (the
-allocation, which may differ from what the world file requested) and the chunks that show it;
-spawn points; every chunk with id, size and kind; the update group; the server's public key;
-the federation links (LINK walls and the URLs they lead to).
+allocation, which may differ from what the world file requested), its geometry and exhibit
+chunks and the textures it shows; per texture its mip level chunks; spawn points; every chunk
+with id, size and kind; the update group; the server's public key; the federation links (LINK
+walls and the URLs they lead to).
 """
 
 from __future__ import annotations
+
+import gzip
 
 import numpy as np
 
@@ -21,16 +24,37 @@ def manifest(hosted: HostedWorld, allocator: Allocator, server_key: str) -> scen
     state = hosted.state
     world, packed = state.world, state.packed
     update = allocator.update_channel(hosted.id)
+    index = {chunk_id: i for i, chunk_id in enumerate(packed.chunks)}
     return scene.Manifest(
         world=hosted.id,
         version=state.version,
-        rooms=tuple(_room(hosted, allocator, room) for room in range(len(world.rooms))),
+        rooms=tuple(_room(hosted, allocator, room, index) for room in range(len(world.rooms))),
         spawns=_spawns(hosted),
         chunks=tuple(chunk_ref(world, c) for c in packed.chunks.values()),
         server_key=server_key,
         update_group=scene.ChannelRef(update.group, update.port),
         links=federation_links(world),
+        textures=tuple(
+            scene.TextureEntry(texture.name, tuple(index[c] for c in levels))
+            for texture, levels in zip(world.textures, packed.texture_levels, strict=True)
+        ),
     )
+
+
+def encoded_manifest(
+    hosted: HostedWorld, allocator: Allocator, server_key: str, coding: str
+) -> bytes:
+    """The manifest's bytes in `coding` ("identity" or "gzip"), built once per version: a
+    thousand clients joining must not each cost the server a big world's encode and gzip."""
+    cache = hosted.state.manifests
+    if coding not in cache:
+        plain = cache.get("identity") or scene.encode_manifest(
+            manifest(hosted, allocator, server_key)
+        )
+        cache["identity"] = plain
+        if coding == "gzip":
+            cache["gzip"] = gzip.compress(plain, compresslevel=6, mtime=0)
+    return cache[coding]
 
 
 def chunk_ref(world: World, chunk: Chunk) -> scene.ChunkRef:
@@ -44,13 +68,14 @@ def chunk_ref(world: World, chunk: Chunk) -> scene.ChunkRef:
     return scene.ChunkRef(chunk.id, chunk.size, kind, name, max(chunk.level, 0))
 
 
-def _room(hosted: HostedWorld, allocator: Allocator, room: int) -> scene.RoomEntry:
+def _room(
+    hosted: HostedWorld, allocator: Allocator, room: int, index: dict[str, int]
+) -> scene.RoomEntry:
     state = hosted.state
     world, compiled, packed = state.world, state.compiled, state.packed
     neighbours, _ = compiled.neighbours(room)
     channel = allocator.room_channel(hosted.id, world, room)
-    chunks = [packed.rooms[room], *packed.exhibits[room]]
-    chunks += [c for texture in packed.room_textures[room] for c in packed.texture_levels[texture]]
+    chunks = dict.fromkeys(index[c] for c in (packed.rooms[room], *packed.exhibits[room]))
     bounds = compiled.room_bounds[room]
     bbox = tuple(float(v) for v in bounds) if np.isfinite(bounds).all() else (0.0,) * 4
     return scene.RoomEntry(
@@ -58,7 +83,8 @@ def _room(hosted: HostedWorld, allocator: Allocator, room: int) -> scene.RoomEnt
         bbox,
         tuple(sorted(set(neighbours.tolist()))),
         scene.ChannelRef(channel.group, channel.port),
-        tuple(dict.fromkeys(chunks)),
+        tuple(chunks),
+        packed.room_textures[room],
     )
 
 

@@ -313,11 +313,6 @@ class SceneLink:
                 self.shared.repairs += 1
 
 
-def _room_chunk(manifest: scene.Manifest, room: int) -> str | None:
-    kinds = {c.id: c.kind for c in manifest.chunks}
-    return next((c for c in manifest.rooms[room].chunks if kinds[c] == scene.ChunkKind.ROOM), None)
-
-
 def _best_textures(manifest: scene.Manifest, chunks: dict[str, bytes]) -> dict[str, np.ndarray]:
     """Per texture, the finest mip level that has arrived."""
     best: dict[str, tuple[int, str]] = {}
@@ -339,11 +334,12 @@ def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Asse
         return None
     present, room_data, wall_rows = set(), [], []
     for room in range(len(manifest.rooms)):
-        chunk = _room_chunk(manifest, room)
-        if chunk is not None and chunk in chunks:
+        geometry = manifest.room_geometry(room)
+        if geometry is not None and geometry.id in chunks:
+            data = chunks[geometry.id]
             present.add(room)
-            room_data.append(chunks[chunk])
-            wall_rows.append(decode_container(chunks[chunk], f"room chunk {room}")[1]["wall_index"])
+            room_data.append(data)
+            wall_rows.append(decode_container(data, f"room chunk {room}")[1]["wall_index"])
     if not present:
         return None
     exhibit_kind = scene.ChunkKind.EXHIBIT

@@ -95,19 +95,23 @@ def manifests(draw: st.DrawFn) -> scene.Manifest:
                        draw(names), draw(st.integers(0, 15)))
         for p in payloads
     )  # fmt: skip
+    mips = [i for i, c in enumerate(chunks) if c.kind == scene.ChunkKind.TEXTURE_MIP]
+    textures = tuple(
+        scene.TextureEntry(draw(names), tuple(draw(st.lists(st.sampled_from(mips), max_size=3))))
+        for _ in range(draw(st.integers(0, 3) if mips else st.just(0)))
+    )
     count = draw(st.integers(1, 4))
     rooms = []
     for _ in range(count):
         x, y = draw(finite), draw(finite)
         bbox = (min(x, y), min(x, y), max(x, y), max(x, y))
         portals = tuple(draw(st.lists(st.integers(0, count - 1), max_size=3)))
-        mine = (
-            tuple(draw(st.lists(st.sampled_from([c.id for c in chunks]), max_size=3)))
-            if chunks
-            else ()
+        mine = tuple(draw(st.lists(st.integers(0, len(chunks) - 1), max_size=3))) if chunks else ()
+        seen = (
+            tuple(draw(st.lists(st.integers(0, len(textures) - 1), max_size=3))) if textures else ()
         )
         channel = scene.ChannelRef(draw(groups), draw(even_ports))
-        rooms.append(scene.RoomEntry(draw(names), bbox, portals, channel, mine))
+        rooms.append(scene.RoomEntry(draw(names), bbox, portals, channel, mine, seen))
     spawns = tuple(
         scene.SpawnPoint(
             draw(finite), draw(finite), draw(finite), draw(finite), draw(st.integers(0, count - 1))
@@ -122,6 +126,7 @@ def manifests(draw: st.DrawFn) -> scene.Manifest:
     return scene.Manifest(
         draw(world_ids), draw(st.integers(0, 2**63 - 1)), tuple(rooms), spawns, chunks,
         scene.public_key_hex(PUBLIC), scene.ChannelRef(draw(groups), draw(even_ports)), links,
+        textures,
     )  # fmt: skip
 
 
@@ -130,19 +135,36 @@ def test_manifest_round_trips(manifest: scene.Manifest) -> None:
     assert scene.decode_manifest(scene.encode_manifest(manifest)) == manifest
 
 
-def sample_manifest_json() -> dict:
-    data = b"room bytes"
-    ref = scene.ChunkRef(scene.chunk_id(data), len(data), scene.ChunkKind.ROOM, "hall")
+def sample_manifest() -> scene.Manifest:
+    room_data, mips = b"room bytes", (b"2x2 texels", b"1x1")
+    geometry = scene.ChunkRef(scene.chunk_id(room_data), len(room_data), scene.ChunkKind.ROOM,
+                              "hall")  # fmt: skip
+    levels = tuple(
+        scene.ChunkRef(scene.chunk_id(m), len(m), scene.ChunkKind.TEXTURE_MIP, "brick", level)
+        for level, m in enumerate(mips)
+    )
     room = scene.RoomEntry(
-        "hall", (0, 0, 4, 4), (0,), scene.ChannelRef("239.255.0.2", 5004), (ref.id,)
+        "hall", (0, 0, 4, 4), (0,), scene.ChannelRef("239.255.0.2", 5004), (0,), (0,)
     )
     spawn = scene.SpawnPoint(1, 1, 0, 0, 0)
     update_group = scene.ChannelRef("239.255.0.1", 5000)
     link = scene.FederationLink(3, 0, "https://far.example/worlds/lobby#hall")
-    manifest = scene.Manifest(
-        "demo", 1, (room,), (spawn,), (ref,), VECTORS["public_key"], update_group, (link,)
-    )
-    return json.loads(scene.encode_manifest(manifest))
+    return scene.Manifest(
+        "demo", 1, (room,), (spawn,), (geometry, *levels), VECTORS["public_key"], update_group,
+        (link,), (scene.TextureEntry("brick", (2, 1)),),
+    )  # fmt: skip
+
+
+def sample_manifest_json() -> dict:
+    return json.loads(scene.encode_manifest(sample_manifest()))
+
+
+def test_a_room_names_its_chunks_and_its_textures_levels_by_index() -> None:
+    manifest = sample_manifest()
+    geometry, fine, coarse = manifest.chunks
+    assert manifest.room_geometry(0) == geometry
+    assert manifest.room_chunks(0) == (geometry, coarse, fine)
+    assert sample_manifest_json()["rooms"][0]["chunks"] == [0]
 
 
 @pytest.mark.parametrize(
@@ -150,11 +172,21 @@ def sample_manifest_json() -> dict:
     [
         (lambda m: m.update(extra=1), "unknown keys"),
         (lambda m: m.pop("spawns"), "missing keys"),
-        (lambda m: m.update(format=2), "format"),
+        (lambda m: m.update(format=1), "format"),
         (lambda m: m.update(world="../up"), "world"),
         (lambda m: m.update(version=True), "version"),
         (lambda m: m["rooms"][0].update(portals=[5]), "portals"),
-        (lambda m: m["rooms"][0].update(chunks=["f" * 64]), "not in the manifest"),
+        (lambda m: m["rooms"][0].update(chunks=[3]), "rooms\\[0\\].chunks"),
+        (lambda m: m["rooms"][0].update(chunks=["f" * 64]), "rooms\\[0\\].chunks"),
+        (lambda m: m["rooms"][0].update(textures=[1]), "rooms\\[0\\].textures"),
+        (lambda m: m["rooms"][0].update(chunks=[True]), "rooms\\[0\\].chunks"),
+        (lambda m: m["rooms"][0].pop("textures"), "missing keys"),
+        (lambda m: m["textures"][0].update(levels=[0]), "no mip level"),
+        (lambda m: m["textures"][0].update(levels=[7]), "textures\\[0\\].levels"),
+        (lambda m: m["textures"][0].update(levels=[1] * 17), "at most 16"),
+        (lambda m: m["textures"][0].update(name=5), "texture"),
+        (lambda m: m["textures"][0].update(extra=1), "unknown keys"),
+        (lambda m: m.pop("textures"), "missing keys"),
         (lambda m: m["rooms"][0]["channel"].update(group="10.0.0.1"), "multicast"),
         (lambda m: m["rooms"][0]["channel"].update(port=5005), "odd"),
         (lambda m: m["chunks"][0].update(kind="script"), "kind"),

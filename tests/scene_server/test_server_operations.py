@@ -101,7 +101,9 @@ def test_metrics_count_what_the_clients_received(gallery_dir, server_process):
     assert start[("cuvr_chunks_served_total", "")] == 0 == start[("cuvr_edits_total", "")]
     assert during[("cuvr_clients", "")] == 1 and end[("cuvr_clients", "")] == 0
     assert end[("cuvr_chunks_served_total", "")] == 1 + len(frames) == 1 + len(manifest.chunks)
-    assert end[("cuvr_bytes_sent_total", "")] == got + sum(len(f) for f in frames)
+    sent = end[("cuvr_bytes_sent_total", "")] - start[("cuvr_bytes_sent_total", "")]
+    assert sent == got + sum(len(f) for f in frames)
+    assert start[("cuvr_bytes_sent_total", "")] > 0  # the manifest counts too
     assert end[("cuvr_edits_total", "")] == 1
     assert end[("cuvr_rejections_total", "401")] == 1
     assert start[("cuvr_world_version", "gallery")] == 0
@@ -154,7 +156,7 @@ def test_a_link_wall_leads_to_a_world_on_another_server(server_process, tmp_path
             async with session.get(f"{server.url}/worlds/lobby/links") as reply:
                 links = (await reply.json())["links"]
             meta = next(c for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD)
-            rooms = [manifest.rooms[r].chunks[0] for r in range(len(manifest.rooms))]
+            rooms = [manifest.room_geometry(r).id for r in range(len(manifest.rooms))]
             parts = []
             for chunk in (meta.id, *rooms):
                 async with session.get(f"{server.url}/chunks/{chunk}") as reply:
@@ -351,7 +353,7 @@ async def _world_from_chunks(session, url: str, manifest: scene.Manifest):
 
     meta = next(c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD)
     exhibits = [c.id for c in manifest.chunks if c.kind == scene.ChunkKind.EXHIBIT]
-    rooms = [await get(room.chunks[0]) for room in manifest.rooms]
+    rooms = [await get(manifest.room_geometry(r).id) for r in range(len(manifest.rooms))]
     return assemble_world(await get(meta), rooms, [await get(c) for c in exhibits])
 
 

@@ -227,6 +227,25 @@ def test_manifest_is_gzipped_for_clients_that_accept_it(gallery_dir, server_proc
     assert gzip.decompress(zipped) == plain
     assert len(zipped) < len(plain)
     assert scene.decode_manifest(plain).world == "gallery"
+    assert run(fetch("br, GZIP;q=0.5"))[0] == "gzip"
+    assert run(fetch("gzip;q=0, br")) == ("", plain)  # refused by weight: sent plain
+
+
+def test_the_throttle_paces_the_manifest(gallery_dir, server_process):
+    """A throttled server (a slow link, for benchmarks) sends the manifest at its rate too."""
+    rate = 2000.0
+    server = server_process(gallery_dir, *_mcast_range(), "--throttle", str(rate))
+
+    async def timed() -> tuple[float, int]:
+        async with aiohttp.ClientSession(auto_decompress=False) as session:
+            start = time.monotonic()
+            async with session.get(f"{server.url}/worlds/gallery") as reply:
+                body = await reply.read()
+            return time.monotonic() - start, len(body)
+
+    elapsed, size = run(timed())
+    assert size > rate / 2  # big enough for pacing to show
+    assert elapsed >= (size - rate / 10) / rate * 0.9  # the bucket holds a tenth of a second
 
 
 def _receiver(group: str, port: int):
@@ -315,7 +334,8 @@ def test_unauthorised_and_invalid_edits_are_refused_whole(gallery_dir, server_pr
     assert manifest.version == 0
     source = load_world(gallery_dir / "gallery.usda")
     room = next(c for c in manifest.chunks if c.kind == scene.ChunkKind.ROOM and c.name == "east")
-    assert room.id in {r.chunks[0] for r in manifest.rooms}  # east untouched by the refused op
+    east = [r.name for r in manifest.rooms].index("east")
+    assert room == manifest.room_geometry(east)  # east untouched by the refused op
     assert float(source.rooms["ceiling"][1]) == 3.0
 
 
@@ -353,7 +373,7 @@ def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_pr
             manifest = await _manifest(session, restarted.url, "gallery")
             async with session.get(f"{restarted.url}/worlds/gallery/updates?since=0") as reply:
                 journal = await reply.json()
-            hub = manifest.rooms[0].chunks[0]
+            hub = manifest.room_geometry(0).id
             async with session.get(f"{restarted.url}/chunks/{hub}") as reply:
                 hub_chunk = await reply.read()
         return manifest, journal, hub_chunk
