@@ -27,9 +27,18 @@ class AllocationPolicy:
     room_port: int = DEFAULT_ROOM_PORT
     update_port: int = DEFAULT_UPDATE_PORT
 
+    @property
+    def capacity(self) -> int:
+        """How many groups the range hands out: all its addresses but network and broadcast."""
+        return max(self.network.num_addresses - 2, 0)
+
+    def holds(self, group: str) -> bool:
+        address = ipaddress.IPv4Address(group)
+        return self.network.network_address < address < self.network.broadcast_address
+
 
 class AllocationError(Exception):
-    """The configured range has no free group left."""
+    """The configured range has no free group left, or too few for the worlds served."""
 
 
 def channel_key(world: World, room: int) -> str:
@@ -39,6 +48,30 @@ def channel_key(world: World, room: int) -> str:
         return f"room:{world.room_names[room]}"
     channel = world.channels[index]
     return f"channel:{channel.group}:{channel.port}"
+
+
+def channel_keys(world: World) -> tuple[str, ...]:
+    """The world's distinct room allocation keys, in room order: one group each."""
+    return tuple(dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms))))
+
+
+def check_capacity(policy: AllocationPolicy, worlds: Iterable[tuple[str, World]]) -> None:
+    """Refuse, before anything is allocated, worlds that need more groups (one per distinct
+    room channel, plus an update group each) than the range holds: else the server runs out
+    partway, or serves groups a wider range gave out before a restart."""
+    needed = 0
+    for world_id, world in worlds:
+        own = 1 + len(channel_keys(world))
+        needed += own
+        if needed > policy.capacity:
+            others = needed - own
+            before = f" besides the {others} the worlds before it take" if others else ""
+            raise AllocationError(
+                f"world {world_id!r} has {len(world.rooms)} rooms on {own - 1} channels, which "
+                f"need {own} multicast groups with its update group{before}, but the range "
+                f"{policy.network} holds {policy.capacity} "
+                "(give a wider --mcast-range, or network in the file)"
+            )
 
 
 def requested(key: str) -> Channel | None:
@@ -77,10 +110,7 @@ class Allocator:
         missing = [
             (world_id, key, requested(key))
             for world_id, world in worlds
-            for key in (
-                UPDATES_KEY,
-                *dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms))),
-            )
+            for key in (UPDATES_KEY, *channel_keys(world))
             if (world_id, key) not in self._by_key
         ]
         fresh = []
@@ -96,8 +126,7 @@ class Allocator:
     def _grantable(self, request: Channel) -> bool:
         if not request.is_valid():
             return False
-        inside = ipaddress.IPv4Address(request.group) in self.policy.network
-        return inside and request.group not in self._taken
+        return self.policy.holds(request.group) and request.group not in self._taken
 
     def _free_group(self) -> str:
         last = int(self.policy.network.broadcast_address)

@@ -19,7 +19,7 @@ from protocol.edit_batch import decode_batch
 from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
 from protocol.sdp import RoomSession, room_sdp
-from scene_server.allocation import AllocationPolicy, Allocator
+from scene_server.allocation import AllocationPolicy, Allocator, check_capacity
 from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
@@ -106,9 +106,9 @@ class SceneServer:
                 log("world skipped", world=hosted.id, path=str(path), reason="duplicate id")
                 continue
             loaded[hosted.id] = hosted
-        self._save_allocations(
-            self.allocator.allocate_worlds((h.id, h.state.world) for h in loaded.values())
-        )
+        worlds = [(h.id, h.state.world) for h in loaded.values()]
+        check_capacity(self.allocator.policy, worlds)
+        self._save_allocations(self.allocator.allocate_worlds(worlds))
         for hosted in loaded.values():
             self.host(hosted)
 

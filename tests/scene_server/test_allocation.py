@@ -3,7 +3,11 @@ shared channels stay shared, and the table survives a restart through SQLite."""
 
 import ipaddress
 
-from scene_server.allocation import AllocationPolicy, Allocator
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from scene_server.allocation import AllocationError, AllocationPolicy, Allocator, check_capacity
 from scene_server.store import StateStore
 from worlds.builder import RoomSpec, build_world
 from worlds.model import Channel
@@ -66,3 +70,31 @@ def test_a_narrow_range_is_respected():
     allocator.allocate_world("a", world)
     for channel in _channels(allocator, "a", world):
         assert ipaddress.IPv4Address(channel.group) in network
+
+
+# Rooms asking for a group of 239.255.42.0/28 (network and broadcast addresses of the narrower
+# ranges among them), or for none.
+requests = st.lists(
+    st.none() | st.integers(0, 15).map(lambda k: Channel(f"239.255.42.{k}", 50000)),
+    min_size=1,
+    max_size=8,
+)
+
+
+@given(st.integers(28, 32), st.lists(requests, min_size=1, max_size=3))
+def test_the_capacity_check_refuses_exactly_what_allocation_cannot_serve(prefix, worlds):
+    policy = AllocationPolicy(network=ipaddress.IPv4Network(f"239.255.42.0/{prefix}"))
+    hosted = [(f"w{i}", _world(f"w{i}", channels)) for i, channels in enumerate(worlds)]
+    allocator = Allocator(policy)
+    try:
+        check_capacity(policy, hosted)
+    except AllocationError:
+        with pytest.raises(AllocationError):
+            allocator.allocate_worlds(hosted)
+        return
+    allocator.allocate_worlds(hosted)
+    network = policy.network
+    for world_id, world in hosted:
+        for channel in (*_channels(allocator, world_id, world), allocator.update_channel(world_id)):
+            address = ipaddress.IPv4Address(channel.group)
+            assert network.network_address < address < network.broadcast_address

@@ -11,6 +11,7 @@ import urllib.request
 import numpy as np
 
 from tests.scene_server.conftest import REPO, free_port, gallery_world, launch
+from worlds.model import NO_INDEX
 from worlds.usd_store import save_world
 
 
@@ -126,3 +127,21 @@ def test_a_damaged_world_is_skipped_not_a_crash(gallery_dir, server_process):
     events = [json.loads(line) for line in server.log.read_text().splitlines()]
     (skipped,) = [e for e in events if e["event"] == "world skipped"]
     assert "damaged.usda: is damaged" in skipped["reason"] and "nan" in skipped["reason"]
+
+
+def test_a_multicast_range_too_narrow_for_the_rooms_is_one_line(gallery_dir, server_process):
+    world = gallery_world()
+    used = {int(c) for c in world.rooms["channel"] if c != NO_INDEX}
+    channels = len({(world.channels[c].group, world.channels[c].port) for c in used})
+    needed = channels + 1  # and the world's update group
+    narrow = "239.255.1.0/29"  # 6 groups: the 8 addresses but network and broadcast
+    assert needed > 6, "the gallery no longer needs more than a /29 holds"
+    state = gallery_dir.parent / "state.sqlite"
+    flags = ("--worlds", gallery_dir, "--state", state, "--listen", "127.0.0.1:0")
+    words = ("'gallery'", f"{len(world.rooms)} rooms on {channels} channels",
+             f"need {needed} multicast groups", f"{narrow} holds 6", "--mcast-range")  # fmt: skip
+    assert_one_line(start(*flags, "--mcast-range", narrow), *words)
+    # Served once from a wide range, the allocations it made must not let a restart serve
+    # groups outside the narrow one.
+    server_process(gallery_dir, "--mcast-range", "239.255.1.0/24", state=state).kill(signal.SIGTERM)
+    assert_one_line(start(*flags, "--mcast-range", narrow), *words)
