@@ -41,7 +41,6 @@ class TokenGrant:
 class Limits:
     max_body_bytes: int = 256 * 1024
     max_upload_bytes: int = 64 * 1024 * 1024  # a world file sent to PUT /worlds/{id}
-    max_update_bytes: int = 60_000  # one UDP datagram on the update group
     max_texture_side: int = 4096
     max_texture_pixels: int = 4096 * 4096
     max_connections: int = 2048

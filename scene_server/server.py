@@ -207,10 +207,12 @@ class SceneServer:
             world = apply_operations(state.world, ops).with_changes(version=seq)
             reject_invalid(world)
             update = scene.SceneUpdate(hosted.id, seq, seq, ops)
-            try:
+            try:  # the protocol's cap (fragments every receiver reassembles), not a setting
                 signed = scene.encode_update(update, self.signing_key)
             except ValueError as error:
-                raise EditRejected(400, str(error)) from None
+                raise EditRejected(
+                    400, f"too big for one signed update: {error}; nothing applied"
+                ) from None
             next_state = await asyncio.to_thread(build_state, world, hosted.images, seq)
             self.store.append_edit(JournalEntry(hosted.id, seq, body, signed), time.time())
             self._publish(hosted, next_state)

@@ -339,6 +339,29 @@ def test_unauthorised_and_invalid_edits_are_refused_whole(gallery_dir, server_pr
     assert float(source.rooms["ceiling"][1]) == 3.0
 
 
+def test_a_batch_too_big_for_one_signed_update_is_refused_whole(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+    name = "t" * 255  # the longest text an op carries
+    op = scene.SetWallTextures(0, 0, name, name, name)
+    # Enough copies for the signed update to pass the protocol's cap, while the JSON batch
+    # stays well inside the HTTP body limit.
+    batch = [op] * (scene.MAX_UPDATE_BYTES // (3 * len(name)) + 1)
+
+    async def edit():
+        async with aiohttp.ClientSession() as session:
+            refused = await _post(session, server.url, "gallery", batch)
+            unchanged = await _manifest(session, server.url, "gallery")
+            alone = await _post(session, server.url, "gallery", [op])
+            return refused, unchanged, alone
+
+    (status, body), unchanged, alone = run(edit())
+    assert status == 400, body
+    assert "too big for one signed update" in body["error"] and "nothing applied" in body["error"]
+    assert str(scene.MAX_UPDATE_BYTES) in body["error"]
+    assert unchanged.version == 0
+    assert alone == (200, {"seq": 1, "version": 1})
+
+
 @pytest.mark.slow
 def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_process, tmp_path):
     state = tmp_path / "state.sqlite"
