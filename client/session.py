@@ -257,7 +257,7 @@ class Session:
 
     def say(self, text: str, now: float) -> None:
         channel = self._current_channel()
-        datagrams = self.chat.send_text(text, now)
+        datagrams = self.chat.send_text(text)
         if channel is not None:
             for datagram in datagrams:
                 self.net.send(channel, POSE, datagram)

@@ -257,7 +257,7 @@ class ChatSession:
 
     # public API
 
-    def send_text(self, text: str, now: float) -> list[bytes]:
+    def send_text(self, text: str) -> list[bytes]:
         seq = self._own.highest + 1
         datagram = encode_datagram(Data(self.ssrc, self.ssrc, seq, text))
         self._own.highest = seq

@@ -55,8 +55,8 @@ def test_mutated_datagrams_raise_only_protocol_error(
 def test_text_over_the_limit_is_refused_both_ways() -> None:
     session = ChatSession(1, random.Random(0))
     with pytest.raises(ProtocolError, match="limit"):
-        session.send_text("é" * 501, 0.0)
-    assert len(session.send_text("é" * 500, 0.0)[0]) == 8 + 10 + 1000
+        session.send_text("é" * 501)
+    assert len(session.send_text("é" * 500)[0]) == 8 + 10 + 1000
     header = chat.encode_datagram(Data(1, 1, 0, ""))[:8]
     oversized = header + (1).to_bytes(4, "big") + bytes(4) + (1001).to_bytes(2, "big") + b"a" * 1001
     with pytest.raises(ProtocolError):
@@ -71,7 +71,7 @@ def test_invalid_utf8_is_refused() -> None:
 
 def test_out_of_order_messages_are_delivered_in_order() -> None:
     alice, bob = ChatSession(1, random.Random(1)), ChatSession(2, random.Random(2))
-    sent = [alice.send_text(f"m{i}", 0.0)[0] for i in range(3)]
+    sent = [alice.send_text(f"m{i}")[0] for i in range(3)]
     assert bob.receive(sent[2], 0.0) == []
     assert bob.receive(sent[0], 0.0) == [ChatMessage(1, 0, "m0")]
     assert bob.receive(sent[1], 0.0) == [ChatMessage(1, 1, "m1"), ChatMessage(1, 2, "m2")]
@@ -81,7 +81,7 @@ def test_out_of_order_messages_are_delivered_in_order() -> None:
 def test_a_request_heard_first_suppresses_our_own() -> None:
     config = SrmConfig(spread_by_group=False)
     alice, bob, carol = (ChatSession(i, random.Random(i), config) for i in (1, 2, 3))
-    lost, kept = alice.send_text("lost", 0.0)[0], alice.send_text("kept", 0.0)[0]
+    lost, kept = alice.send_text("lost")[0], alice.send_text("kept")[0]
     bob.receive(kept, 0.0)
     carol.receive(kept, 0.0)
     earliest = config.c1 * config.distance
@@ -100,15 +100,15 @@ def test_a_request_heard_first_suppresses_our_own() -> None:
 
 def test_unrepairable_message_is_reported_lost_and_skipped() -> None:
     alice, bob = ChatSession(1, random.Random(1)), ChatSession(2, random.Random(2))
-    alice.send_text("never arrives", 0.0)
-    bob.receive(alice.send_text("arrives", 0.0)[0], 0.0)
+    alice.send_text("never arrives")
+    bob.receive(alice.send_text("arrives")[0], 0.0)
     now, events = 0.0, []
     while not events and now < 600:
         now = bob.next_deadline()
         bob.poll(now)
         events = bob.take_events()
     assert events == [ChatLost(1, 0, 0), ChatMessage(1, 1, "arrives")]
-    assert bob.receive(alice.send_text("next", now)[0], now) == [ChatMessage(1, 2, "next")]
+    assert bob.receive(alice.send_text("next")[0], now) == [ChatMessage(1, 2, "next")]
 
 
 # --- simulation --------------------------------------------------------------------------
@@ -170,7 +170,7 @@ def simulate(
     )
     for when, i, _ in schedule:
         group.run_until(when)
-        group.multicast(i, sessions[i].send_text(texts[i][sessions[i]._own.highest + 1], when))
+        group.multicast(i, sessions[i].send_text(texts[i][sessions[i]._own.highest + 1]))
     group.run_until(60.0)
     return group, texts
 
@@ -234,7 +234,7 @@ def test_chat_over_loopback_multicast_with_a_drop_filter() -> None:
             delivered: list[list[ChatMessage]] = [[] for _ in members]
             for k in range(10):
                 for member in members:
-                    for datagram in member.send_text(f"{member.ssrc}:{k}", time.monotonic()):
+                    for datagram in member.send_text(f"{member.ssrc}:{k}"):
                         sender.sendto(datagram, (group, port))
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline and any(len(d) < 20 for d in delivered):
@@ -299,9 +299,9 @@ def test_a_late_joiner_catches_up_on_the_backlog_only() -> None:
     config = SrmConfig(backlog=3)
     alice, late = ChatSession(1, random.Random(1), config), ChatSession(2, random.Random(2), config)
     for k in range(10):
-        alice.send_text(f"m{k}", 0.0)
+        alice.send_text(f"m{k}")
     group = LossyGroup([alice, late], loss=0.0, delay=config.distance, rng=random.Random(0))
-    group.multicast(0, alice.send_text("m10", 0.0))
+    group.multicast(0, alice.send_text("m10"))
     group.run_until(5.0)
     got = [e.text for e in group.delivered[1] if isinstance(e, ChatMessage)]
     assert got == ["m8", "m9", "m10"]
