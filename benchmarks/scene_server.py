@@ -137,13 +137,35 @@ def needed_level(distance: float) -> int:
     return int(mip_level(0, 64, footprint))
 
 
+# A chunk id, or (texture index, level): that texture at that level or any finer one.
+Wanted = str | tuple[int, int]
+
+
+def textures_of(manifest: scene.Manifest) -> dict[str, list[int]]:
+    """Per mip chunk id, the textures (manifest indices) it is a level of."""
+    found: dict[str, list[int]] = {}
+    for texture, entry in enumerate(manifest.textures):
+        for index in entry.levels:
+            found.setdefault(manifest.chunks[index].id, []).append(texture)
+    return found
+
+
+def satisfied(textures: dict[str, list[int]], ref: scene.ChunkRef) -> set[Wanted]:
+    """What holding the chunk `ref` satisfies (`textures`: from textures_of)."""
+    met: set[Wanted] = {ref.id}
+    for texture in textures.get(ref.id, ()):
+        met.update((texture, level) for level in range(ref.level, scene.MAX_LEVELS))
+    return met
+
+
 class CompleteView:
     """What a client needs for its first complete view from a spawn point, two ways:
-    `panorama`, facing anywhere (every room visible from the spot, each texture down to the
-    finest level the renderer samples at that room's distance), and `view`, the frame the
-    renderer draws facing the spawn's way (the geometry and exhibits of the rooms its columns'
-    rays reach, and exactly the texture levels the frame samples: those whose inverted texels
-    change it)."""
+    `panorama`, facing anywhere (every room visible from the spot, and each of their textures
+    at the finest level the renderer samples at the nearest of those rooms), and `view`, the
+    frame the renderer draws facing the spawn's way (the geometry and exhibits of the rooms its
+    columns' rays reach, and each texture the frame samples at the finest level it samples,
+    found by inverting texels). Coarser levels are not needed: a client reduces them from the
+    finer one, to the texel (test_a_client_holding_a_coarse_level_draws_it_at_full_scale)."""
 
     def __init__(self, manifest: scene.Manifest, world_path: Path) -> None:
         self.manifest = manifest
@@ -154,43 +176,45 @@ class CompleteView:
         columns = view_angles(self.spawn.yaw, math.radians(VIEW_FOV_DEGREES) / 2, VIEW_WIDTH)
         self.framed = visible_rooms(self.compiled, self.spawn.x, self.spawn.y, columns)
         self.refs = {c.id: c for c in manifest.chunks}
-        self.levels = {
-            (c.name, c.level): c.id
-            for c in manifest.chunks
-            if c.kind == scene.ChunkKind.TEXTURE_MIP
-        }
 
-    def size(self, ids: set[str]) -> int:
-        return sum(self.refs[i].size for i in ids)
+    def size(self, wanted: set[Wanted]) -> int:
+        return sum(self.refs[w].size if isinstance(w, str) else self._chunk(*w).size
+                   for w in wanted)  # fmt: skip
 
-    def _base(self, rooms: set[int]) -> set[str]:
+    def _chunk(self, texture: int, level: int) -> scene.ChunkRef:
+        """A texture's chunk at `level` or, if it has fewer levels, its coarsest (as the
+        renderer clamps)."""
+        refs = [self.manifest.chunks[c] for c in self.manifest.textures[texture].levels]
+        return min(refs, key=lambda r: (r.level < level, abs(r.level - level)))
+
+    def _base(self, rooms: set[int]) -> set[Wanted]:
         ids = {c.id for c in self.manifest.chunks if c.kind == scene.ChunkKind.WORLD}
         for room in rooms:
-            ids.update(c.id for c in self.manifest.room_chunks(room) if not self._texture(c.id))
+            ids.update(c.id for c in self.manifest.room_chunks(room)
+                       if c.kind != scene.ChunkKind.TEXTURE_MIP)  # fmt: skip
         return ids
 
-    def _texture(self, chunk_id: str) -> bool:
-        return self.refs[chunk_id].kind == scene.ChunkKind.TEXTURE_MIP
+    def _levels(self, finest: dict[int, int]) -> set[Wanted]:
+        return {(t, self._chunk(t, level).level) for t, level in finest.items()
+                if self.manifest.textures[t].levels}  # fmt: skip
 
-    def panorama(self) -> set[str]:
-        ids = self._base(self.rooms)
-        coarsest = dict.fromkeys(self.compiled.world.texture_names, 0)
-        for name, level in self.levels:
-            coarsest[name] = max(coarsest[name], level)
+    def panorama(self) -> set[Wanted]:
+        finest: dict[int, int] = {}
         for room in self.rooms:
             xmin, ymin, xmax, ymax = self.compiled.room_bounds[room]
             gap_x = max(xmin - self.spawn.x, self.spawn.x - xmax, 0.0)
             gap_y = max(ymin - self.spawn.y, self.spawn.y - ymax, 0.0)
-            finest = needed_level(math.hypot(gap_x, gap_y))
-            for ref in self.manifest.room_chunks(room):
-                if self._texture(ref.id) and ref.level >= min(finest, coarsest[ref.name]):
-                    ids.add(ref.id)
-        return ids
+            level = needed_level(math.hypot(gap_x, gap_y))
+            for texture in self.manifest.rooms[room].textures:
+                finest[texture] = min(level, finest.get(texture, level))
+        return self._base(self.rooms) | self._levels(finest)
 
-    def view(self) -> set[str]:
-        names = self.compiled.world.texture_names
-        sampled = sampled_levels(self.compiled, self.spawn.x, self.spawn.y, self.spawn.yaw)
-        return self._base(self.framed) | {self.levels[names[t], level] for t, level in sampled}
+    def view(self) -> set[Wanted]:
+        finest: dict[int, int] = {}
+        for texture, level in sampled_levels(self.compiled, self.spawn.x, self.spawn.y,
+                                             self.spawn.yaw):  # fmt: skip
+            finest[texture] = min(level, finest.get(texture, level))
+        return self._base(self.framed) | self._levels(finest)
 
 
 def sampled_levels(compiled, x: float, y: float, yaw: float) -> set[tuple[int, int]]:
@@ -248,12 +272,13 @@ def spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
 
 
 async def progressive_view(
-    url: str, world: str, wanted: dict[str, set[str]]
+    url: str, world: str, wanted: dict[str, set[Wanted]]
 ) -> dict[str, tuple[float, int]]:
     """Per wanted set: when manifest and stream had delivered all of it, and the bytes sent."""
     start = time.perf_counter()
     manifest, received, _ = await fetch_manifest(url, world)
     missing = {name: set(ids) for name, ids in wanted.items()}
+    textures = textures_of(manifest)
     complete: dict[str, tuple[float, int]] = {}
     stream = f"{url}/worlds/{world}/stream"
     async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
@@ -264,8 +289,9 @@ async def progressive_view(
             if not isinstance(frame, scene.Chunk):
                 continue
             received += frame.ref.size
+            met = satisfied(textures, frame.ref)
             for name, ids in missing.items():
-                ids.discard(frame.ref.id)
+                ids -= met
                 if not ids and name not in complete:
                     complete[name] = (time.perf_counter() - start, received)
             if len(complete) == len(wanted):

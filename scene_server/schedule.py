@@ -9,9 +9,13 @@ rooms' geometry, coarse texture mips and exhibits, then, level by level, the fin
 textures its rays meet, down to the level the renderer samples at the depth they meet them
 (its texel density over the view's focal length). Then the rooms around, coarse and down to
 the level their distance needs facing any way; then the rest of the view's rooms' detail
-likewise (turning round); then the hidden rooms; last, detail nothing needs yet. Every
-texture's levels arrive coarse to fine, and the frame in front of the viewer is complete
-before anything else.
+likewise (turning round); then the hidden rooms; then detail nothing needs yet.
+
+A client builds a texture's coarser levels from the finest it holds (they are its 2x2
+reductions), so past the coarse previews a texture needs only its finest wanted level: the
+levels between are skipped, and any level coarser than one already sent goes at the very end,
+after everything the client cannot derive. So each texture's levels arrive
+coarse to fine, and the frame in front of the viewer is complete before anything else.
 """
 
 from __future__ import annotations
@@ -219,13 +223,24 @@ def schedule(
     view, around = plan(IN_VIEW, seen, anywhere), plan(AROUND, anywhere)
     hidden = plan(HIDDEN, anywhere)
     phases = ([packed.meta], view[0], around[0], view[1], hidden[0], view[2], around[1], hidden[1])
-    sent = set(have)
-    result = []
-    for chunk in (c for phase in phases for c in phase):
-        if chunk not in sent:
-            sent.add(chunk)
-            result.append(chunk)
-    return result
+    # Derivable levels go last by this order alone, not by `have`: a client's order is the
+    # full order less what it holds, so clients at one pose share one order.
+    sent: set[str] = set()
+    finest: dict[int, int] = {}
+    result, derivable = [], []
+    for chunk_id in (c for phase in phases for c in phase):
+        if chunk_id in sent:
+            continue
+        sent.add(chunk_id)
+        chunk = packed.chunks[chunk_id]
+        if chunk.texture != NO_INDEX and chunk.level > finest.get(chunk.texture, NO_LEVEL):
+            derivable.append(chunk_id)
+            continue
+        if chunk.texture != NO_INDEX:
+            finest[chunk.texture] = chunk.level
+        result.append(chunk_id)
+    held = set(have)
+    return [c for c in result + derivable if c not in held]
 
 
 def _group(rank: RoomRank) -> int:
@@ -238,21 +253,25 @@ def _group_plan(
     packed: PackedWorld, ranks: list[RoomRank], depths: tuple[Depth, ...], half_fov: float
 ) -> list[list[str]]:
     """Phases for a group of rooms: geometry, coarse mips and exhibits room by room, then, tier
-    by tier, the finer mips the first of `depths` needs; then, tier by tier, those each next
-    depth needs; last, tier by tier, the detail none of them needs yet."""
+    by tier (by size), the finest level of each texture the first of `depths` needs; then
+    likewise the level each next depth needs; last, tier by tier, every other level."""
     now: list[str] = []
     tiers: list[dict[int, list[str]]] = [{} for _ in range(len(depths) + 1)]
     for rank in ranks:
         now.append(packed.rooms[rank.room])
         for texture in packed.room_textures[rank.room]:
-            finest = [finest_level(depth(rank, texture), half_fov) for depth in depths]
-            for chunk_id in packed.texture_levels[texture]:
+            levels = packed.texture_levels[texture]  # coarse to fine
+            coarsest = packed.chunks[levels[0]].level if levels else 0
+            wanted = [
+                min(finest_level(depth(rank, texture), half_fov), coarsest) for depth in depths
+            ]
+            for chunk_id in levels:
                 chunk = packed.chunks[chunk_id]
                 side = max(chunk.width, chunk.height)
                 if side <= COARSE_SIDE:
                     now.append(chunk_id)
                     continue
-                phase = next((i for i, f in enumerate(finest) if chunk.level >= f), len(depths))
+                phase = next((i for i, w in enumerate(wanted) if chunk.level == w), len(depths))
                 tiers[phase].setdefault(side, []).append(chunk_id)
         now += packed.exhibits[rank.room]
     phases = [[c for side in sorted(tier) for c in tier[side]] for tier in tiers]

@@ -27,6 +27,7 @@ from protocol import scene
 from protocol.errors import ProtocolError
 from protocol.multicast import join, open_receiver
 from worlds.chunks import ChunkError, assemble_world, decode_container, decode_texture
+from worlds.compiled import MAX_TEXTURE_SIZE
 from worlds.model import NO_INDEX, WallFlag, World
 
 STREAM_FOV = math.radians(90)
@@ -314,17 +315,26 @@ class SceneLink:
 
 
 def _best_textures(manifest: scene.Manifest, chunks: dict[str, bytes]) -> dict[str, np.ndarray]:
-    """Per texture, the finest mip level that has arrived."""
-    best: dict[str, tuple[int, str]] = {}
-    for ref in manifest.chunks:
-        held = ref.kind == scene.ChunkKind.TEXTURE_MIP and ref.id in chunks
-        if held and (ref.name not in best or ref.level < best[ref.name][0]):
-            best[ref.name] = (ref.level, ref.id)
+    """Per texture, the finest mip level that has arrived, at the texture's full size."""
     images = {}
-    for name, (_, chunk) in best.items():
-        with contextlib.suppress(ChunkError):
-            images[name] = decode_texture(chunks[chunk])
+    for texture in manifest.textures:
+        held = [manifest.chunks[c] for c in texture.levels if manifest.chunks[c].id in chunks]
+        if held:
+            best = min(held, key=lambda ref: ref.level)
+            with contextlib.suppress(ChunkError):
+                images[texture.name] = full_size(decode_texture(chunks[best.id]), best.level)
     return images
+
+
+def full_size(image: np.ndarray, level: int) -> np.ndarray:
+    """A mip level blown up to level 0's size, each texel repeated: the renderer measures
+    textures in full-size texels per metre, and this image's own 2x2 reductions give back
+    that level and every coarser one exactly, so what the view samples there is the real thing.
+    Capped at the largest texture size, whatever level a server claims."""
+    factor = 1 << max(level, 0)
+    while factor > 1 and max(image.shape[:2]) * factor > MAX_TEXTURE_SIZE:
+        factor //= 2
+    return np.repeat(np.repeat(image, factor, axis=0), factor, axis=1)
 
 
 def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Assembled | None:

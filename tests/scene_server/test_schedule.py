@@ -32,6 +32,28 @@ def _noise_textured(world: World, seed: int, side: int = 64) -> tuple[CompiledWo
     return compiled, pack_world(compiled)
 
 
+def _derivable(packed: PackedWorld, order: list[str]) -> list[str]:
+    """Mip levels that arrive after a finer level of their texture: a client builds those
+    from the finer one itself."""
+    finest: dict[int, int] = {}
+    late = []
+    for chunk in (packed.chunks[c] for c in order):
+        if chunk.kind != TEXTURE_MIP:
+            continue
+        if chunk.level > finest.get(chunk.texture, 99):
+            late.append(chunk.id)
+        finest[chunk.texture] = min(chunk.level, finest.get(chunk.texture, 99))
+    return late
+
+
+def _needed(packed: PackedWorld, texture: int, level: int) -> list[str]:
+    """What a client needs to draw `texture` at `level` and coarser: the coarse previews, and
+    that level (it reduces the others from it)."""
+    return [c for c in packed.texture_levels[texture]
+            if packed.chunks[c].level == level
+            or max(packed.chunks[c].width, packed.chunks[c].height) <= COARSE_SIDE]  # fmt: skip
+
+
 def _rooms_in_order(packed, world, order):
     return [world.room_names[packed.chunks[c].room] for c in order if packed.chunks[c].kind == ROOM]
 
@@ -81,9 +103,13 @@ def test_coarse_mips_of_the_visible_rooms_before_any_fine_mip(gallery):
     ]
     first_fine = next(i for i, side in enumerate(sides) if side > COARSE_SIDE)
     assert all(side <= COARSE_SIDE for side in sides[:first_fine])
-    # Per texture, levels arrive coarse to fine.
+    # Per texture, levels arrive coarse to fine; those arriving after a finer one (derivable
+    # from it) come last of all, after every level that is not.
+    late = _derivable(packed, order)
+    assert late, "the gallery's textures are seen near, so some levels are derivable"
+    assert order[len(order) - len(late) :] == late
     for levels in packed.texture_levels:
-        positions = [order.index(c) for c in levels]
+        positions = [order.index(c) for c in levels if c not in late]
         assert positions == sorted(positions)
 
 
@@ -128,14 +154,22 @@ def test_the_detail_the_view_needs_comes_before_detail_it_cannot_show():
     far_level = mip_level(0, 9, 56.0 * TEXELS_PER_METRE / focal)
     assert far_level == 2
     far_textures = {world.texture_index(n) for n in far.values()}
+    late = set(_derivable(packed, order))
     needed, detail = [], []
     for cid in order:
         chunk = packed.chunks[cid]
-        if chunk.kind == TEXTURE_MIP:
+        if chunk.kind == TEXTURE_MIP and cid not in late:
             too_fine = chunk.texture in far_textures and chunk.level < far_level
             (detail if too_fine else needed).append(order.index(cid))
     assert len(detail) == 2 * len(far_textures)  # levels 0 and 1 of each far texture
     assert max(needed) < min(detail)
+    # The far floor and ceiling (56 m) want level 2: level 3, between it and the previews, is
+    # skipped, and comes after everything that is not derivable.
+    for name in ("far_floor", "far_ceiling"):
+        levels = packed.texture_levels[world.texture_index(name)]
+        skipped = next(c for c in levels if packed.chunks[c].level == far_level + 1)
+        assert max(packed.chunks[skipped].width, packed.chunks[skipped].height) > COARSE_SIDE
+        assert skipped in late
 
 
 def test_the_view_ahead_is_complete_before_the_rooms_behind_begin():
@@ -147,8 +181,8 @@ def test_the_view_ahead_is_complete_before_the_rooms_behind_begin():
     compiled, packed = _noise_textured(world, seed=5)
     order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
     west, east = world.room_names.index("west"), world.room_names.index("east")
-    # East is 2 m off, so every level of its textures shows; none of west's comes first.
-    ahead = [order.index(c) for t in packed.room_textures[east] for c in packed.texture_levels[t]]
+    # East is 2 m off, so its textures show at full size; none of west's comes first.
+    ahead = [order.index(c) for t in packed.room_textures[east] for c in _needed(packed, t, 0)]
     assert max(ahead) < order.index(packed.rooms[west])
 
 
@@ -162,7 +196,7 @@ def test_detail_behind_the_viewer_waits_for_the_view_ahead():
     compiled, packed = _noise_textured(world, seed=7)
     order = schedule(ViewPose(6.0, 2.0, 1.0, 0.0), compiled, packed)
     ahead = world.room_names.index("ahead")
-    view = [order.index(c) for t in packed.room_textures[ahead] for c in packed.texture_levels[t]]
+    view = [order.index(c) for t in packed.room_textures[ahead] for c in _needed(packed, t, 0)]
     behind = [order.index(c) for c in packed.texture_levels[world.texture_index("behind")]
               if max(packed.chunks[c].width, packed.chunks[c].height) > COARSE_SIDE]  # fmt: skip
     assert behind and max(view) < min(behind)

@@ -13,9 +13,11 @@ import sys
 import time
 
 import aiohttp
+import cv2
 import numpy as np
 import pytest
 
+from client.net.scene import assemble_partial
 from protocol import sap, scene
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
@@ -146,6 +148,51 @@ def test_progressive_order_and_cache(gallery_dir, server_process):
     portals = {room.name: {manifest.rooms[p].name for p in room.portals} for room in manifest.rooms}
     assert portals["hub"] == {"east", "north"}
     assert portals["bend"] == {"north", "hidden_a", "hidden_b"}
+
+
+def _mip_levels(compiled, name: str) -> list[np.ndarray]:
+    """A texture's mip chain as the renderer holds it, full size first."""
+    texture = compiled.world.texture_names.index(name)
+    first, count = compiled.mips.first_level[texture], compiled.mips.level_count[texture]
+    rows = compiled.mips.levels[first : first + count]
+    return [compiled.mips.texels[r["offset"] : r["offset"] + r["width"] * r["height"]]
+            .reshape(r["height"], r["width"], 3) for r in rows]  # fmt: skip
+
+
+def test_a_client_holding_a_coarse_level_draws_it_at_full_scale(gallery_dir, server_process):
+    """The scheduler skips the levels between a texture's previews and the one a view needs,
+    because a client reduces those from the finer one itself; and a client holding only a
+    coarse level must still measure the texture in full-size texels."""
+    rng = np.random.default_rng(11)
+    (gallery_dir / "textures").mkdir()
+    for name in load_world(gallery_dir / "gallery.usda").texture_names:  # texels with detail
+        image = rng.integers(0, 256, (64, 128, 3), np.uint8)
+        assert cv2.imwrite(str(gallery_dir / "textures" / f"{name}.png"), image)
+    server = server_process(gallery_dir, *_mcast_range())
+    held_level = 2
+
+    async def fetch():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, server.url, "gallery")
+            chunks = {}
+            for ref in manifest.chunks:
+                if ref.kind != scene.ChunkKind.TEXTURE_MIP or ref.level == held_level:
+                    async with session.get(f"{server.url}/chunks/{ref.id}") as reply:
+                        chunks[ref.id] = await reply.read()
+        return manifest, chunks
+
+    manifest, chunks = run(fetch())
+    assembled = assemble_partial(manifest, chunks)
+    client = compile_world(assembled.world, assembled.textures)
+    source = load_world(gallery_dir / "gallery.usda")
+    served = compile_world(source, load_textures(source, gallery_dir / "gallery.usda"))
+    assert {t.name for t in manifest.textures} <= set(assembled.textures)
+    for texture in manifest.textures:
+        theirs, ours = _mip_levels(served, texture.name), _mip_levels(client, texture.name)
+        assert [level.shape for level in ours] == [level.shape for level in theirs]
+        for level in range(held_level, len(theirs)):  # the real texels, from that level down
+            np.testing.assert_array_equal(ours[level], theirs[level])
+        assert not np.array_equal(ours[0], theirs[0])  # finer detail is still to come
 
 
 def test_moving_reprioritises_the_stream(gallery_dir, server_process):
