@@ -97,7 +97,12 @@ def test_interrupted_flythrough_keeps_the_video_that_was_there(tmp_path):
     assert leftovers(tmp_path) == []
 
 
-def test_interrupted_doom_import_leaves_whole_textures_and_no_world(tmp_path):
+@pytest.mark.parametrize(
+    ("sig", "code", "said"),
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],
+)
+def test_interrupted_doom_import_leaves_whole_textures_and_no_world(tmp_path, sig, code, said):
+    """Ctrl-C, and SIGTERM (what `kill`, systemd and timeouts send) the same way."""
     world = tmp_path / "w.usda"
     command = [BIN / "cuvr-world", "import-doom", FREEDOOM2, "MAP12", "-o", world]
     process = subprocess.Popen(list(map(str, command)), stderr=subprocess.PIPE, text=True)
@@ -107,9 +112,10 @@ def test_interrupted_doom_import_leaves_whole_textures_and_no_world(tmp_path):
         if textures.is_dir() and any(textures.glob("[!.]*.png")):
             break
         time.sleep(0.005)  # MAP12 has 200 textures and 1,661 rooms to save after them
-    process.send_signal(signal.SIGINT)
+    process.send_signal(sig)
     _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    assert process.returncode == code and "Traceback" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1] == f"cuvr-world import-doom: {said}"
     assert not world.exists() and not rooms_layer_path(world).exists()
     assert leftovers(tmp_path) == []
     left = sorted(textures.iterdir())
