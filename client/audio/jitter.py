@@ -25,7 +25,7 @@ class JitterConfig:
     max_delay: float = 0.40
     jitter_multiple: float = 3.0  # target delay = one frame + this many jitters
     conceal_fade: float = 0.6  # amplitude kept per successive concealed frame
-    max_concealed: int = 5  # then silence: the speaker has most likely paused
+    max_concealed: int = 5  # frames, or one packet if longer; then silence (a pause)
     crossfade_samples: int = 32
     capacity_frames: int = 50  # bounds memory against a flood of future sequence numbers
 
@@ -183,10 +183,16 @@ class JitterBuffer:
         self._counts.concealed += 1
         self._concealed_run += 1
         self._discontinuous = True
-        if self._concealed_run > self.config.max_concealed:
+        if self._concealed_run > self._concealment_limit():
             self._resynchronise()
             return np.zeros(self.config.frame_samples, np.float32)
         return self._continuation()
+
+    def _concealment_limit(self) -> int:
+        """Frames to conceal before falling silent: a lost packet of a long-packet sender
+        (ffmpeg's 1,024 samples are 6.4 frames) is a loss, not a pause."""
+        packet_frames = -(-self._packet_samples // self.config.frame_samples)
+        return max(self.config.max_concealed, packet_frames)
 
     def _continuation(self) -> np.ndarray:
         """The last output played backwards, fading: it starts exactly where the last ended."""

@@ -258,6 +258,21 @@ def test_jitter_buffer_plays_a_real_ffmpeg_stream_whole():
     np.testing.assert_array_equal(output[begin : begin + len(sent)], sent)
 
 
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_a_lost_ffmpeg_packet_is_concealed_whole_not_silenced():
+    """ffmpeg's packets are 128 ms: losing one must smear over all of it, not fall silent
+    partway as after a pause."""
+    arrivals = ffmpeg_pcmu_arrivals(2)
+    lost = len(arrivals) // 2
+    buffer = JitterBuffer()
+    output = play(buffer, arrivals[:lost] + arrivals[lost + 1 :], arrivals[-1][0] + 0.5)
+    frames = output.reshape(-1, FRAME)
+    audible = np.abs(frames).max(axis=1) > 1e-3
+    first, last = np.flatnonzero(audible)[[0, -1]]
+    assert audible[first : last + 1].all()  # no silent frame from first sound to last
+    assert buffer.stats().concealed >= 1024 // FRAME
+
+
 def test_jitter_buffer_reports_depth_and_adapts_its_delay():
     packets = sine_packets(100)
     calm, jumpy = JitterBuffer(), JitterBuffer()
