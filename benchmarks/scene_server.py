@@ -472,7 +472,10 @@ async def hammer(base: str, ids: list[str], seconds: float) -> tuple[float, floa
         nonlocal done, received
         while time.perf_counter() < stop_at:
             async with session.get(f"{base}/chunks/{rng.choice(ids)}") as reply:
-                received += len(await reply.read())
+                body = await reply.read()
+                if reply.status != 200:
+                    raise SystemExit(f"{base} answered a chunk GET with {reply.status}")
+                received += len(body)
                 done += 1
 
     connector = aiohttp.TCPConnector(limit=GET_CONCURRENCY)
