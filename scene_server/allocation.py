@@ -5,6 +5,11 @@ A world's channels are requests. A request inside the configured range that nobo
 is honoured as written; any other gets the next free group in the range. Rooms that share a
 channel in the world share its allocation, because allocations are keyed by the channel, not
 the room.
+
+A persisted allocation the configuration no longer allows (its group outside the range, or its
+port not the one the policy gives its kind) is not served: hosting its world allocates it
+anew, as if it were missing, and the store replaces the row. Any other persisted allocation is
+kept as it is, so a restart with the same range changes nothing.
 """
 
 from __future__ import annotations
@@ -88,9 +93,32 @@ class Allocator:
         self.policy = policy
         self._by_key: dict[tuple[str, str], Allocation] = {}
         self._taken: set[str] = set()  # a group carries one channel's port run, whatever its base
+        self._unfit: dict[tuple[str, str], Allocation] = {}  # persisted, but not allowed now
         self._next = int(policy.network.network_address) + 1
         for allocation in existing:
-            self._remember(allocation)
+            if self._fits(allocation):
+                self._remember(allocation)
+                continue
+            self._unfit[allocation.world, allocation.key] = allocation
+            if policy.holds(allocation.group):  # kept for its key, with the policy's port
+                self._taken.add(allocation.group)
+
+    def _port_for(self, key: str, group: str) -> int:
+        """The port an allocation of `key` on `group` gets: its request's, if it is the
+        request granted, else the policy's for its kind."""
+        request = requested(key)
+        if request is not None and request.is_valid() and request.group == group:
+            return request.port
+        return self.policy.update_port if key == UPDATES_KEY else self.policy.room_port
+
+    def _fits(self, allocation: Allocation) -> bool:
+        return self.policy.holds(allocation.group) and allocation.port == self._port_for(
+            allocation.key, allocation.group
+        )
+
+    def superseded(self, allocation: Allocation) -> Allocation | None:
+        """The persisted allocation of the same key that `allocation` replaced, if any."""
+        return self._unfit.get((allocation.world, allocation.key))
 
     def _remember(self, allocation: Allocation) -> Allocation:
         self._by_key[allocation.world, allocation.key] = allocation
@@ -114,13 +142,21 @@ class Allocator:
             if (world_id, key) not in self._by_key
         ]
         fresh = []
+        for world_id, key, _ in missing:  # a group in range keeps its key; only its port moves
+            unfit = self._unfit.get((world_id, key))
+            if unfit is not None and self.policy.holds(unfit.group):
+                port = self._port_for(key, unfit.group)
+                fresh.append(self._remember(Allocation(world_id, key, unfit.group, port)))
         for world_id, key, request in missing:
+            if (world_id, key) in self._by_key:
+                continue
             if request is not None and self._grantable(request):
                 fresh.append(self._remember(Allocation(world_id, key, request.group, request.port)))
         for world_id, key, _ in missing:
             if (world_id, key) not in self._by_key:
-                port = self.policy.update_port if key == UPDATES_KEY else self.policy.room_port
-                fresh.append(self._remember(Allocation(world_id, key, self._free_group(), port)))
+                group = self._free_group()
+                port = self._port_for(key, group)
+                fresh.append(self._remember(Allocation(world_id, key, group, port)))
         return fresh
 
     def _grantable(self, request: Channel) -> bool:

@@ -149,8 +149,18 @@ class SceneServer:
         if fresh:
             self.store.save_allocations(fresh)
             for allocation in fresh:
-                log("channel allocated", world=allocation.world, key=allocation.key,
-                    group=allocation.group, port=allocation.port)  # fmt: skip
+                self._log_allocation(allocation)
+
+    def _log_allocation(self, allocation: Allocation) -> None:
+        old = self.allocator.superseded(allocation)
+        if old is None:
+            log("channel allocated", world=allocation.world, key=allocation.key,
+                group=allocation.group, port=allocation.port)  # fmt: skip
+            return
+        log("channel moved", logging.WARNING, world=allocation.world, key=allocation.key,
+            old_group=old.group, old_port=old.port, group=allocation.group,
+            port=allocation.port, range=str(self.allocator.policy.network),
+            moved=f"{old.group}:{old.port} -> {allocation.group}:{allocation.port}")  # fmt: skip
 
     def _publish(self, hosted: HostedWorld, state: WorldState) -> None:
         hosted.state = state

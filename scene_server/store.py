@@ -100,10 +100,11 @@ class StateStore:
         return [Allocation(*row) for row in rows]
 
     def save_allocations(self, allocations: list[Allocation]) -> None:
-        """Add new allocations atomically (existing ones are never rewritten)."""
+        """Add allocations, replacing any row of the same world and key, all or none."""
         with self._db:
             self._db.executemany(
-                "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?)",
+                "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?) "
+                "ON CONFLICT (world, key) DO UPDATE SET grp=excluded.grp, port=excluded.port",
                 [(a.world, a.key, a.group, a.port) for a in allocations],
             )
 

@@ -2,6 +2,7 @@
 shared channels stay shared, and the table survives a restart through SQLite."""
 
 import ipaddress
+from dataclasses import replace
 
 import pytest
 from hypothesis import given
@@ -98,3 +99,40 @@ def test_the_capacity_check_refuses_exactly_what_allocation_cannot_serve(prefix,
         for channel in (*_channels(allocator, world_id, world), allocator.update_channel(world_id)):
             address = ipaddress.IPv4Address(channel.group)
             assert network.network_address < address < network.broadcast_address
+
+
+def test_allocations_the_configuration_no_longer_allows_are_replaced(tmp_path):
+    # Allocated from a /22, then served from the /24 at its start, whose policy gives update
+    # groups another port. The rooms ask for a group inside both, one inside the /22 only, and
+    # one outside both (so it got a free group, at the start of the /22).
+    inside, wide_only = "channel:239.255.8.9:50000", "channel:239.255.10.10:50000"
+    world = _world("a", [Channel("239.255.8.9", 50000), Channel("239.255.10.10", 50000),
+                         Channel("239.255.1.1", 50010)])  # fmt: skip
+    store = StateStore(tmp_path / "state.sqlite")
+    wide = AllocationPolicy(ipaddress.IPv4Network("239.255.8.0/22"))
+    store.save_allocations(Allocator(wide, store.allocations()).allocate_world("a", world))
+    before = {a.key: a for a in store.allocations()}
+
+    narrow = AllocationPolicy(ipaddress.IPv4Network("239.255.8.0/24"), update_port=49000)
+    allocator = Allocator(narrow, store.allocations())
+    fresh = allocator.allocate_world("a", world)
+    store.save_allocations(fresh)
+    after = {a.key: a for a in store.allocations()}
+    assert after.keys() == before.keys()  # rows replaced, not added
+    assert {a.key for a in fresh} == {"updates", wide_only}
+    for allocation in fresh:
+        assert allocator.superseded(allocation) == before[allocation.key]
+    # In range with the old policy's port: the group stays, the port follows the policy.
+    assert after["updates"] == replace(before["updates"], port=49000)
+    # Outside the range: a free group in it, with the policy's room port (not its request).
+    assert narrow.holds(after[wide_only].group) and after[wide_only].port == narrow.room_port
+    for key in before.keys() - {"updates", wide_only}:
+        assert after[key] == before[key] and allocator.superseded(after[key]) is None
+    assert after[inside].group == "239.255.8.9"
+    groups = [a.group for a in after.values()]
+    assert len(groups) == len(set(groups))
+
+    # Served again as configured now, nothing moves.
+    again = Allocator(narrow, store.allocations())
+    assert again.allocate_world("a", world) == []
+    assert _channels(again, "a", world) == _channels(allocator, "a", world)

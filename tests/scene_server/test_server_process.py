@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import gzip
+import ipaddress
 import json
 import math
 import random
@@ -412,7 +413,8 @@ def test_a_batch_too_big_for_one_signed_update_is_refused_whole(gallery_dir, ser
 @pytest.mark.slow
 def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_process, tmp_path):
     state = tmp_path / "state.sqlite"
-    server = server_process(gallery_dir, *_mcast_range(), state=state)
+    network = _mcast_range()  # the restart keeps it: its allocations stay as they were
+    server = server_process(gallery_dir, *network, state=state)
     acknowledged: dict[int, float] = {}
 
     async def burst():
@@ -436,7 +438,7 @@ def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_pr
 
     run(burst())
     assert len(acknowledged) >= 20
-    restarted = server_process(gallery_dir, *_mcast_range(), state=state)
+    restarted = server_process(gallery_dir, *network, state=state)
 
     async def check():
         async with aiohttp.ClientSession() as session:
@@ -463,33 +465,69 @@ def test_kill_9_during_a_burst_loses_no_acknowledged_edit(gallery_dir, server_pr
 # -- allocation ----------------------------------------------------------------------------------
 
 
-def test_allocations_are_unique_and_stable_across_restarts(gallery_dir, server_process, tmp_path):
-    # A second world requesting the very same groups as the first.
+def _copy_of_the_gallery(gallery_dir):
+    """A second world requesting the very same groups as the gallery."""
     copy = load_world(gallery_dir / "gallery.usda").with_changes(name="copy")
     save_world(copy, gallery_dir / "copy.usda")
+    return copy
+
+
+async def _channels(url):
+    """Each world's room channels and update group, and the SDP of one of the gallery's rooms."""
+    async with aiohttp.ClientSession() as session:
+        found = {}
+        for world in ("copy", "gallery"):
+            manifest = await _manifest(session, url, world)
+            found[world] = [r.channel for r in manifest.rooms] + [manifest.update_group]
+        async with session.get(f"{url}/worlds/gallery/rooms/2.sdp") as reply:
+            sdp = room_from_sdp(await reply.read())
+    return found, sdp
+
+
+def test_allocations_are_unique_and_stable_across_restarts(gallery_dir, server_process, tmp_path):
+    copy = _copy_of_the_gallery(gallery_dir)
     state = tmp_path / "state.sqlite"
     network = ["--mcast-range", "239.255.1.0/24"]  # the gallery's requests lie inside it
-
-    async def channels(url):
-        async with aiohttp.ClientSession() as session:
-            found = {}
-            for world in ("copy", "gallery"):
-                manifest = await _manifest(session, url, world)
-                found[world] = [r.channel for r in manifest.rooms] + [manifest.update_group]
-            async with session.get(f"{url}/worlds/gallery/rooms/2.sdp") as reply:
-                sdp = room_from_sdp(await reply.read())
-        return found, sdp
-
     server = server_process(gallery_dir, *network, state=state)
-    before, sdp = run(channels(server.url))
+    before, sdp = run(_channels(server.url))
     server.kill(signal.SIGTERM)
-    after, _ = run(channels(server_process(gallery_dir, *network, state=state).url))
+    after, _ = run(_channels(server_process(gallery_dir, *network, state=state).url))
     assert before == after
     groups = [c.group for world in before.values() for c in world]
     assert len(groups) == len(set(groups))
     # Worlds are hosted in name order: "copy" got its requests, "gallery" was moved.
     assert [c.group for c in before["copy"][:-1]] == [c.group for c in copy.channels]
     assert (sdp.group, sdp.port) == (before["gallery"][2].group, before["gallery"][2].port)
+
+
+def test_a_moved_range_moves_the_allocations_outside_it_and_says_so(
+    gallery_dir, server_process, tmp_path
+):
+    _copy_of_the_gallery(gallery_dir)
+    state = tmp_path / "state.sqlite"
+    wide, narrow = "239.255.0.0/16", "239.255.1.0/24"  # the copy got its requests inside both
+
+    def serve(network: str):
+        server = server_process(gallery_dir, "--mcast-range", network, state=state)
+        found, _ = run(_channels(server.url))
+        server.kill(signal.SIGTERM)
+        events = [json.loads(line) for line in server.log.read_text().splitlines()]
+        return found, [e for e in events if e["event"] == "channel moved"]
+
+    before, _ = serve(wide)
+    after, moves = serve(narrow)
+    again, no_moves = serve(narrow)
+    inside = ipaddress.IPv4Network(narrow)
+    pairs = [(b, a) for w in before for b, a in zip(before[w], after[w], strict=True)]
+    assert all(ipaddress.IPv4Address(a.group) in inside for _, a in pairs)
+    assert all(a == b for b, a in pairs if ipaddress.IPv4Address(b.group) in inside)
+    moved = {(b.group, b.port, a.group, a.port) for b, a in pairs if a != b}
+    assert moved and len(moved) < len(pairs)  # some were outside it, some inside
+    logged = {(m["old_group"], m["old_port"], m["group"], m["port"]) for m in moves}
+    assert logged == moved and all(m["range"] == narrow for m in moves)
+    groups = [a.group for _, a in pairs]
+    assert len(groups) == len(set(groups))  # still unique across the worlds
+    assert again == after and no_moves == []
 
 
 # -- hostile input and lifecycle ------------------------------------------------------------------
