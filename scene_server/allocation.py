@@ -94,7 +94,6 @@ class Allocator:
         self._by_key: dict[tuple[str, str], Allocation] = {}
         self._taken: set[str] = set()  # a group carries one channel's port run, whatever its base
         self._unfit: dict[tuple[str, str], Allocation] = {}  # persisted, but not allowed now
-        self._next = int(policy.network.network_address) + 1
         for allocation in existing:
             if self._fits(allocation):
                 self._remember(allocation)
@@ -132,7 +131,14 @@ class Allocator:
         return self.allocate_worlds([(world_id, world)])
 
     def allocate_worlds(self, worlds: Iterable[tuple[str, World]]) -> list[Allocation]:
-        """Allocate whatever the worlds need that they do not have yet; returns the new ones.
+        """Allocate whatever the worlds need that they do not have yet; returns the new ones."""
+        fresh = self.plan(worlds)
+        self.commit(fresh)
+        return fresh
+
+    def plan(self, worlds: Iterable[tuple[str, World]]) -> list[Allocation]:
+        """The allocations the worlds need that they do not have yet, without making them;
+        AllocationError, with nothing changed, if the range has too few free groups left.
         Every grantable request is honoured before anything is allocated freely, so a free
         allocation never takes a group some world asks for."""
         missing = [
@@ -141,39 +147,53 @@ class Allocator:
             for key in (UPDATES_KEY, *channel_keys(world))
             if (world_id, key) not in self._by_key
         ]
-        fresh = []
+        taken = set(self._taken)
+        chosen: dict[tuple[str, str], Allocation] = {}
+
+        def take(world_id: str, key: str, group: str) -> None:
+            chosen[world_id, key] = Allocation(world_id, key, group, self._port_for(key, group))
+            taken.add(group)
+
         for world_id, key, _ in missing:  # a group in range keeps its key; only its port moves
             unfit = self._unfit.get((world_id, key))
             if unfit is not None and self.policy.holds(unfit.group):
-                port = self._port_for(key, unfit.group)
-                fresh.append(self._remember(Allocation(world_id, key, unfit.group, port)))
+                take(world_id, key, unfit.group)
         for world_id, key, request in missing:
-            if (world_id, key) in self._by_key:
-                continue
-            if request is not None and self._grantable(request):
-                fresh.append(self._remember(Allocation(world_id, key, request.group, request.port)))
-        for world_id, key, _ in missing:
-            if (world_id, key) not in self._by_key:
-                group = self._free_group()
-                port = self._port_for(key, group)
-                fresh.append(self._remember(Allocation(world_id, key, group, port)))
-        return fresh
+            if (world_id, key) not in chosen and self._grantable(request, taken):
+                take(world_id, key, request.group)
+        unplaced = [(w, k) for w, k, _ in missing if (w, k) not in chosen]
+        free = self._free_groups(taken, len(unplaced))
+        for (world_id, key), group in zip(unplaced, free, strict=True):
+            take(world_id, key, group)
+        return list(chosen.values())
 
-    def _grantable(self, request: Channel) -> bool:
-        if not request.is_valid():
+    def commit(self, fresh: Iterable[Allocation]) -> None:
+        """Make planned allocations (persisted first: they are used once made)."""
+        for allocation in fresh:
+            self._remember(allocation)
+
+    def _grantable(self, request: Channel | None, taken: set[str]) -> bool:
+        if request is None or not request.is_valid():
             return False
-        return self.policy.holds(request.group) and request.group not in self._taken
+        return self.policy.holds(request.group) and request.group not in taken
 
-    def _free_group(self) -> str:
-        last = int(self.policy.network.broadcast_address)
-        for _ in range(self.policy.network.num_addresses):
-            if self._next >= last:
-                self._next = int(self.policy.network.network_address) + 1
-            group = str(ipaddress.IPv4Address(self._next))
-            self._next += 1
-            if group not in self._taken:
-                return group
-        raise AllocationError(f"no free multicast group left in {self.policy.network}")
+    def _free_groups(self, taken: set[str], count: int) -> list[str]:
+        """The first `count` groups of the range not in `taken`, lowest first."""
+        network = self.policy.network
+        free = self.policy.capacity - sum(1 for group in taken if self.policy.holds(group))
+        if count > free:
+            raise AllocationError(
+                f"the multicast range {network} is full: {count} more groups needed, "
+                f"only {free} of its {self.policy.capacity} left"
+            )
+        groups: list[str] = []
+        address = int(network.network_address) + 1
+        while len(groups) < count:
+            group = str(ipaddress.IPv4Address(address))
+            if group not in taken:
+                groups.append(group)
+            address += 1
+        return groups
 
     def room_channel(self, world_id: str, world: World, room: int) -> Channel:
         allocation = self._by_key[world_id, channel_key(world, room)]

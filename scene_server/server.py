@@ -19,7 +19,7 @@ from protocol.edit_batch import decode_batch
 from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
 from protocol.sdp import RoomSession, room_sdp
-from scene_server.allocation import AllocationPolicy, Allocator, check_capacity
+from scene_server.allocation import AllocationError, AllocationPolicy, Allocator, check_capacity
 from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
@@ -108,20 +108,20 @@ class SceneServer:
             loaded[hosted.id] = hosted
         worlds = [(h.id, h.state.world) for h in loaded.values()]
         check_capacity(self.allocator.policy, worlds)
-        self._save_allocations(self.allocator.allocate_worlds(worlds))
+        self._keep_allocations(self.allocator.plan(worlds))
         for hosted in loaded.values():
             self.host(hosted)
 
     def host(self, hosted: HostedWorld) -> None:
-        """Serve `hosted`, allocating its channels (persisted before they are used)."""
+        """Serve `hosted`, whose channels are allocated."""
         self.worlds[hosted.id] = hosted
-        self._allocate(hosted)
         self._publish(hosted, hosted.state)
 
     async def add_world(self, world_id: str, data: bytes) -> HostedWorld:
         """Host an uploaded world file as a new world `world_id`, saved into the worlds
         directory so a restart hosts it too. Raises EditRejected: 400 for a file that is not a
-        self-contained world, 409 for an id in use (or used before), 422 for an invalid world."""
+        self-contained world, 409 for an id in use (or used before) or a world the multicast
+        range has too few free groups left for, 422 for an invalid world."""
         async with self._uploading:
             directory = self.config.worlds_dir
             if world_id in self.worlds or any(directory.glob(f"{world_id}.*")):
@@ -134,20 +134,37 @@ class SceneServer:
                 except UploadError as error:
                     raise EditRejected(400, f"upload refused: {error}") from None
                 reject_invalid(await asyncio.to_thread(load_world, staged))
+                limits = self.config.limits
+                hosted = await asyncio.to_thread(load_hosted, staged, self.store, limits)
+                # From the plan to its commit nothing awaits, so no edit takes its groups.
+                world = hosted.state.world
+                fresh = self._plan_or_refuse(world_id, world, f"{world_id!r} not added")
                 for part in staged.parent.iterdir():
                     shutil.move(part, directory / part.name)
-            path = directory / staged.name
-            hosted = await asyncio.to_thread(load_hosted, path, self.store, self.config.limits)
+            hosted.source = directory / staged.name
+            self._keep_allocations(fresh)
             self.host(hosted)
-        log("world uploaded", world=world_id, path=str(path), bytes=len(data))
+        log("world uploaded", world=world_id, path=str(hosted.source), bytes=len(data))
         return hosted
 
-    def _allocate(self, hosted: HostedWorld) -> None:
-        self._save_allocations(self.allocator.allocate_world(hosted.id, hosted.state.world))
+    def _plan_or_refuse(self, world_id: str, world: World, undone: str) -> list[Allocation]:
+        """The allocations `world` would need as `world_id`, or EditRejected (409) if the range
+        cannot hold them: the world is fine, the server's range is what is short."""
+        try:
+            return self.allocator.plan([(world_id, world)])
+        except AllocationError as error:
+            log("multicast range full", logging.WARNING, world=world_id, reason=str(error))
+            raise EditRejected(
+                409,
+                f"{error}; {undone} (rooms that share a channel share a group; for more "
+                "groups the operator restarts the server with a wider --mcast-range)",
+            ) from None
 
-    def _save_allocations(self, fresh: list[Allocation]) -> None:
+    def _keep_allocations(self, fresh: list[Allocation]) -> None:
+        """Persist planned allocations, then make them (they are used once made)."""
         if fresh:
             self.store.save_allocations(fresh)
+            self.allocator.commit(fresh)
             for allocation in fresh:
                 self._log_allocation(allocation)
 
@@ -224,9 +241,11 @@ class SceneServer:
                     400, f"too big for one signed update: {error}; nothing applied"
                 ) from None
             next_state = await asyncio.to_thread(build_state, world, hosted.images, seq)
+            # Refused before it is journaled; from the plan to its commit nothing awaits.
+            fresh = self._plan_or_refuse(hosted.id, world, "nothing applied")
             self.store.append_edit(JournalEntry(hosted.id, seq, body, signed), time.time())
+            self._keep_allocations(fresh)
             self._publish(hosted, next_state)
-            self._allocate(hosted)
             self.metrics.edits += 1
             hosted.edits_since_snapshot += 1
             self._compact_if_due(hosted)

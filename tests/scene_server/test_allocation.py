@@ -92,6 +92,7 @@ def test_the_capacity_check_refuses_exactly_what_allocation_cannot_serve(prefix,
     except AllocationError:
         with pytest.raises(AllocationError):
             allocator.allocate_worlds(hosted)
+        assert all(allocator.lookup(w, "updates") is None for w, _ in hosted)  # all or none
         return
     allocator.allocate_worlds(hosted)
     network = policy.network

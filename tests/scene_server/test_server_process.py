@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import gzip
 import ipaddress
 import json
@@ -528,6 +529,66 @@ def test_a_moved_range_moves_the_allocations_outside_it_and_says_so(
     groups = [a.group for _, a in pairs]
     assert len(groups) == len(set(groups))  # still unique across the worlds
     assert again == after and no_moves == []
+
+
+def test_edits_and_uploads_that_need_more_groups_than_the_range_has_are_refused(
+    gallery_dir, server_process, tmp_path, gallery
+):
+    tiny = ipaddress.IPv4Network("239.255.1.0/28")  # holds the gallery's own requests
+    held = len({int(c) for c in gallery.rooms["channel"]}) + 1  # and its update group
+    free = tiny.num_addresses - 2 - held
+    assert 2 < free <= len(gallery.rooms) + 1, "the gallery no longer leaves a few groups free"
+    state = tmp_path / "state.sqlite"
+    flags = ("--mcast-range", str(tiny), "--token", "owner-token:owner")
+    server = server_process(gallery_dir, *flags, state=state)
+
+    def moving(rooms: range, subnet: int):  # each room asks for a group outside the range
+        return [scene.SetChannel(r, f"239.254.{subnet}.{r + 1}", 50000) for r in rooms]
+
+    async def crowd():
+        async with aiohttp.ClientSession() as session:
+            post = functools.partial(_post, session, server.url, "gallery")
+            fills = await post(moving(range(free - 1), 1))
+            over = await post(moving(range(2), 2))
+            unchanged = await _manifest(session, server.url, "gallery")
+            async with session.get(f"{server.url}/worlds/gallery/world.usdc") as reply:
+                world_file = await reply.read()
+            headers = {"Authorization": "Bearer owner-token"}
+            url = f"{server.url}/worlds/second"
+            async with session.put(url, data=world_file, headers=headers) as reply:
+                upload = reply.status, await reply.json()
+            last = await post(moving(range(1), 3))
+            async with session.get(f"{server.url}/worlds") as reply:
+                served = [w["id"] for w in (await reply.json())["worlds"]]
+        return fills, over, unchanged, upload, last, served
+
+    fills, over, unchanged, upload, last, served = run(crowd())
+    assert fills == (200, {"seq": 1, "version": 1})
+    status, body = over
+    assert status == 409, body
+    for words in (f"{tiny} is full", "nothing applied", "--mcast-range"):
+        assert words in body["error"], body["error"]
+    assert unchanged.version == 1
+    assert upload[0] == 409 and f"{tiny} is full" in upload[1]["error"], upload
+    assert last == (200, {"seq": 2, "version": 2})  # the last free group: the server is fine
+    assert served == ["gallery"] and not list(gallery_dir.glob("second*"))
+    server.kill(signal.SIGTERM)
+
+    # The journal holds the two accepted batches only, so a restart serves them as they were.
+    again = server_process(gallery_dir, *flags, state=state)
+
+    async def journal():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, again.url, "gallery")
+            async with session.get(f"{again.url}/worlds/gallery/updates?since=0") as reply:
+                return manifest, await reply.json()
+
+    manifest, updates = run(journal())
+    key = scene.public_key_from_hex(manifest.server_key)
+    batches = [scene.decode_update(bytes.fromhex(h), key).ops for h in updates["updates"]]
+    assert batches == [tuple(moving(range(free - 1), 1)), tuple(moving(range(1), 3))]
+    assert manifest.version == 2
+    assert all(ipaddress.IPv4Address(r.channel.group) in tiny for r in manifest.rooms)
 
 
 # -- hostile input and lifecycle ------------------------------------------------------------------
