@@ -89,7 +89,7 @@ from worlds.model import (
     World,
     empty,
 )
-from worlds.staged import staged
+from worlds.staged import name_for_content, staged
 from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
 
 UNITS_PER_METRE = 32.0
@@ -701,10 +701,15 @@ def texture_images(wad: Wad, doom_map: DoomMap) -> Iterator[tuple[str, np.ndarra
 
 
 def write_texture(directory: Path, name: str, image: np.ndarray) -> Path:
-    """`textures/NAME.png` under `directory`, renamed into place whole: a world may already
-    point at that name, and a process killed midway must not leave it a truncated image."""
-    path = directory / "textures" / f"{file_stem(name)}.png"
-    with staged(path) as (partial,):
-        if not cv2.imwrite(str(partial), np.ascontiguousarray(image[:, :, ::-1])):
-            raise WorldError(str(path), "could not be written", "check the directory is writable")
+    """`textures/NAME.png` under `directory`, or NAME-2.png (and so on) where another world's
+    different NAME.png is (Freedoom's two IWADs both have a SHAWN1, not alike); an identical
+    one is shared. Renamed into place whole: a killed process leaves no truncated image."""
+    encoded, png = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
+    if not encoded:
+        raise WorldError(f"texture {name}", "could not be encoded as PNG", "report this map")
+    data = png.tobytes()
+    path = name_for_content(directory / "textures", file_stem(name), ".png", data)
+    if not path.exists():
+        with staged(path) as (partial,):
+            partial.write_bytes(data)
     return path

@@ -76,3 +76,18 @@ def staged_together(*targets: Path) -> Iterator[tuple[Path, ...]]:
             os.replace(temp, target)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
+
+
+def name_for_content(folder: Path, stem: str, suffix: str, data: bytes) -> Path:
+    """`folder/STEM.suffix`, unless a different file holds that name (another world's image,
+    say): that one is never replaced; STEM-2, or the first after it that is free or holds
+    `data` already, is taken instead. A file holding `data` is shared as it is."""
+    path, number = folder / f"{stem}{suffix}", 1
+    while path.exists() and not _holds(path, data):
+        number += 1
+        path = folder / f"{stem}-{number}{suffix}"
+    return path
+
+
+def _holds(path: Path, data: bytes) -> bool:
+    return path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data

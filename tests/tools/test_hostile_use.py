@@ -24,6 +24,7 @@ ROOT = Path(__file__).parents[2]
 BIN = ROOT / ".venv" / "bin"
 OFFICE = samples.path("office")
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
+FREEDOOM1 = FREEDOOM2.with_name("freedoom1.wad")
 
 
 def run(program: str, *args: object) -> subprocess.CompletedProcess:
@@ -123,6 +124,42 @@ def test_interrupted_doom_import_leaves_whole_textures_and_no_world(tmp_path, si
     for png in left:  # each one whole: Pillow refuses a truncated PNG
         with Image.open(png) as image:
             image.load()
+
+
+def _texture_pixels(world_file: Path) -> dict[str, np.ndarray]:
+    """The images a world points at, by texture name (the ones its files hold)."""
+    from worlds.usd_store import load_world
+
+    textures = load_world(world_file).textures
+    return {t.name: cv2.imread(str(world_file.parent / t.path)) for t in textures}
+
+
+def test_doom_imports_sharing_a_folder_keep_each_others_textures(tmp_path):
+    """Freedoom's two IWADs give some textures the same name and other pixels: a second world
+    imported into the folder must not overwrite the first one's, and shares the alike ones."""
+    maps = {"e1m1": (FREEDOOM1, "E1M1"), "map01": (FREEDOOM2, "MAP01")}
+    shared = tmp_path / "shared"
+    for stem, (wad, name) in maps.items():
+        for world in (tmp_path / stem / "alone.usda", shared / f"{stem}.usda"):
+            result = run("cuvr-world", "import-doom", wad, name, "-o", world)
+            assert result.returncode == 0, result.stderr
+    files = {p.name: p.read_bytes() for p in (shared / "textures").iterdir()}
+    rerun = run("cuvr-world", "import-doom", FREEDOOM2, "MAP01", "-o", shared / "map01.usda", "-f")
+    assert rerun.returncode == 0, rerun.stderr
+    assert {p.name: p.read_bytes() for p in (shared / "textures").iterdir()} == files
+
+    alone = {stem: _texture_pixels(tmp_path / stem / "alone.usda") for stem in maps}
+    together = {stem: _texture_pixels(shared / f"{stem}.usda") for stem in maps}
+    for stem in maps:  # each world sees in the shared folder what it saw alone
+        assert alone[stem].keys() == together[stem].keys()
+        for name, image in alone[stem].items():
+            assert image is not None and np.array_equal(together[stem][name], image), name
+    common = alone["e1m1"].keys() & alone["map01"].keys()
+    differ = {n for n in common if not np.array_equal(alone["e1m1"][n], alone["map01"][n])}
+    assert differ and len(differ) < len(common), "the two IWADs no longer clash"
+    every = alone["e1m1"].keys() | alone["map01"].keys()
+    assert len(files) == len(every) + len(differ)  # alike ones shared, each clash a second file
+    assert leftovers(tmp_path) == []
 
 
 @pytest.mark.parametrize("size", ["-5", "0", "100000000"])

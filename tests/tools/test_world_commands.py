@@ -6,6 +6,7 @@ import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from worlds import samples
@@ -39,6 +40,25 @@ def test_new_world_from_each_template_stands_alone(tmp_path):
                              copy.with_changes(textures=(), name="x")) == []  # fmt: skip
     again = cuvr_world("new", tmp_path / "office" / "w.usda")
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_new_worlds_in_one_folder_share_alike_textures_and_keep_others(tmp_path):
+    theirs = tmp_path / "textures" / "plaster.png"  # another world's plaster, not the sample's
+    theirs.parent.mkdir()
+    cv2.imwrite(str(theirs), np.full((8, 8, 3), 7, np.uint8))
+    before = theirs.read_bytes()
+    for name in ("a", "b"):
+        result = cuvr_world("new", tmp_path / f"{name}.usda", "--template", "office")
+        assert result.returncode == 0, result.stderr
+    paths = {n: {t.name: t.path for t in load_world(tmp_path / f"{n}.usda").textures} for n in "ab"}
+    assert paths["a"] == paths["b"]  # the second world shares the first one's copies
+    assert paths["a"]["plaster"] == "textures/plaster-2.png" and theirs.read_bytes() == before
+    sample = samples.path("office").parent
+    for texture in load_world(samples.path("office")).textures:
+        assert (tmp_path / paths["a"][texture.name]).read_bytes() == (
+            sample / texture.path
+        ).read_bytes()
+    assert len(list(theirs.parent.iterdir())) == len(paths["a"]) + 1
 
 
 def test_info_json_describes_the_world(tmp_path):

@@ -318,6 +318,21 @@ def test_texture_png_round_trips(tmp_path, wad, imported):
     assert list(path.parent.iterdir()) == [path]  # written beside, renamed, nothing left over
 
 
+def test_a_different_texture_of_the_same_name_is_never_overwritten(tmp_path, wad, imported):
+    name, image = next(texture_images(wad, imported("MAP01")))
+    theirs = tmp_path / "textures" / f"{name}.png"
+    theirs.parent.mkdir()
+    other = 255 - image  # another world's image of that name, written as the importer would
+    cv2.imwrite(str(theirs), np.ascontiguousarray(other[:, :, ::-1]))
+    before = theirs.read_bytes()
+    ours = write_texture(tmp_path, name, image)
+    assert ours == theirs.with_name(f"{name}-2.png") and theirs.read_bytes() == before
+    assert (cv2.imread(str(ours))[:, :, ::-1] == image).all()
+    assert write_texture(tmp_path, name, image) == ours  # identical: shared, not a third
+    assert write_texture(tmp_path, name, other) == theirs  # theirs, identical: shared too
+    assert sorted(theirs.parent.iterdir()) == sorted([theirs, ours])  # nothing left beside
+
+
 def test_channels_are_sequential_admin_scoped_groups(imported):
     world = imported("MAP01").world
     assert len(world.channels) == len(world.rooms)

@@ -1,7 +1,9 @@
 """`cuvr-world import-doom WAD MAP -o out.usda`: a Doom-format map as a cuvr world.
 
-Textures are written first, each renamed into place whole, then the world. Interrupted, it
-leaves the textures written so far (whole, and the same a rerun writes) and no world.
+Textures are written first, each renamed into place whole, then the world. A different image
+of the same name already in textures/ (another world's) is left alone: this world's is written
+as NAME-2.png and the world points there; an identical one is shared. Interrupted, it leaves
+the textures written so far (whole, and the same a rerun writes) and no world.
 """
 
 from __future__ import annotations
@@ -9,13 +11,14 @@ from __future__ import annotations
 import argparse
 import collections
 import importlib
+from dataclasses import replace
 from pathlib import Path
 
 from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from worlds import doom
 from worlds.errors import WorldError
-from worlds.model import NO_INDEX
+from worlds.model import NO_INDEX, World
 from worlds.wad import combine_wads, read_wad
 
 
@@ -57,14 +60,24 @@ def run(args: argparse.Namespace) -> int:
         progress.update(step, total=1, completed=1)
         save_world = _usd_saver()
         images = progress.add_task("textures", total=len(doom_map.world.textures))
+        written = {}
         for name, image in doom.texture_images(wad, doom_map):
-            doom.write_texture(args.output.parent, name, image)
+            written[name] = doom.write_texture(args.output.parent, name, image)
             progress.advance(images)
         progress.add_task(f"saving {args.output.name}", total=None)
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        save_world(doom_map.world, args.output)
+        save_world(_pointing_at(doom_map.world, written, args.output.parent), args.output)
     _print_summary(doom_map, args.output, args.verbose)
     return 0
+
+
+def _pointing_at(world: World, written: dict[str, Path], folder: Path) -> World:
+    """`world` with each texture's path the file written for it (NAME-2.png after a clash)."""
+    textures = tuple(
+        replace(t, path=written[t.name].relative_to(folder).as_posix()) if t.name in written else t
+        for t in world.textures
+    )
+    return world.with_changes(textures=textures)
 
 
 def _usd_saver():

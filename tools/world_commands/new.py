@@ -13,6 +13,7 @@ from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds import samples
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.model import Texture, World
+from worlds.staged import name_for_content
 
 EMPTY = "empty"
 
@@ -67,18 +68,10 @@ def _copy_textures(world: World, source_dir: Path, target_dir: Path) -> tuple[Te
     for texture in world.textures:
         source = source_dir / texture.path
         target = Path("textures") / f"{texture.name}.png"
-        if source.is_file():
-            target = _free_name(source, target_dir, texture.name)
-            shutil.copyfile(source, target_dir / target)
+        if source.is_file():  # another world's different NAME.png there is never replaced
+            data = source.read_bytes()
+            path = name_for_content(target_dir / "textures", texture.name, ".png", data)
+            shutil.copyfile(source, path)
+            target = path.relative_to(target_dir)
         textures.append(Texture(texture.name, target.as_posix()))
     return tuple(textures)
-
-
-def _free_name(source: Path, target_dir: Path, name: str) -> Path:
-    """textures/NAME.png, unless another world's different NAME.png is there: never replace
-    it, take NAME-2.png (or the first free or identical one after) instead."""
-    data, target, number = source.read_bytes(), Path("textures") / f"{name}.png", 1
-    while (target_dir / target).exists() and (target_dir / target).read_bytes() != data:
-        number += 1
-        target = Path("textures") / f"{name}-{number}.png"
-    return target
