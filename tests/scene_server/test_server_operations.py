@@ -41,6 +41,9 @@ from worlds.model import WallFlag
 from worlds.usd_store import load_world, save_world
 
 OWNER = "owner-token"
+# Beside the config in the test's folder: the default is state.sqlite in the working directory
+# (the repository), which every run, and every test run side by side, would share.
+OWN_STATE = 'state_path = "state.sqlite"\n'
 namespace = test_sdp.namespace  # the fixture: a network namespace routing 239.255/16 to lo
 SAMPLE = re.compile(r'^([a-z_]+)(?:\{([a-z]+)="([^"]*)"\})? (\S+)$')
 
@@ -188,7 +191,7 @@ def test_oversized_textures_are_refused_and_replaced(tmp_path, server_process, f
         cv2.imwrite(str(path), cv2.cvtColor(images[texture.name], cv2.COLOR_RGB2BGR))
     config = tmp_path / "server.toml"
     config.write_text(f'worlds_dir = "{worlds}"\nlisten = "127.0.0.1:{free_tcp_port}"\n'
-                      "[limits]\nmax_texture_side = 256\n")  # fmt: skip
+                      f'{OWN_STATE}[limits]\nmax_texture_side = 256\n')  # fmt: skip
     start = [sys.executable, "-m", "tools.server_cli", "--config", str(config), *_mcast_range()]
     server = server_process.command(start, free_tcp_port)
 
@@ -214,7 +217,7 @@ def test_the_connection_limit_counts_open_streams(
 ):
     config = tmp_path / "server.toml"
     config.write_text(f'worlds_dir = "{gallery_dir}"\nlisten = "127.0.0.1:{free_tcp_port}"\n'
-                      "[limits]\nmax_connections = 2\n")  # fmt: skip
+                      f"{OWN_STATE}[limits]\nmax_connections = 2\n")  # fmt: skip
     start = [sys.executable, "-m", "tools.server_cli", "--config", str(config), *_mcast_range()]
     server = server_process.command(start, free_tcp_port)
     stream = f"{server.url}/worlds/gallery/stream"
@@ -255,7 +258,7 @@ def test_world_uploads_hostile_invalid_and_good(gallery_dir, server_process, tmp
     port = free_port()
     config = tmp_path / "server.toml"
     config.write_text(
-        f'worlds_dir = "{gallery_dir}"\nlisten = "127.0.0.1:{port}"\n'
+        f'worlds_dir = "{gallery_dir}"\nlisten = "127.0.0.1:{port}"\n{OWN_STATE}'
         f'tokens = [{{ token = "{OWNER}", role = "owner" }}, {{ token = "{EDITOR}", '
         'role = "editor" }]\n[limits]\nmax_upload_bytes = 1048576\n'
     )
