@@ -138,7 +138,7 @@ class SceneServer:
                 hosted = await asyncio.to_thread(load_hosted, staged, self.store, limits)
                 # From the plan to its commit nothing awaits, so no edit takes its groups.
                 world = hosted.state.world
-                fresh = self._plan_or_refuse(world_id, world, f"{world_id!r} not added")
+                fresh = self._plan_or_refuse(hosted.id, world, f"{world_id!r} not added")
                 for part in staged.parent.iterdir():
                     shutil.move(part, directory / part.name)
             hosted.source = directory / staged.name
