@@ -306,6 +306,8 @@ async def put_world(request: web.Request) -> web.Response:
         world_id = scene.check_world_id(request.match_info["world"])
     except ProtocolError as error:
         raise _problem(web.HTTPBadRequest, str(error)) from None
+    if "." in world_id:  # a world's id is its file name up to the first dot
+        raise _problem(web.HTTPBadRequest, f"an uploaded world's id has no dots: {world_id!r}")
     if _role(request, world_id) != "owner":
         raise _problem(web.HTTPForbidden, "only owners may upload worlds")
     data = await _read_limited(request, server.config.limits.max_upload_bytes)

@@ -278,6 +278,7 @@ def test_world_uploads_hostile_invalid_and_good(gallery_dir, server_process, tmp
                 "editor": await put("new", good, token=EDITOR),
                 "no token": await put("new", good, token=None),
                 "bad id": await put("UPPER", good),
+                "dotted id": await put("v1.2", good),
                 "exists": await put("gallery", good),
                 "not usd": await put("new", b'{"ops": []}'),
                 "truncated": await put("new", good[: len(good) // 3]),
@@ -293,7 +294,7 @@ def test_world_uploads_hostile_invalid_and_good(gallery_dir, server_process, tmp
     results, manifest = run(upload())
     assert results["editor"][0] == 403 and results["no token"][0] == 401
     assert results["exists"][0] == 409 and results["huge"][0] == 413
-    for name in ("bad id", "not usd", "truncated", "damaged", "sublayer"):
+    for name in ("bad id", "dotted id", "not usd", "truncated", "damaged", "sublayer"):
         status, body = results[name]
         assert status == 400 and body["error"] and "\n" not in body["error"], (name, body)
     assert str(outside) in results["sublayer"][1]["error"]
