@@ -10,12 +10,16 @@ A persisted allocation the configuration no longer allows (its group outside the
 port not the one the policy gives its kind) is not served: hosting its world allocates it
 anew, as if it were missing, and the store replaces the row. Any other persisted allocation is
 kept as it is, so a restart with the same range changes nothing.
+
+An allocation whose world no longer uses its key (a room moved to another channel, or removed)
+is released, and its group goes back to the range. The allocations of a world that is not
+served (its file gone) are kept, and keep their groups taken, for when it comes back.
 """
 
 from __future__ import annotations
 
 import ipaddress
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 
 from scene_server.store import Allocation
@@ -60,23 +64,32 @@ def channel_keys(world: World) -> tuple[str, ...]:
     return tuple(dict.fromkeys(channel_key(world, r) for r in range(len(world.rooms))))
 
 
-def check_capacity(policy: AllocationPolicy, worlds: Iterable[tuple[str, World]]) -> None:
+def check_capacity(
+    policy: AllocationPolicy, worlds: Iterable[tuple[str, World]], held_elsewhere: int = 0
+) -> None:
     """Refuse, before anything is allocated, worlds that need more groups (one per distinct
-    room channel, plus an update group each) than the range holds: else the server runs out
-    partway, or serves groups a wider range gave out before a restart."""
+    room channel, plus an update group each) than the range holds beside the
+    `held_elsewhere` groups of worlds not served now: else the server runs out partway, or
+    serves groups a wider range gave out before a restart."""
     needed = 0
     for world_id, world in worlds:
         own = 1 + len(channel_keys(world))
         needed += own
-        if needed > policy.capacity:
+        if held_elsewhere + needed > policy.capacity:
             others = needed - own
             before = f" besides the {others} the worlds before it take" if others else ""
             raise AllocationError(
                 f"world {world_id!r} has {len(world.rooms)} rooms on {own - 1} channels, which "
                 f"need {own} multicast groups with its update group{before}, but the range "
-                f"{policy.network} holds {policy.capacity} "
+                f"{policy.network} holds {policy.capacity}{_held_note(held_elsewhere)} "
                 "(give a wider --mcast-range, or network in the file)"
             )
+
+
+def _held_note(held: int) -> str:
+    if not held:
+        return ""
+    return f", {held} of them kept for worlds not served now (their files are gone or did not load)"
 
 
 def requested(key: str) -> Channel | None:
@@ -87,20 +100,23 @@ def requested(key: str) -> Channel | None:
 
 
 class Allocator:
-    """The server's allocation table, in memory, extended as worlds are hosted or edited."""
+    """The server's allocation table, in memory: extended as worlds are hosted or edited, and
+    released as they stop using a key."""
 
     def __init__(self, policy: AllocationPolicy, existing: Iterable[Allocation] = ()) -> None:
         self.policy = policy
-        self._by_key: dict[tuple[str, str], Allocation] = {}
-        self._taken: set[str] = set()  # a group carries one channel's port run, whatever its base
-        self._unfit: dict[tuple[str, str], Allocation] = {}  # persisted, but not allowed now
+        self._served: dict[str, dict[str, Allocation]] = {}  # world -> key -> in force
+        self._unfit: dict[str, dict[str, Allocation]] = {}  # persisted, but not allowed now
+        # The one (world, key) holding each group of the range: a group carries one channel's
+        # port run, whatever its base.
+        self._holders: dict[str, tuple[str, str]] = {}
         for allocation in existing:
             if self._fits(allocation):
                 self._remember(allocation)
                 continue
-            self._unfit[allocation.world, allocation.key] = allocation
+            self._unfit.setdefault(allocation.world, {})[allocation.key] = allocation
             if policy.holds(allocation.group):  # kept for its key, with the policy's port
-                self._taken.add(allocation.group)
+                self._holders[allocation.group] = (allocation.world, allocation.key)
 
     def _port_for(self, key: str, group: str) -> int:
         """The port an allocation of `key` on `group` gets: its request's, if it is the
@@ -117,15 +133,15 @@ class Allocator:
 
     def superseded(self, allocation: Allocation) -> Allocation | None:
         """The persisted allocation of the same key that `allocation` replaced, if any."""
-        return self._unfit.get((allocation.world, allocation.key))
+        return self._unfit.get(allocation.world, {}).get(allocation.key)
 
     def _remember(self, allocation: Allocation) -> Allocation:
-        self._by_key[allocation.world, allocation.key] = allocation
-        self._taken.add(allocation.group)
+        self._served.setdefault(allocation.world, {})[allocation.key] = allocation
+        self._holders[allocation.group] = (allocation.world, allocation.key)
         return allocation
 
     def lookup(self, world_id: str, key: str) -> Allocation | None:
-        return self._by_key.get((world_id, key))
+        return self._served.get(world_id, {}).get(key)
 
     def allocate_world(self, world_id: str, world: World) -> list[Allocation]:
         return self.allocate_worlds([(world_id, world)])
@@ -140,14 +156,15 @@ class Allocator:
         """The allocations the worlds need that they do not have yet, without making them;
         AllocationError, with nothing changed, if the range has too few free groups left.
         Every grantable request is honoured before anything is allocated freely, so a free
-        allocation never takes a group some world asks for."""
+        allocation never takes a group some world asks for. Groups the worlds are about to
+        stop using are still taken: they are released only once the change is durable."""
         missing = [
             (world_id, key, requested(key))
             for world_id, world in worlds
             for key in (UPDATES_KEY, *channel_keys(world))
-            if (world_id, key) not in self._by_key
+            if self.lookup(world_id, key) is None
         ]
-        taken = set(self._taken)
+        taken = set(self._holders)
         chosen: dict[tuple[str, str], Allocation] = {}
 
         def take(world_id: str, key: str, group: str) -> None:
@@ -155,7 +172,7 @@ class Allocator:
             taken.add(group)
 
         for world_id, key, _ in missing:  # a group in range keeps its key; only its port moves
-            unfit = self._unfit.get((world_id, key))
+            unfit = self._unfit.get(world_id, {}).get(key)
             if unfit is not None and self.policy.holds(unfit.group):
                 take(world_id, key, unfit.group)
         for world_id, key, request in missing:
@@ -171,6 +188,26 @@ class Allocator:
         """Make planned allocations (persisted first: they are used once made)."""
         for allocation in fresh:
             self._remember(allocation)
+
+    def unused(self, world_id: str, world: World) -> list[Allocation]:
+        """The persisted allocations of `world_id` (as the store holds them) whose keys
+        `world` no longer uses: a room moved to another channel, or removed."""
+        used = {UPDATES_KEY, *channel_keys(world)}
+        rows = {**self._unfit.get(world_id, {}), **self._served.get(world_id, {})}
+        return [allocation for key, allocation in rows.items() if key not in used]
+
+    def release(self, allocations: Iterable[Allocation]) -> None:
+        """Forget allocations (deleted from the store first), so their groups are free."""
+        for allocation in allocations:
+            world, key = allocation.world, allocation.key
+            self._served.get(world, {}).pop(key, None)
+            self._unfit.get(world, {}).pop(key, None)
+            if self._holders.get(allocation.group) == (world, key):
+                del self._holders[allocation.group]
+
+    def held_apart_from(self, world_ids: Collection[str]) -> int:
+        """How many groups of the range are held by worlds other than `world_ids`."""
+        return sum(1 for world, _ in self._holders.values() if world not in world_ids)
 
     def _grantable(self, request: Channel | None, taken: set[str]) -> bool:
         if request is None or not request.is_valid():
@@ -196,9 +233,9 @@ class Allocator:
         return groups
 
     def room_channel(self, world_id: str, world: World, room: int) -> Channel:
-        allocation = self._by_key[world_id, channel_key(world, room)]
+        allocation = self._served[world_id][channel_key(world, room)]
         return Channel(allocation.group, allocation.port)
 
     def update_channel(self, world_id: str) -> Channel:
-        allocation = self._by_key[world_id, UPDATES_KEY]
+        allocation = self._served[world_id][UPDATES_KEY]
         return Channel(allocation.group, allocation.port)

@@ -107,7 +107,11 @@ class SceneServer:
                 continue
             loaded[hosted.id] = hosted
         worlds = [(h.id, h.state.world) for h in loaded.values()]
-        check_capacity(self.allocator.policy, worlds)
+        # Groups of worlds not served now stay theirs, so they count against the range.
+        elsewhere = self.allocator.held_apart_from(loaded.keys())
+        check_capacity(self.allocator.policy, worlds, elsewhere)
+        for world_id, world in worlds:  # as replayed from the journal, so durable
+            self._free_unused(world_id, world)
         self._keep_allocations(self.allocator.plan(worlds))
         for hosted in loaded.values():
             self.host(hosted)
@@ -144,6 +148,7 @@ class SceneServer:
             hosted.source = directory / staged.name
             self._keep_allocations(fresh)
             self.host(hosted)
+            self._free_unused(hosted.id, world)  # an earlier world's of this id, file gone
         log("world uploaded", world=world_id, path=str(hosted.source), bytes=len(data))
         return hosted
 
@@ -167,6 +172,19 @@ class SceneServer:
             self.allocator.commit(fresh)
             for allocation in fresh:
                 self._log_allocation(allocation)
+
+    def _free_unused(self, world_id: str, world: World) -> None:
+        """Release the allocations `world` no longer uses, their groups free for later ones.
+        Called only once `world` is durable (its edit journaled, or its file in place): a
+        crash before the delete leaves a row that the next start-up frees, whereas freeing
+        first could hand a group that a room still uses to another."""
+        unused = self.allocator.unused(world_id, world)
+        if unused:
+            self.store.free_allocations(unused)
+            self.allocator.release(unused)
+        for allocation in unused:
+            log("channel freed", world=allocation.world, key=allocation.key,
+                group=allocation.group, port=allocation.port)  # fmt: skip
 
     def _log_allocation(self, allocation: Allocation) -> None:
         old = self.allocator.superseded(allocation)
@@ -246,6 +264,7 @@ class SceneServer:
             self.store.append_edit(JournalEntry(hosted.id, seq, body, signed), time.time())
             self._keep_allocations(fresh)
             self._publish(hosted, next_state)
+            self._free_unused(hosted.id, world)
             self.metrics.edits += 1
             hosted.edits_since_snapshot += 1
             self._compact_if_due(hosted)

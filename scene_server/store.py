@@ -108,6 +108,14 @@ class StateStore:
                 [(a.world, a.key, a.group, a.port) for a in allocations],
             )
 
+    def free_allocations(self, allocations: list[Allocation]) -> None:
+        """Delete exactly these rows (a row since replaced stays), all or none."""
+        with self._db:
+            self._db.executemany(
+                "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
+                [(a.world, a.key, a.group, a.port) for a in allocations],
+            )
+
     # -- snapshots --
 
     def snapshot(self, world: str) -> tuple[int, Path] | None:

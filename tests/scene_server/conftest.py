@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from protocol import scene
 from tools.demo import free_port, wait_for_server
 from worlds.builder import RoomSpec, build_world, exhibit, spawn
 from worlds.usd_store import save_world
@@ -119,6 +120,19 @@ def gallery_world(name: str = "gallery", base_group: str = "239.255.1.0"):
     ]
     things = [spawn(9.0, 2.0, math.pi / 2), exhibit(15.0, 7.9, -math.pi / 2, "brick")]
     return build_world(rooms, things, name=name, base_group=base_group)
+
+
+def closets(first: int, count: int) -> list[scene.Op]:
+    """Edit operations adding `count` closets in a row south of the gallery's hub, rooms
+    `first`.. of the world: each a room and its four solid walls, clockwise seen from above."""
+    ops: list[scene.Op] = []
+    for i in range(count):
+        x = 4.0 * i
+        corners = [(x, -4.0), (x, -1.0), (x + 3.0, -1.0), (x + 3.0, -4.0)]
+        edges = zip(corners, corners[1:] + corners[:1], strict=True)
+        ops += [scene.AddRoom(f"closet{first + i}", 0.0, 2.5, "floor", "ceiling", 0.5),
+                *(scene.AddWall(first + i, *a, *b, -1, 0, "wall") for a, b in edges)]  # fmt: skip
+    return ops
 
 
 @pytest.fixture(scope="session")

@@ -10,6 +10,7 @@ import urllib.request
 
 import numpy as np
 
+from protocol import scene
 from tests.scene_server.conftest import REPO, free_port, gallery_world, launch
 from worlds.model import NO_INDEX
 from worlds.usd_store import save_world
@@ -145,3 +146,38 @@ def test_a_multicast_range_too_narrow_for_the_rooms_is_one_line(gallery_dir, ser
     # groups outside the narrow one.
     server_process(gallery_dir, "--mcast-range", "239.255.1.0/24", state=state).kill(signal.SIGTERM)
     assert_one_line(start(*flags, "--mcast-range", narrow), *words)
+
+
+def _room_channels(server, world: str) -> list[tuple[str, int]]:
+    with urllib.request.urlopen(f"{server.url}/worlds/{world}", timeout=10) as reply:
+        manifest = scene.decode_manifest(reply.read())
+    return [(r.channel.group, r.channel.port) for r in manifest.rooms]
+
+
+def test_a_world_whose_file_is_gone_keeps_its_groups_and_they_count_at_start(
+    gallery_dir, server_process, tmp_path
+):
+    tiny = "239.255.1.0/28"  # 14 groups: the gallery's six rooms and update group, and a twin's
+    state, aside = tmp_path / "state.sqlite", tmp_path / "aside"
+    twin = gallery_world("twin")
+    held = len(twin.channels) + 1
+    save_world(twin, gallery_dir / "twin.usda")
+    flags = ("--mcast-range", tiny)
+    first = server_process(gallery_dir, *flags, state=state)
+    before = _room_channels(first, "twin")
+    first.kill(signal.SIGTERM)
+    aside.mkdir()
+    for part in gallery_dir.glob("twin.*"):
+        part.rename(aside / part.name)
+    server_process(gallery_dir, *flags, state=state).kill(signal.SIGTERM)  # the gallery alone
+    # A new world would fit the range beside the gallery, were the twin's groups not kept.
+    save_world(gallery_world("other"), gallery_dir / "other.usda")
+    refused = start("--worlds", gallery_dir, "--state", state, "--listen", "127.0.0.1:0", *flags)
+    assert_one_line(refused, "'other'", f"{tiny} holds 14", f"{held} of them kept for worlds "
+                    "not served now", "--mcast-range")  # fmt: skip
+    for part in gallery_dir.glob("other.*"):
+        part.unlink()
+    for part in aside.iterdir():
+        part.rename(gallery_dir / part.name)
+    back = server_process(gallery_dir, *flags, state=state)
+    assert _room_channels(back, "twin") == before

@@ -24,6 +24,7 @@ from protocol import sap, scene
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.sdp import room_from_sdp
+from tests.scene_server.conftest import closets
 from worlds.chunks import assemble_world, decode_container, decode_texture
 from worlds.compiled import compile_world
 from worlds.usd_store import load_textures, load_world, save_world
@@ -63,6 +64,20 @@ async def _stream(url: str, world: str, pose: scene.PoseUpdate, have=()) -> list
             elif isinstance(frame, scene.Error):
                 raise AssertionError(frame.message)
     raise AssertionError("stream closed before Done")
+
+
+def manifest_and_journal(url: str, world: str) -> tuple[scene.Manifest, list[tuple[scene.Op, ...]]]:
+    """A server's manifest of `world` and every batch its journal holds, signatures checked."""
+
+    async def fetch():
+        async with aiohttp.ClientSession() as session:
+            manifest = await _manifest(session, url, world)
+            async with session.get(f"{url}/worlds/{world}/updates?since=0") as reply:
+                return manifest, await reply.json()
+
+    manifest, journal = run(fetch())
+    key = scene.public_key_from_hex(manifest.server_key)
+    return manifest, [scene.decode_update(bytes.fromhex(h), key).ops for h in journal["updates"]]
 
 
 def _spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
@@ -541,6 +556,9 @@ def test_edits_and_uploads_that_need_more_groups_than_the_range_has_are_refused(
     state = tmp_path / "state.sqlite"
     flags = ("--mcast-range", str(tiny), "--token", "owner-token:owner")
     server = server_process(gallery_dir, *flags, state=state)
+    # New rooms need a group each. Moved rooms give theirs back, but only once the edit is
+    # journaled: until then a move needs its new group free.
+    fill = closets(len(gallery.rooms), free - 1)
 
     def moving(rooms: range, subnet: int):  # each room asks for a group outside the range
         return [scene.SetChannel(r, f"239.254.{subnet}.{r + 1}", 50000) for r in rooms]
@@ -548,7 +566,7 @@ def test_edits_and_uploads_that_need_more_groups_than_the_range_has_are_refused(
     async def crowd():
         async with aiohttp.ClientSession() as session:
             post = functools.partial(_post, session, server.url, "gallery")
-            fills = await post(moving(range(free - 1), 1))
+            fills = await post(fill)
             over = await post(moving(range(2), 2))
             unchanged = await _manifest(session, server.url, "gallery")
             async with session.get(f"{server.url}/worlds/gallery/world.usdc") as reply:
@@ -576,17 +594,8 @@ def test_edits_and_uploads_that_need_more_groups_than_the_range_has_are_refused(
 
     # The journal holds the two accepted batches only, so a restart serves them as they were.
     again = server_process(gallery_dir, *flags, state=state)
-
-    async def journal():
-        async with aiohttp.ClientSession() as session:
-            manifest = await _manifest(session, again.url, "gallery")
-            async with session.get(f"{again.url}/worlds/gallery/updates?since=0") as reply:
-                return manifest, await reply.json()
-
-    manifest, updates = run(journal())
-    key = scene.public_key_from_hex(manifest.server_key)
-    batches = [scene.decode_update(bytes.fromhex(h), key).ops for h in updates["updates"]]
-    assert batches == [tuple(moving(range(free - 1), 1)), tuple(moving(range(1), 3))]
+    manifest, batches = manifest_and_journal(again.url, "gallery")
+    assert batches == [tuple(fill), tuple(moving(range(1), 3))]
     assert manifest.version == 2
     assert all(ipaddress.IPv4Address(r.channel.group) in tiny for r in manifest.rooms)
 
