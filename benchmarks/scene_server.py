@@ -15,6 +15,8 @@
      one (the .usdc names its textures by path and holds none). A plain server would serve
      those by path, so the plain side is not charged the manifest it here takes their ids from.
    Two floors: the complete view's bytes over the link rate, and those plus the manifest's.
+   A check: the frame a client draws from the chunks held when the view was complete
+   (assembled and compiled as client.net.scene does) against the whole world's, in pixels.
 2. N stream clients on loopback (a small world, every client fully loaded): time from an
    edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
    and edits; the server's resident memory per connected client.
@@ -49,6 +51,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from client.net.scene import assemble_partial  # noqa: E402
 from client.render.kernels import mip_level  # noqa: E402
 from client.render.renderer import TEXELS_PER_METRE, Renderer, camera_in_room  # noqa: E402
 from protocol import scene  # noqa: E402
@@ -217,17 +220,34 @@ class CompleteView:
         return self._base(self.framed) | self._levels(finest)
 
 
+def render_view(renderer: Renderer, compiled, x: float, y: float, yaw: float) -> np.ndarray:
+    out = np.zeros((VIEW_HEIGHT, VIEW_WIDTH, 3), np.uint8)
+    renderer.render(compiled, camera_in_room(compiled, x, y, yaw), out=out)
+    return out
+
+
+def pixels_off(manifest: scene.Manifest, held: dict[str, bytes], full) -> int:
+    """Pixels in which the frame a client draws from `held` (assembled and compiled as
+    client.net.scene does) differs from the full world's frame, from the first spawn."""
+    assembled = assemble_partial(manifest, held)
+    if assembled is None:
+        return VIEW_WIDTH * VIEW_HEIGHT
+    spawn = manifest.spawns[0]
+    partial = compile_world(assembled.world, assembled.textures)
+    renderer = Renderer(VIEW_WIDTH, VIEW_HEIGHT)
+    ours = render_view(renderer, partial, spawn.x, spawn.y, spawn.yaw)
+    theirs = render_view(renderer, full, spawn.x, spawn.y, spawn.yaw)
+    return int(np.any(ours != theirs, axis=2).sum())
+
+
 def sampled_levels(compiled, x: float, y: float, yaw: float) -> set[tuple[int, int]]:
     """(texture, level) pairs the renderer samples for the view from (x, y) facing `yaw`."""
     renderer = Renderer(VIEW_WIDTH, VIEW_HEIGHT)
-    camera = camera_in_room(compiled, x, y, yaw)
     texels = renderer.tables_for(compiled).atlas[0]
     rows = compiled.mips.levels
 
     def frame() -> np.ndarray:
-        out = np.zeros((VIEW_HEIGHT, VIEW_WIDTH, 3), np.uint8)
-        renderer.render(compiled, camera, out=out)
-        return out
+        return render_view(renderer, compiled, x, y, yaw)
 
     reference = frame()
 
@@ -273,13 +293,16 @@ def spawn_pose(manifest: scene.Manifest) -> scene.PoseUpdate:
 
 async def progressive_view(
     url: str, world: str, wanted: dict[str, set[Wanted]]
-) -> dict[str, tuple[float, int]]:
-    """Per wanted set: when manifest and stream had delivered all of it, and the bytes sent."""
+) -> tuple[dict[str, tuple[float, int]], dict[str, bytes]]:
+    """Per wanted set: when manifest and stream had delivered all of it, and the bytes sent;
+    and the chunks held when the first set (the view) was complete."""
     start = time.perf_counter()
     manifest, received, _ = await fetch_manifest(url, world)
     missing = {name: set(ids) for name, ids in wanted.items()}
     textures = textures_of(manifest)
     complete: dict[str, tuple[float, int]] = {}
+    held: dict[str, bytes] = {}
+    held_at_view: dict[str, bytes] = {}
     stream = f"{url}/worlds/{world}/stream"
     async with aiohttp.ClientSession() as session, session.ws_connect(stream, max_msg_size=0) as ws:
         await ws.send_str(scene.encode_text_frame(scene.Hello(world)))
@@ -289,13 +312,15 @@ async def progressive_view(
             if not isinstance(frame, scene.Chunk):
                 continue
             received += frame.ref.size
+            held[frame.ref.id] = frame.data
             met = satisfied(textures, frame.ref)
             for name, ids in missing.items():
                 ids -= met
                 if not ids and name not in complete:
                     complete[name] = (time.perf_counter() - start, received)
+                    held_at_view = held_at_view or dict(held)
             if len(complete) == len(wanted):
-                return complete
+                return complete, held_at_view
     raise RuntimeError("stream ended before the view was complete")
 
 
@@ -324,10 +349,12 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
                     if c.kind == scene.ChunkKind.TEXTURE_MIP and c.level == 0]  # fmt: skip
         streams, plain = [], []
         for _ in range(rounds):
-            streams.append(asyncio.run(progressive_view(url, "map12", wanted)))
+            timings, held = asyncio.run(progressive_view(url, "map12", wanted))
+            streams.append(timings)
             plain.append(asyncio.run(plain_view(url, "map12", textures)))
     finally:
         stop(process)
+    differing = pixels_off(manifest, held, complete.compiled)
     slow, slow_bytes, usdc_time, usdc_bytes = _median(plain)
     total = sum(c.size for c in manifest.chunks)
     print(f"MAP12 at {rate / 1e6:.2f} MB/s: {len(manifest.rooms)} rooms, {len(manifest.chunks)} "
@@ -338,7 +365,12 @@ def first_view(folder: Path, worlds: Path, rate: float, rounds: int) -> dict[str
           f"({slow_bytes / 1e6:.2f} MB; its bytes alone at the link rate take "
           f"{slow_bytes / rate:.2f} s); the usdc alone {usdc_time:.2f} s "
           f"({usdc_bytes / 1e6:.2f} MB)")  # fmt: skip
-    result = {"plain": slow, "plain_bytes": slow_bytes / rate, "usdc": usdc_time}
+    print(
+        f"  the frame a client draws from what it held when the view was complete differs "
+        f"from the whole world's in {differing} of {VIEW_WIDTH * VIEW_HEIGHT} pixels"
+    )
+    result = {"plain": slow, "plain_bytes": slow_bytes / rate, "usdc": usdc_time,
+              "pixels_off": differing}  # fmt: skip
     for name, ids in wanted.items():
         fast, fast_bytes = _median([run[name] for run in streams])
         floor = complete.size(ids) / rate
@@ -546,7 +578,8 @@ def main() -> None:
     ratio = view["view"] / view["plain"]
     print(
         f"summary: first complete view progressive/plain {ratio:.3f} (target <= 0.2: "
-        f"{'met' if ratio <= 0.2 else 'NOT met'}), against the plain bytes alone "
+        f"{'met' if ratio <= 0.2 else 'NOT met'}; the client's frame then "
+        f"{view['pixels_off']} pixels off the whole world's), against the plain bytes alone "
         f"{view['view'] / view['plain_bytes']:.3f}, against the usdc alone "
         f"{view['view'] / view['usdc']:.3f}, progressive/floor "
         f"{view['view'] / view['view_floor']:.2f} "
