@@ -342,24 +342,30 @@ def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Asse
     meta = next((c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD), None)
     if meta is None or meta not in chunks:
         return None
-    present, room_data, wall_rows = set(), [], []
+    present, room_data = set(), []
     for room in range(len(manifest.rooms)):
         geometry = manifest.room_geometry(room)
         if geometry is not None and geometry.id in chunks:
-            data = chunks[geometry.id]
             present.add(room)
-            room_data.append(data)
-            wall_rows.append(decode_container(data, f"room chunk {room}")[1]["wall_index"])
+            room_data.append(chunks[geometry.id])
     if not present:
         return None
     exhibit_kind = scene.ChunkKind.EXHIBIT
     exhibits = [chunks[c.id] for c in manifest.chunks if c.kind == exhibit_kind and c.id in chunks]
-    try:
+    try:  # a server's chunks are as untrusted as its manifest: malformed ones assemble nothing
         world = assemble_world(chunks[meta], room_data, exhibits)
+        wall_rows = [_wall_rows(data, i) for i, data in enumerate(room_data)]
     except ChunkError:
         return None
     world = _without_missing_walls(world, np.concatenate(wall_rows))
     return Assembled(world, manifest.version, _best_textures(manifest, chunks), frozenset(present))
+
+
+def _wall_rows(room_chunk: bytes, index: int) -> np.ndarray:
+    """The world's wall rows a room chunk filled: assemble_world checked those of its walls in
+    range, and scattered none from a chunk without walls (whatever index it carries)."""
+    tables = decode_container(room_chunk, f"room chunk {index}")[1]
+    return tables["wall_index"] if "walls" in tables else np.empty(0, np.int32)
 
 
 def _without_missing_walls(world: World, received: np.ndarray) -> World:
