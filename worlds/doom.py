@@ -89,7 +89,7 @@ from worlds.model import (
     World,
     empty,
 )
-from worlds.staged import name_for_content, staged
+from worlds.staged import write_by_content
 from worlds.wad import NO_SIDEDEF, MapLumps, Wad, lump_name
 
 UNITS_PER_METRE = 32.0
@@ -707,9 +707,4 @@ def write_texture(directory: Path, name: str, image: np.ndarray) -> Path:
     encoded, png = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
     if not encoded:
         raise WorldError(f"texture {name}", "could not be encoded as PNG", "report this map")
-    data = png.tobytes()
-    path = name_for_content(directory / "textures", file_stem(name), ".png", data)
-    if not path.exists():
-        with staged(path) as (partial,):
-            partial.write_bytes(data)
-    return path
+    return write_by_content(directory / "textures", file_stem(name), ".png", png.tobytes())

@@ -89,5 +89,16 @@ def name_for_content(folder: Path, stem: str, suffix: str, data: bytes) -> Path:
     return path
 
 
+def write_by_content(folder: Path, stem: str, suffix: str, data: bytes) -> Path:
+    """`data` at `name_for_content`'s path, renamed into place whole; a file there holding
+    `data` already is left untouched, since other worlds may point at it and rewriting it in
+    place could leave them a truncated file."""
+    path = name_for_content(folder, stem, suffix, data)
+    if not path.exists():
+        with staged(path) as (partial,):
+            partial.write_bytes(data)
+    return path
+
+
 def _holds(path: Path, data: bytes) -> bool:
     return path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data

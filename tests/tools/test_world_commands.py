@@ -1,6 +1,7 @@
 """cuvr-world new, info, convert and map, run as the installed command."""
 
 import json
+import os
 import subprocess
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
@@ -50,7 +51,12 @@ def test_new_worlds_in_one_folder_share_alike_textures_and_keep_others(tmp_path)
     for name in ("a", "b"):
         result = cuvr_world("new", tmp_path / f"{name}.usda", "--template", "office")
         assert result.returncode == 0, result.stderr
+        if name == "a":  # a's files marked, to see that b rewrites none of them
+            for image in theirs.parent.iterdir():
+                os.utime(image, ns=(10**9, 10**9))
     paths = {n: {t.name: t.path for t in load_world(tmp_path / f"{n}.usda").textures} for n in "ab"}
+    # Shared files are left as they are: rewritten in place, a kill could truncate a's.
+    assert {image.stat().st_mtime_ns for image in theirs.parent.iterdir()} == {10**9}
     assert paths["a"] == paths["b"]  # the second world shares the first one's copies
     assert paths["a"]["plaster"] == "textures/plaster-2.png" and theirs.read_bytes() == before
     sample = samples.path("office").parent

@@ -6,14 +6,13 @@ The template's textures are copied into `textures/` beside the new world, so it 
 from __future__ import annotations
 
 import argparse
-import shutil
 from pathlib import Path
 
 from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds import samples
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.model import Texture, World
-from worlds.staged import name_for_content
+from worlds.staged import write_by_content
 
 EMPTY = "empty"
 
@@ -70,8 +69,7 @@ def _copy_textures(world: World, source_dir: Path, target_dir: Path) -> tuple[Te
         target = Path("textures") / f"{texture.name}.png"
         if source.is_file():  # another world's different NAME.png there is never replaced
             data = source.read_bytes()
-            path = name_for_content(target_dir / "textures", texture.name, ".png", data)
-            shutil.copyfile(source, path)
+            path = write_by_content(target_dir / "textures", texture.name, ".png", data)
             target = path.relative_to(target_dir)
         textures.append(Texture(texture.name, target.as_posix()))
     return tuple(textures)
