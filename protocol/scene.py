@@ -145,7 +145,7 @@ class ChunkRef:
     def __post_init__(self) -> None:
         check_chunk_id(self.id)
         _check_range("scene.chunk.size", self.size, 0, MAX_CHUNK_BYTES)
-        _check_range("scene.chunk.level", self.level, 0, 15)
+        _check_range("scene.chunk.level", self.level, 0, MAX_LEVELS - 1)
         _check_string("scene.chunk.name", self.name)
         if not isinstance(self.kind, ChunkKind):
             raise ProtocolError("scene.chunk.kind", f"{self.kind!r} is not a ChunkKind")
