@@ -5,16 +5,16 @@ first, then the rooms it can see through portals, ranked by apparent size (r/d, 
 over distance) with those inside the view cone ahead of those behind; the rooms it cannot see
 come last, ranked the same way. That makes three groups: in view (the rooms one ray per column
 of the view reaches, as a raycaster casts them), around and hidden. First goes the view: its
-rooms' geometry, coarse texture mips and exhibits, then, level by level, the finer mips of the
-textures its rays meet, down to the level the renderer samples at the depth they meet them
-(its texel density over the view's focal length). Then the rooms around, coarse and down to
-the level their distance needs facing any way; then the rest of the view's rooms' detail
-likewise (turning round); then the hidden rooms; then detail nothing needs yet.
+rooms' geometry, coarse texture mips and exhibits, then, for each texture its rays meet, the
+level the renderer samples at the depth they meet it (its texel density over the view's focal
+length). Then the rooms around, coarse and at the level their distance needs facing any way;
+then the rest of the view's rooms' detail likewise (turning round); then the hidden rooms;
+then detail nothing needs yet.
 
 A client builds a texture's coarser levels from the finest it holds (they are its 2x2
 reductions), so past the coarse previews a texture needs only its finest wanted level: the
 levels between are skipped, and any level coarser than one already sent goes at the very end,
-after everything the client cannot derive. So each texture's levels arrive
+after everything the client cannot derive. So the levels a client cannot derive arrive
 coarse to fine, and the frame in front of the viewer is complete before anything else.
 """
 
