@@ -128,15 +128,18 @@ class LocalVideo:
     frame: CapturedFrame | None = None
     mask: np.ndarray | None = None
     ended: bool = False
+    _capture_views: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
 
     @property
     def segmented(self) -> bool:
         return self.segmenter.background is not None
 
     def capture_background(self, empty_scene: np.ndarray | None = None) -> None:
-        """The UI's button: the next frame (or `empty_scene`, BGR) is the empty scene."""
+        """The UI's button: the next frames (as many as the segmenter's capture_views) or
+        `empty_scene` (BGR) are the empty scene."""
         if empty_scene is None:
             self.background_wanted = True
+            self._capture_views.clear()
         else:
             self.segmenter.capture_background(empty_scene)
 
@@ -147,8 +150,11 @@ class LocalVideo:
             return ()
         self.frame = frame
         if self.background_wanted:
-            self.segmenter.capture_background(frame.bgr)
-            self.background_wanted = False
+            self._capture_views.append(frame.bgr)
+            if len(self._capture_views) >= self.segmenter.config.capture_views:
+                self.segmenter.capture_background_views(self._capture_views)
+                self.background_wanted = False
+                self._capture_views.clear()
         self.mask = self.segmenter.segment(frame.bgr) if self.segmented else None
         return self.encoder.encode(frame.grey4, self.mask).payloads
 

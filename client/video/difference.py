@@ -3,7 +3,9 @@
 Backgrounds are float32 planes (H, W, C) so a slow running average can update them; frames
 are uint8 planes of the same shape in the same colour space (C = 1 for luma, 3 for YUV).
 Distance images are uint8, saturating at 255, on the same scale as 8-bit luma so one
-threshold (the UI's visibility control) serves every metric.
+threshold (the UI's visibility control) serves every metric. Thresholds are per-pixel uint8
+maps (H, W): a constant map is the paper's single threshold, a varying one a per-pixel
+noise model.
 """
 
 from __future__ import annotations
@@ -21,23 +23,26 @@ SHADOW_MIN_RATIO = 0.5
 BLOCK = 8
 
 
-@njit(cache=True, nogil=True)
-def _saturate(value: float) -> np.uint8:
-    return np.uint8(min(value + 0.5, 255.0))
+# The per-pixel kernels index flat views of contiguous planes, stay in float32 with fastmath
+# and select rather than branch, so LLVM vectorises them: (y, x, c) indexing, float64
+# constants or branches made them 3-8x slower.
+@njit(cache=True, nogil=True, fastmath=True)
+def _saturate(value: np.float32) -> np.uint8:
+    return np.uint8(min(value + np.float32(0.5), np.float32(255.0)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def luma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """|Y - Yb| per pixel; frame (H, W, 1) uint8, background (H, W, 1) float32."""
     height, width = frame.shape[:2]
-    out = np.empty((height, width), np.uint8)
-    for y in range(height):
-        for x in range(width):
-            out[y, x] = _saturate(abs(np.float32(frame[y, x, 0]) - background[y, x, 0]))
-    return out
+    f, b = frame.reshape(-1), background.reshape(-1)
+    out = np.empty(height * width, np.uint8)
+    for i in range(height * width):
+        out[i] = _saturate(abs(np.float32(f[i]) - b[i]))
+    return out.reshape(height, width)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """max(|dY|, |(dU, dV)|) per pixel over YUV planes.
 
@@ -45,17 +50,17 @@ def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     the luma difference rather than replacing it.
     """
     height, width = frame.shape[:2]
-    out = np.empty((height, width), np.uint8)
-    for y in range(height):
-        for x in range(width):
-            d_luma = abs(np.float32(frame[y, x, 0]) - background[y, x, 0])
-            d_u = np.float32(frame[y, x, 1]) - background[y, x, 1]
-            d_v = np.float32(frame[y, x, 2]) - background[y, x, 2]
-            out[y, x] = _saturate(max(d_luma, np.sqrt(d_u * d_u + d_v * d_v)))
-    return out
+    f, b = frame.reshape(-1), background.reshape(-1)
+    out = np.empty(height * width, np.uint8)
+    for i in range(height * width):
+        d_luma = abs(np.float32(f[3 * i]) - b[3 * i])
+        d_u = np.float32(f[3 * i + 1]) - b[3 * i + 1]
+        d_v = np.float32(f[3 * i + 2]) - b[3 * i + 2]
+        out[i] = _saturate(max(d_luma, np.sqrt(d_u * d_u + d_v * d_v)))
+    return out.reshape(height, width)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """Shading-tolerant distance over YUV planes (U, V offset by 128).
 
@@ -65,50 +70,74 @@ def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.
     difference too, so grey-on-grey figures and highlights are still seen.
     """
     height, width = frame.shape[:2]
-    out = np.empty((height, width), np.uint8)
-    for y in range(height):
-        for x in range(width):
-            luma = np.float32(frame[y, x, 0])
-            luma_b = background[y, x, 0]
-            scale = max(luma, NORMALISED_CHROMA_MIN_LUMA)
-            scale_b = max(luma_b, NORMALISED_CHROMA_MIN_LUMA)
-            d_u = (np.float32(frame[y, x, 1]) - 128.0) / scale - (
-                background[y, x, 1] - 128.0
-            ) / scale_b
-            d_v = (np.float32(frame[y, x, 2]) - 128.0) / scale - (
-                background[y, x, 2] - 128.0
-            ) / scale_b
-            chroma = NORMALISED_CHROMA_SCALE * np.sqrt(d_u * d_u + d_v * d_v)
-            shading = SHADOW_MIN_RATIO * luma_b <= luma < luma_b
-            d_luma = 0.0 if shading else abs(luma - luma_b)
-            out[y, x] = _saturate(max(d_luma, chroma))
-    return out
+    f, b = frame.reshape(-1), background.reshape(-1)
+    out = np.empty(height * width, np.uint8)
+    offset, low = np.float32(128.0), np.float32(SHADOW_MIN_RATIO)
+    floor, scale = np.float32(NORMALISED_CHROMA_MIN_LUMA), np.float32(NORMALISED_CHROMA_SCALE)
+    for i in range(height * width):
+        luma, luma_b = np.float32(f[3 * i]), b[3 * i]
+        inverse, inverse_b = (
+            np.float32(1.0) / max(luma, floor),
+            np.float32(1.0) / max(luma_b, floor),
+        )
+        d_u = (np.float32(f[3 * i + 1]) - offset) * inverse - (b[3 * i + 1] - offset) * inverse_b
+        d_v = (np.float32(f[3 * i + 2]) - offset) * inverse - (b[3 * i + 2] - offset) * inverse_b
+        chroma = scale * np.sqrt(d_u * d_u + d_v * d_v)
+        shading = low * luma_b <= luma and luma < luma_b
+        d_luma = np.float32(0.0) if shading else abs(luma - luma_b)
+        out[i] = _saturate(max(d_luma, chroma))
+    return out.reshape(height, width)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def shadow_tolerant_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """UV distance, except where the frame is the background dimmed: then the colour
+    distortion, in levels, after the best dimming (YUV planes, U and V offset by 128).
+
+    Dimming a colour c by a factor a scales (Y, U - 128, V - 128) by a. The projection of
+    the frame on the background vector gives that factor; a pixel whose factor lies in
+    [SHADOW_MIN_RATIO, 1) may be shadow, and its distance is how far it lies from the dimmed
+    background (a colour change), not how much darker it is. Unlike normalised chroma nothing
+    is divided by luma, so dark pixels' noise is not amplified.
+    """
+    height, width = frame.shape[:2]
+    f, b = frame.reshape(-1), background.reshape(-1)
+    out = np.empty(height * width, np.uint8)
+    offset, one, low = np.float32(128.0), np.float32(1.0), np.float32(SHADOW_MIN_RATIO)
+    for i in range(height * width):
+        fy = np.float32(f[3 * i])
+        fu = np.float32(f[3 * i + 1]) - offset
+        fv = np.float32(f[3 * i + 2]) - offset
+        by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
+        dimming = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, one)
+        ey, eu, ev = fy - dimming * by, fu - dimming * bu, fv - dimming * bv
+        du, dv = fu - bu, fv - bv
+        distortion = np.sqrt(ey * ey + eu * eu + ev * ev)
+        full = max(abs(fy - by), np.sqrt(du * du + dv * dv))
+        out[i] = _saturate(distortion if (dimming >= low and dimming < one) else full)
+    return out.reshape(height, width)
 
 
 @njit(cache=True, nogil=True)
-def _packed_byte(distance: np.ndarray, y: int, b: int, threshold: int) -> int:
-    """Byte b of row y: bit i is distance[y, 8 b + i] > threshold."""
+def _packed_byte(distance: np.ndarray, y: int, b: int, thresholds: np.ndarray) -> int:
+    """Byte b of row y: bit i is distance[y, 8 b + i] > thresholds[y, 8 b + i]."""
     byte = 0
     for i in range(8):
-        if distance[y, 8 * b + i] > threshold:
+        if distance[y, 8 * b + i] > thresholds[y, 8 * b + i]:
             byte |= 1 << i
     return byte
 
 
-@njit(cache=True, nogil=True)
-def threshold_packed(distance: np.ndarray, threshold: int) -> np.ndarray:
-    """distance > threshold, packed 8 pixels to a byte (bit i of byte b is pixel 8 b + i)."""
-    height, width = distance.shape
-    out = np.zeros((height, width // 8), np.uint8)
-    for y in range(height):
-        for b in range(width // 8):
-            out[y, b] = _packed_byte(distance, y, b, threshold)
-    return out
+def threshold_packed(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """distance > thresholds, packed 8 pixels to a byte (bit i of byte b is pixel 8 b + i).
+
+    numpy's packbits does it 6x faster than a per-bit loop."""
+    return np.packbits(distance > thresholds, axis=1, bitorder="little")
 
 
 @njit(cache=True, nogil=True)
-def _coarse_foreground(distance: np.ndarray, threshold: int) -> np.ndarray:
-    """Per 8x8 block: is the block's mean distance above the threshold?"""
+def _coarse_foreground(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Per 8x8 block: is the block's mean distance above its mean threshold?"""
     rows, cols = distance.shape[0] // BLOCK, distance.shape[1] // BLOCK
     coarse = np.zeros((rows, cols), np.bool_)
     for by in range(rows):
@@ -116,13 +145,13 @@ def _coarse_foreground(distance: np.ndarray, threshold: int) -> np.ndarray:
             total = 0
             for y in range(by * BLOCK, by * BLOCK + BLOCK):
                 for x in range(bx * BLOCK, bx * BLOCK + BLOCK):
-                    total += distance[y, x]
-            coarse[by, bx] = total > threshold * BLOCK * BLOCK
+                    total += np.int32(distance[y, x]) - np.int32(thresholds[y, x])
+            coarse[by, bx] = total > 0
     return coarse
 
 
 @njit(cache=True, nogil=True)
-def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np.ndarray:
+def multiresolution_threshold_packed(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """Coarse-to-fine thresholding: decide whole 8x8 blocks first, refine only boundaries.
 
     A block is all foreground when it and its 8 neighbours are coarse foreground, all
@@ -132,7 +161,7 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
     speckle far from the figure and fills pinholes deep inside it.
     Height and width must be multiples of 8.
     """
-    coarse = _coarse_foreground(distance, threshold)
+    coarse = _coarse_foreground(distance, thresholds)
     rows, cols = coarse.shape
     out = np.zeros((distance.shape[0], cols), np.uint8)
     for by in range(rows):
@@ -145,23 +174,58 @@ def multiresolution_threshold_packed(distance: np.ndarray, threshold: int) -> np
                 if hits == 9:
                     out[y, bx] = 0xFF
                 elif hits > 0:
-                    out[y, bx] = _packed_byte(distance, y, bx, threshold)
+                    out[y, bx] = _packed_byte(distance, y, bx, thresholds)
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
+def _drift_weight(
+    mask: np.uint8, luma: np.float32, luma_b: np.float32, rate: np.float32, limit: np.float32
+) -> np.float32:
+    """rate for a pixel the mask calls background and near the background's luma, else 0."""
+    return np.float32(rate) * np.float32((mask == 0) & (abs(luma - luma_b) <= limit))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _drift_luma(
+    b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float
+) -> np.ndarray:
+    out = np.empty_like(b)
+    for i in range(m.size):
+        luma = np.float32(f[i])
+        out[i] = b[i] + _drift_weight(m[i], luma, b[i], rate, limit) * (luma - b[i])
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _drift_yuv(
+    b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float
+) -> np.ndarray:
+    out = np.empty_like(b)
+    for i in range(m.size):
+        step = _drift_weight(m[i], np.float32(f[3 * i]), b[3 * i], rate, limit)
+        for c in (3 * i, 3 * i + 1, 3 * i + 2):  # a fixed count: LLVM unrolls and vectorises
+            out[c] = b[c] + step * (np.float32(f[c]) - b[c])
+    return out
+
+
 def drift_background(
     background: np.ndarray, frame: np.ndarray, mask: np.ndarray, rate: float, luma_limit: float
-) -> None:
-    """Running average, in place, of background pixels: those the mask calls background and
-    whose luma (plane 0) is within luma_limit of the background's.
+) -> np.ndarray:
+    """The running average of background pixels: those the mask calls background and
+    whose luma (plane 0) is within luma_limit of the background's. Returns a new array.
 
     The luma condition keeps shading-tolerant metrics from learning shadows into the
-    background; slow drift never moves a pixel that far in one frame.
+    background; slow drift never moves a pixel that far in one frame. A kernel per plane
+    count, writing a fresh array, lets LLVM vectorise (in place with a channel loop it was
+    5x slower).
     """
-    height, width, channels = background.shape
-    for y in range(height):
-        for x in range(width):
-            if mask[y, x] == 0 and abs(frame[y, x, 0] - background[y, x, 0]) <= luma_limit:
-                for c in range(channels):
-                    background[y, x, c] += rate * (np.float32(frame[y, x, c]) - background[y, x, c])
+    kernel = _drift_luma if background.shape[2] == 1 else _drift_yuv
+    flat = kernel(
+        background.reshape(-1),
+        frame.reshape(-1),
+        mask.reshape(-1),
+        np.float32(rate),
+        np.float32(luma_limit),
+    )
+    return flat.reshape(background.shape)

@@ -2,12 +2,15 @@
 
 The user captures the empty background; each frame is differenced against it, thresholded
 with the user's visibility setting, and cleaned with a 3x3 binary median. The paper's
-variants (separable median, colour metrics, multiresolution) are options of the config.
+variants (separable median, colour metrics, multiresolution) are options of the config, and
+so are our additions: a background captured from several views, whose measured noise sets
+the threshold (for the whole scene, or per pixel), a shadow-tolerant metric, and drift.
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -25,6 +28,7 @@ class ColourMetric(Enum):
     LUMA = "luma"
     UV = "uv"
     NORMALISED_CHROMA = "normalised-chroma"
+    SHADOW_TOLERANT = "shadow-tolerant"
 
 
 class MedianFilter(Enum):
@@ -38,6 +42,12 @@ class MedianFilter(Enum):
 class SegmenterConfig:
     """threshold: distance (in 8-bit luma levels) above which a pixel is foreground.
     drift_rate: weight of each new frame in the background's running average, 0 for none.
+    capture_views: frames the capture control takes; from two or more the background is
+    their per-pixel median and the threshold is set from their measured noise sigma, as
+    max(noise_floor, ceil(noise_k * sigma)) (the UI's control can move it afterwards).
+    per_pixel_noise: each pixel's threshold is also at least noise_k times that pixel's own
+    measured sigma, so flickering or noisy spots need a larger change than quiet ones.
+    The defaults are the paper's algorithm: one view, luma, exact median, one threshold.
     """
 
     threshold: int = 24
@@ -45,18 +55,34 @@ class SegmenterConfig:
     median: MedianFilter = MedianFilter.EXACT
     multiresolution: bool = False
     drift_rate: float = 0.0
+    capture_views: int = 1
+    noise_k: float = 3.0
+    noise_floor: int = 8
+    per_pixel_noise: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.threshold <= 255:
             raise ValueError(f"threshold {self.threshold} is outside 0..255")
         if not 0.0 <= self.drift_rate <= 1.0:
             raise ValueError(f"drift_rate {self.drift_rate} is outside 0..1")
+        if self.capture_views < 1:
+            raise ValueError(f"capture_views {self.capture_views} must be at least 1")
+        if self.noise_k <= 0 or not 0 <= self.noise_floor <= 255:
+            raise ValueError(
+                f"noise rule k={self.noise_k}, floor={self.noise_floor}: k must be > 0 and the"
+                " floor within 0..255"
+            )
+
+    def threshold_for(self, sigma: float) -> int:
+        """The noise rule: a threshold for measured noise sigma (8-bit levels)."""
+        return int(min(255, max(self.noise_floor, np.ceil(self.noise_k * sigma))))
 
 
 _DISTANCE = {
     ColourMetric.LUMA: difference.luma_distance,
     ColourMetric.UV: difference.uv_distance,
     ColourMetric.NORMALISED_CHROMA: difference.normalised_chroma_distance,
+    ColourMetric.SHADOW_TOLERANT: difference.shadow_tolerant_distance,
 }
 _MEDIAN = {
     MedianFilter.EXACT: median.median3x3_packed,
@@ -65,38 +91,127 @@ _MEDIAN = {
 }
 
 
+@dataclass(frozen=True)
+class BackgroundModel:
+    """A captured empty scene in one metric's planes, and the noise measured on it.
+
+    planes: (H, W, C) float32, the per-pixel median of the views.
+    spread: (H, W) float32, each pixel's robust sigma of the metric's distance from the
+    views to that median (1.4826 x the median distance); None from a single view.
+    """
+
+    planes: np.ndarray
+    spread: np.ndarray | None
+
+    @property
+    def scene_sigma(self) -> float | None:
+        """The typical pixel's sigma: the median over pixels, so noisy spots barely move it."""
+        return None if self.spread is None else float(np.median(self.spread))
+
+
+def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
+    """A BGR (or, for luma, grey) uint8 frame as the planes the metric compares."""
+    if image.dtype != np.uint8:
+        raise SegmentationError(f"frames must be uint8, got {image.dtype}")
+    if image.ndim == 2:
+        if metric is not ColourMetric.LUMA:
+            raise SegmentationError(f"the {metric.value} metric needs colour frames, got grey")
+        return np.ascontiguousarray(image)[:, :, None]
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise SegmentationError(f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}")
+    if metric is ColourMetric.LUMA:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None]
+    return cv2.cvtColor(image, cv2.COLOR_BGR2YUV)
+
+
+def grouped_median(values: np.ndarray) -> np.ndarray:
+    """Median along axis 0 of integer samples, interpolated inside its unit-wide bin.
+
+    Distances are whole levels, so a plain median of small noise jumps between 0, 1 and 2;
+    the grouped-data median spreads each level over [v - 0.5, v + 0.5] and is continuous.
+    """
+    count = values.shape[0]
+    lower = np.partition(values, (count - 1) // 2, axis=0)[(count - 1) // 2]
+    below = np.count_nonzero(values < lower, axis=0)
+    at = np.count_nonzero(values == lower, axis=0)
+    return (lower.astype(np.float32) - 0.5 + (count / 2 - below) / at).astype(np.float32)
+
+
+def background_model(views: Sequence[np.ndarray], metric: ColourMetric) -> BackgroundModel:
+    """The empty scene from one or more views; the noise from two or more."""
+    if not views:
+        raise SegmentationError("no views to capture the background from")
+    if len({view.shape for view in views}) > 1:
+        raise SegmentationError("the background views differ in size; capture them anew")
+    stack = np.stack([colour_planes(view, metric) for view in views])
+    if len(stack) == 1:
+        return BackgroundModel(stack[0].astype(np.float32), None)
+    planes = np.median(stack, axis=0).astype(np.float32)
+    distances = np.stack([_DISTANCE[metric](view, planes) for view in stack])
+    return BackgroundModel(planes, np.float32(1.4826) * grouped_median(distances))
+
+
 class Segmenter:
     """Holds the captured background; the UI drives it frame by frame."""
 
     def __init__(self, config: SegmenterConfig = SegmenterConfig()) -> None:
         self.config = config
+        self._model: BackgroundModel | None = None
         self._background: np.ndarray | None = None
+        self._thresholds: np.ndarray | None = None
 
     @property
     def background(self) -> np.ndarray | None:
         """The current background planes (H, W, C) float32, drift included."""
         return self._background
 
+    @property
+    def thresholds(self) -> np.ndarray | None:
+        """The per-pixel threshold map (H, W) uint8 in use, once a background is captured."""
+        return self._thresholds
+
     def set_threshold(self, threshold: int) -> None:
         self.config = replace(self.config, threshold=int(threshold))
+        if self._model is not None:
+            self._thresholds = self._threshold_map(self._model)
 
     def capture_background(self, image: np.ndarray) -> None:
         """Take `image` (BGR, or grey for the luma metric) as the empty scene; drops drift."""
-        planes = self._planes(image)
-        height, width = planes.shape[:2]
+        self.use_background(background_model([image], self.config.metric))
+
+    def capture_background_views(self, views: Sequence[np.ndarray]) -> None:
+        """The empty scene from several views: their median, and a threshold from their noise."""
+        self.use_background(background_model(views, self.config.metric))
+
+    def use_background(self, model: BackgroundModel) -> None:
+        """Adopt a captured model (built for this metric); drops drift."""
+        height, width = model.planes.shape[:2]
         word = 16 if self.config.median is MedianFilter.EXACT_16 else 8
         if width % word or (self.config.multiresolution and height % difference.BLOCK):
             raise SegmentationError(
                 f"frame size {width}x{height} does not fit: the median works on {word} pixels"
                 " at a time and multiresolution on 8x8 blocks; use a CU-SeeMe frame size"
             )
-        self._background = planes.astype(np.float32)
+        if model.scene_sigma is not None:
+            self.config = replace(
+                self.config, threshold=self.config.threshold_for(model.scene_sigma)
+            )
+        self._model = model
+        self._background = model.planes.copy()
+        self._thresholds = self._threshold_map(model)
+
+    def _threshold_map(self, model: BackgroundModel) -> np.ndarray:
+        thresholds = np.full(model.planes.shape[:2], self.config.threshold, np.uint8)
+        if self.config.per_pixel_noise and model.spread is not None:
+            own = np.clip(np.ceil(self.config.noise_k * model.spread), 0, 255).astype(np.uint8)
+            np.maximum(thresholds, own, out=thresholds)
+        return thresholds
 
     def segment(self, image: np.ndarray) -> np.ndarray:
         """Foreground mask (H, W) uint8, 1 = foreground, for a frame like the background."""
-        if self._background is None:
+        if self._background is None or self._thresholds is None:
             raise SegmentationError("no background yet: capture the empty scene first")
-        planes = self._planes(image)
+        planes = colour_planes(image, self.config.metric)
         if planes.shape != self._background.shape:
             raise SegmentationError(
                 f"frame shape {planes.shape} differs from the background's "
@@ -104,43 +219,28 @@ class Segmenter:
             )
         distance = _DISTANCE[self.config.metric](planes, self._background)
         if self.config.multiresolution:
-            packed = difference.multiresolution_threshold_packed(distance, self.config.threshold)
+            packed = difference.multiresolution_threshold_packed(distance, self._thresholds)
         else:
-            packed = difference.threshold_packed(distance, self.config.threshold)
+            packed = difference.threshold_packed(distance, self._thresholds)
         if self.config.median is not MedianFilter.NONE:
             packed = _MEDIAN[self.config.median](packed)
         mask = median.unpack_mask(packed)
         if self.config.drift_rate > 0:
-            difference.drift_background(
+            self._background = difference.drift_background(
                 self._background, planes, mask, self.config.drift_rate, self.config.threshold
             )
         return mask
 
-    def _planes(self, image: np.ndarray) -> np.ndarray:
-        if image.dtype != np.uint8:
-            raise SegmentationError(f"frames must be uint8, got {image.dtype}")
-        if image.ndim == 2:
-            if self.config.metric is not ColourMetric.LUMA:
-                raise SegmentationError(
-                    f"the {self.config.metric.value} metric needs colour frames, got grey"
-                )
-            return image[:, :, None]
-        if image.ndim != 3 or image.shape[2] != 3:
-            raise SegmentationError(
-                f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}"
-            )
-        if self.config.metric is ColourMetric.LUMA:
-            return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None]
-        return cv2.cvtColor(image, cv2.COLOR_BGR2YUV)
 
+def threshold_from_noise(
+    background: np.ndarray, sample: np.ndarray, config: SegmenterConfig = SegmenterConfig()
+) -> int:
+    """A visibility threshold from two grey views of the scene, by the config's noise rule.
 
-def threshold_from_noise(background: np.ndarray, sample: np.ndarray, k: float = 3.0) -> int:
-    """A visibility threshold from two grey views of the scene.
-
-    The noise of their difference is estimated robustly (1.4826 x median absolute deviation,
-    so a few foreground pixels barely move it; a large figure inflates it) and the threshold
-    set at k sigma, at least 8 levels to stay above quantisation and compression error.
+    The noise of their difference (what a frame shows against a one-view background) is
+    estimated robustly (1.4826 x median absolute deviation, so a few foreground pixels barely
+    move it; a large figure inflates it); the floor stays above quantisation and
+    compression error.
     """
     diff = sample.astype(np.float32) - background.astype(np.float32)
-    sigma = 1.4826 * float(np.median(np.abs(diff - np.median(diff))))
-    return int(min(255, max(8, np.ceil(k * sigma))))
+    return config.threshold_for(1.4826 * float(np.median(np.abs(diff - np.median(diff)))))

@@ -11,12 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from client.video.capture import FrameSize, SyntheticScene
+from client.video.difference import shadow_tolerant_distance
 from client.video.segmentation import (
     ColourMetric,
     MedianFilter,
     SegmentationError,
     Segmenter,
     SegmenterConfig,
+    grouped_median,
     threshold_from_noise,
 )
 
@@ -147,7 +149,12 @@ def isoluminant_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize(
     ("metric", "detects"),
-    [(ColourMetric.LUMA, False), (ColourMetric.UV, True), (ColourMetric.NORMALISED_CHROMA, True)],
+    [
+        (ColourMetric.LUMA, False),
+        (ColourMetric.UV, True),
+        (ColourMetric.NORMALISED_CHROMA, True),
+        (ColourMetric.SHADOW_TOLERANT, True),
+    ],
 )
 def test_colour_metrics_see_an_isoluminant_figure(metric: ColourMetric, detects: bool) -> None:
     background, frame, truth = isoluminant_scene()
@@ -163,9 +170,11 @@ def test_colour_metrics_see_an_isoluminant_figure(metric: ColourMetric, detects:
         (0.7, ColourMetric.LUMA, True),
         (0.7, ColourMetric.NORMALISED_CHROMA, False),  # a shadow: chroma over luma unchanged
         (0.35, ColourMetric.NORMALISED_CHROMA, True),  # darker than any shadow band allows
+        (0.7, ColourMetric.SHADOW_TOLERANT, False),
+        (0.35, ColourMetric.SHADOW_TOLERANT, True),
     ],
 )
-def test_normalised_chroma_ignores_shadows_but_not_dark_figures(
+def test_shading_tolerant_metrics_ignore_shadows_but_not_dark_figures(
     factor: float, metric: ColourMetric, detects: bool
 ) -> None:
     # Scaling BGR by a scales Y, U - 128 and V - 128 by a (YUV is linear with a 128 offset),
@@ -273,6 +282,132 @@ def test_drift_does_not_learn_shadows_the_metric_tolerates() -> None:
     assert np.array_equal(segmenter.background[..., 0], luma.astype(np.float32))
 
 
+def yuv(bgr: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV)
+
+
+colours = st.tuples(st.integers(40, 255), st.integers(40, 255), st.integers(40, 255))
+
+
+@settings(max_examples=200, deadline=None)
+@given(colours, st.floats(0.55, 0.98))
+def test_shadow_tolerant_distance_ignores_any_dimming_in_the_shadow_band(
+    colour: tuple[int, int, int], factor: float
+) -> None:
+    # Dimming scales (Y, U - 128, V - 128) alike, so the dimmed background is the frame up to
+    # rounding: half a level per BGR channel, then half a level per YUV plane, twice.
+    background = np.full((1, 8, 3), colour, np.uint8)
+    frame = np.rint(background * factor).astype(np.uint8)
+    distance = shadow_tolerant_distance(yuv(frame), yuv(background).astype(np.float32))
+    assert distance.max() <= 3
+
+
+@settings(max_examples=200, deadline=None)
+@given(colours, colours)
+def test_shadow_tolerant_distance_counts_any_brightening_in_full(
+    colour: tuple[int, int, int], other: tuple[int, int, int]
+) -> None:
+    # Outside the shadow band it is UV distance: at least the luma difference.
+    background, frame = (np.full((1, 8, 3), c, np.uint8) for c in (colour, other))
+    frame_yuv, background_yuv = yuv(frame), yuv(background).astype(np.float32)
+    if frame_yuv[0, 0, 0] < background_yuv[0, 0, 0]:
+        frame_yuv, background_yuv = background_yuv.astype(np.uint8), frame_yuv.astype(np.float32)
+    distance = shadow_tolerant_distance(frame_yuv, background_yuv)
+    luma_step = abs(float(frame_yuv[0, 0, 0]) - float(background_yuv[0, 0, 0]))
+    assert distance.min() >= min(luma_step, 255) - 0.5
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=1, max_size=60), st.integers(0, 200))
+def test_grouped_median_lies_in_the_median_bin_and_moves_with_the_data(
+    samples: list[int], shift: int
+) -> None:
+    values = np.array(samples, np.uint8).reshape(-1, 1, 1)
+    lower = np.sort(values[:, 0, 0])[(len(samples) - 1) // 2]
+    estimate = float(grouped_median(values)[0, 0])
+    assert lower - 0.5 < estimate <= lower + 0.5
+    shifted = float(grouped_median(values + np.uint8(shift))[0, 0])
+    assert shifted == pytest.approx(estimate + shift, abs=1e-4)
+
+
+def empty_views(scene: SyntheticScene, count: int) -> list[np.ndarray]:
+    """Negative frame indices show the empty scene, each with its own noise draw."""
+    return [scene.frame(-1 - i).bgr for i in range(count)]
+
+
+def test_many_views_give_their_median_and_a_threshold_from_their_noise() -> None:
+    noise, count = 6.0, 31
+    scene = SyntheticScene(seed=4, noise_sigma=noise)
+    config = SegmenterConfig(capture_views=count, noise_k=3.0, noise_floor=8)
+    segmenter = Segmenter(config)
+    segmenter.capture_background_views(empty_views(scene, count))
+    sigma = difference_sigma(noise) / math.sqrt(2)  # one image's luma noise, rounding included
+    # The median of n normal draws has standard error sqrt(pi / 2) sigma / sqrt(n).
+    error = segmenter.background[..., 0] - scene_luma(scene.clean_frame(-1))
+    assert np.sqrt(np.mean(error**2)) <= 1.2 * math.sqrt(math.pi / 2 / count) * sigma
+    # The threshold is k times the views' own spread about that median.
+    assert abs(segmenter.config.threshold - 3 * sigma) <= 0.1 * 3 * sigma + 1
+    assert np.all(segmenter.thresholds == segmenter.config.threshold)
+
+
+def flickering_scene() -> tuple[slice, list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Views and frames of a scene whose left 24 columns carry strong extra noise (a
+    flickering screen); the frames used are those whose figure stays clear of them.
+    Returns the region, the views, the frames and their truths."""
+    scene = SyntheticScene(seed=9, noise_sigma=2.0)
+    flicker = slice(0, 24)
+    rng = np.random.default_rng(9)
+
+    def flickered(image: np.ndarray) -> np.ndarray:
+        out = image.astype(np.float32)
+        out[:, flicker] += rng.normal(0.0, 16.0, size=out[:, flicker].shape)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+    views = [flickered(view) for view in empty_views(scene, 30)]
+    clear = [i for i in range(0, 90, 3) if not scene.truth(i)[:, flicker].any()][:10]
+    assert len(clear) == 10
+    frames = [flickered(scene.frame(index).bgr) for index in clear]
+    return flicker, views, frames, [scene.truth(index) for index in clear]
+
+
+@pytest.mark.parametrize("metric", [ColourMetric.LUMA, ColourMetric.UV])
+def test_per_pixel_noise_silences_a_flickering_region_and_keeps_the_figure(
+    metric: ColourMetric,
+) -> None:
+    flicker, views, frames, truths = flickering_scene()
+    false_alarms, recalls = {}, {}
+    for per_pixel in (False, True):
+        config = SegmenterConfig(metric=metric, capture_views=30, per_pixel_noise=per_pixel)
+        segmenter = Segmenter(config)
+        segmenter.capture_background_views(views)
+        masks = [segmenter.segment(frame) for frame in frames]
+        false_alarms[per_pixel] = np.mean([mask[:, flicker].mean() for mask in masks])
+        recalls[per_pixel] = np.sum([np.sum(m & t) for m, t in zip(masks, truths, strict=True)]) / (
+            np.sum(truths)
+        )
+        quiet = segmenter.thresholds[:, 40:]
+        # Only noisy pixels are raised: the quiet scene keeps the global threshold.
+        assert np.median(quiet) == segmenter.config.threshold
+    # Luma noise of 16 per channel (sigma about 11) against a threshold set by the quiet
+    # scene (floor 8) fires often; k = 3 of the pixel's own sigma fires rarely.
+    assert false_alarms[False] > 0.2
+    assert false_alarms[True] < false_alarms[False] / 10
+    # The figure differs by at least 50 levels in luma, far above either threshold.
+    assert recalls[True] > 0.99 and recalls[False] > 0.99
+
+
+def test_the_visibility_threshold_still_moves_a_per_pixel_map() -> None:
+    flicker, views, _, _ = flickering_scene()
+    segmenter = Segmenter(SegmenterConfig(capture_views=30, per_pixel_noise=True))
+    segmenter.capture_background_views(views)
+    raised = segmenter.thresholds.copy()
+    segmenter.set_threshold(200)
+    assert np.all(segmenter.thresholds >= 200)
+    segmenter.set_threshold(0)
+    own = segmenter.thresholds
+    assert own[:, flicker].min() > 0 and np.array_equal(np.maximum(own, raised), raised)
+
+
 def test_threshold_from_noise_tracks_the_noise() -> None:
     # Two noisy views of the empty scene differ by noise of difference_sigma: k = 3 puts
     # the threshold at about 3 times that.
@@ -305,6 +440,16 @@ def test_misuse_gets_clear_errors() -> None:
         segmenter.segment(np.zeros((16, 8, 3), np.uint8))
     with pytest.raises(SegmentationError, match="uint8"):
         segmenter.segment(np.zeros((8, 8, 3), np.float32))
+    with pytest.raises(SegmentationError, match="no views"):
+        segmenter.capture_background_views([])
+    with pytest.raises(SegmentationError, match="differ in size"):
+        segmenter.capture_background_views(
+            [np.zeros((8, 8, 3), np.uint8)] * 2 + [np.zeros((8, 16, 3), np.uint8)]
+        )
+    with pytest.raises(ValueError, match="capture_views 0"):
+        SegmenterConfig(capture_views=0)
+    with pytest.raises(ValueError, match="k must be > 0"):
+        SegmenterConfig(noise_k=0.0)
     with pytest.raises(SegmentationError, match="12x8 does not fit"):
         segmenter.capture_background(np.zeros((8, 12, 3), np.uint8))
     with pytest.raises(SegmentationError, match="16 pixels at a time"):
