@@ -187,21 +187,14 @@ def _drift_weight(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _drift_luma(
-    b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float
-) -> np.ndarray:
+def _drift(b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float) -> np.ndarray:
+    """The drift on flat planes of 1 (luma) or 3 (YUV) channels, into a new array."""
     out = np.empty_like(b)
-    for i in range(m.size):
-        luma = np.float32(f[i])
-        out[i] = b[i] + _drift_weight(m[i], luma, b[i], rate, limit) * (luma - b[i])
-    return out
-
-
-@njit(cache=True, nogil=True, fastmath=True)
-def _drift_yuv(
-    b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float
-) -> np.ndarray:
-    out = np.empty_like(b)
+    if b.size == m.size:
+        for i in range(m.size):
+            luma = np.float32(f[i])
+            out[i] = b[i] + _drift_weight(m[i], luma, b[i], rate, limit) * (luma - b[i])
+        return out
     for i in range(m.size):
         step = _drift_weight(m[i], np.float32(f[3 * i]), b[3 * i], rate, limit)
         for c in (3 * i, 3 * i + 1, 3 * i + 2):  # a fixed count: LLVM unrolls and vectorises
@@ -216,12 +209,11 @@ def drift_background(
     whose luma (plane 0) is within luma_limit of the background's. Returns a new array.
 
     The luma condition keeps shading-tolerant metrics from learning shadows into the
-    background; slow drift never moves a pixel that far in one frame. A kernel per plane
+    background; slow drift never moves a pixel that far in one frame. A loop per plane
     count, writing a fresh array, lets LLVM vectorise (in place with a channel loop it was
     5x slower).
     """
-    kernel = _drift_luma if background.shape[2] == 1 else _drift_yuv
-    flat = kernel(
+    flat = _drift(
         background.reshape(-1),
         frame.reshape(-1),
         mask.reshape(-1),
