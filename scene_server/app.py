@@ -188,7 +188,7 @@ def _accepts_gzip(request: web.Request) -> bool:
     for offer in request.headers.get("Accept-Encoding", "").split(","):
         coding, _, parameters = offer.partition(";")
         if coding.strip().lower() == "gzip":
-            quality = parameters.strip().removeprefix("q=") or "1"
+            quality = parameters.replace(" ", "").lower().removeprefix("q=") or "1"
             try:
                 return float(quality) > 0  # "gzip;q=0" refuses it
             except ValueError:
@@ -225,7 +225,9 @@ async def download_world(request: web.Request) -> web.StreamResponse:
     return await _send_paced(request, data, {"Content-Type": "application/octet-stream"})
 
 
-async def _send_paced(request: web.Request, data: bytes, headers: dict) -> web.StreamResponse:
+async def _send_paced(
+    request: web.Request, data: bytes, headers: dict[str, str]
+) -> web.StreamResponse:
     """A body sent in pieces at the server's throttle (unlimited unless configured)."""
     server = request.app[SERVER_KEY]
     response = web.StreamResponse(headers={**headers, "Content-Length": str(len(data))})

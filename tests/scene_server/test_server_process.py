@@ -292,6 +292,7 @@ def test_manifest_is_gzipped_for_clients_that_accept_it(gallery_dir, server_proc
     assert len(zipped) < len(plain)
     assert scene.decode_manifest(plain).world == "gallery"
     assert run(fetch("br, GZIP;q=0.5"))[0] == "gzip"
+    assert run(fetch("gzip; Q=1"))[0] == "gzip"
     assert run(fetch("gzip;q=0, br")) == ("", plain)  # refused by weight: sent plain
 
 
