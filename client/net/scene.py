@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import threading
 import time
@@ -301,9 +302,9 @@ class SceneLink:
         """SRM-style repair of missed updates from the server's journal."""
         url = self._url(f"/worlds/{self.address.world}/updates?since={since}")
         async with self._http.get(url) as reply:
-            body = await reply.json()
+            updates = _journal_updates(reply.status, await reply.read())
         key = scene.public_key_from_hex(self.shared.manifest.server_key)
-        for hex_update in body.get("updates", ()):
+        for hex_update in updates:
             try:
                 update = scene.decode_update(bytes.fromhex(hex_update), key)
             except (ProtocolError, ValueError):
@@ -312,6 +313,19 @@ class SceneLink:
             if update.seq not in self.shared.updates_seen:
                 self.shared.updates_seen.append(update.seq)
                 self.shared.repairs += 1
+
+
+def _journal_updates(status: int, body: bytes) -> list[str]:
+    """The hex updates of a `GET /worlds/{id}/updates` answer: SceneError for anything else,
+    so a broken server costs one repair, not the link's task."""
+    try:
+        answer = json.loads(body) if status == 200 else None
+    except ValueError:
+        answer = None
+    updates = answer.get("updates") if isinstance(answer, dict) else None
+    if not isinstance(updates, list) or not all(isinstance(u, str) for u in updates):
+        raise SceneError(f"repair: the server's journal answer ({status}) is not a list of updates")
+    return updates
 
 
 def _best_textures(manifest: scene.Manifest, chunks: dict[str, bytes]) -> dict[str, np.ndarray]:

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import http.server
 import json
 import math
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -155,4 +157,55 @@ def test_a_late_older_manifest_or_a_failed_fetch_does_not_wedge_the_world(served
         assert step_sessions([bob], 10, lambda: bob.assembled.version == final)
         assert float(bob.compiled.world.rooms["ceiling"][0]) == pytest.approx(4.0)
     finally:
+        bob.close(time.monotonic())
+
+
+def _answering(body: bytes, status: int = 200) -> http.server.ThreadingHTTPServer:
+    """A loopback HTTP server that answers every GET with `body`."""
+
+    class Hostile(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Hostile)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
+def test_a_broken_journal_answer_costs_one_repair_not_the_link(served) -> None:
+    _, port, _ = served
+    bob = Session(SessionConfig(f"http://127.0.0.1:{port}", "reports", "bob", 160, 120))
+    bob.connect(time.monotonic)
+    real = bob.link.address
+    try:
+        assert step_sessions([bob], 10, lambda: bob.assembled is not None)
+        refused = [(b"not json", 200), (b"[1, 2]", 200), (b'{"updates": 5}', 200),
+                   (b'{"updates": [7, null]}', 200), (b'{"updates": []}', 500)]  # fmt: skip
+        for body, status in [*refused, (b'{"updates": ["zz", "00"]}', 200)]:
+            hostile = _answering(body, status)
+            bob.link.address = dataclasses.replace(
+                real, server=f"http://127.0.0.1:{hostile.server_address[1]}"
+            )
+            repair = asyncio.run_coroutine_threadsafe(bob.link._repair(0), bob.link._loop)
+            try:
+                if (body, status) in refused:
+                    with pytest.raises(SceneError, match="not a list of updates"):
+                        repair.result(timeout=10)
+                else:
+                    repair.result(timeout=10)
+            finally:
+                hostile.shutdown()
+        assert bob.link.shared.updates_rejected == 2  # the bad hex entries, counted
+        bob.link.address = real
+        final = _edit(port, 4.25)  # the link still follows the world
+        assert step_sessions([bob], 10, lambda: bob.assembled.version == final)
+    finally:
+        bob.link.address = real
         bob.close(time.monotonic())
