@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from client.video.capture import FrameSize, OpenCVSource, luma_from_bgr
 from client.video.median import median3x3_packed, pack_mask, separable_median_packed
 from client.video.segmentation import (
+    PRESETS,
     BackgroundModel,
     ColourMetric,
     MedianFilter,
@@ -275,7 +276,7 @@ class PeerMethod:
         return self.subtractor.apply(frame, learningRate=self.learning_rate) == 255
 
 
-PAPER = SegmenterConfig()
+PAPER = PRESETS["paper"]
 # The named variants, with constants fixed before any of these runs.
 VARIANTS = {
     "ours-paper": PAPER,
@@ -527,7 +528,9 @@ def main() -> None:
         vtest_sequence("train-vtest-q2", vtest_160, truth, slice(0, quarter), slice(quarter, half))
     )
     chosen = select_default(training)
-    print(f"chosen on training data: {describe(chosen)}")
+    preset = "is" if chosen == PRESETS["tuned"] else "is NOT"
+    print(f"chosen on training data: {describe(chosen)} (the client's 'tuned' preset {preset} "
+          "this choice)")  # fmt: skip
 
     tests = [
         synthetic_sequence(

@@ -33,7 +33,7 @@ from client.net.scene import SceneError
 from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
 from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
-from client.video.segmentation import SegmentationError
+from client.video.segmentation import PRESETS, SegmentationError, Segmenter
 from client.warmup import SLOW_S, warm_up
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
@@ -66,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--segment",
         action="store_true",
         help="capture the background at start and send segmented video",
+    )
+    parser.add_argument(
+        "--segmentation",
+        choices=sorted(PRESETS),
+        default="tuned",
+        help="segmentation settings: the paper's algorithm, or those a held-out benchmark chose"
+        " (UV colour distance, 30 captured views, per-pixel noise thresholds, drift; default)",
     )
     parser.add_argument("--speaker", metavar="DEV", help="speaker device (windowed mode)")
     parser.add_argument("--headless", action="store_true", help="no window")
@@ -100,19 +107,20 @@ def build_parser() -> argparse.ArgumentParser:
 def _video(args: argparse.Namespace) -> LocalVideo | None:
     if args.no_video:
         return None
+    segmenter = Segmenter(PRESETS[args.segmentation])
     if args.synthetic is not None:
         scene = SyntheticScene(seed=args.synthetic, noise_sigma=2.0)
-        video = LocalVideo(SyntheticSource(scene))
+        video = LocalVideo(SyntheticSource(scene), segmenter)
         if args.segment:
             video.capture_background(scene.clean_frame(-1))
         return video
     if args.video is not None:
-        video = LocalVideo(OpenCVSource(args.video, loop=True))
+        video = LocalVideo(OpenCVSource(args.video, loop=True), segmenter)
     elif args.camera is not None:
-        video = LocalVideo(OpenCVSource(args.camera))
+        video = LocalVideo(OpenCVSource(args.camera), segmenter)
     else:
         try:
-            video = LocalVideo(OpenCVSource(0))
+            video = LocalVideo(OpenCVSource(0), segmenter)
         except VideoSourceError as error:
             _warn(f"{error}; joining without video (a lurker)")
             return None

@@ -78,6 +78,17 @@ class SegmenterConfig:
         return int(min(255, max(self.noise_floor, np.ceil(self.noise_k * sigma))))
 
 
+# The paper's algorithm, and the configuration benchmarks/segmentation.py's held-out
+# protocol chose on its training sequences only (it prints whether its choice still is this
+# one); on the held-out sequences it beats the paper's on every one (benchmarks/RESULTS.md).
+PRESETS = {
+    "paper": SegmenterConfig(),
+    "tuned": SegmenterConfig(
+        metric=ColourMetric.UV, multiresolution=True, drift_rate=0.1, capture_views=30,
+        noise_k=1.0, noise_floor=20, per_pixel_noise=True,
+    ),
+}  # fmt: skip
+
 _DISTANCE = {
     ColourMetric.LUMA: difference.luma_distance,
     ColourMetric.UV: difference.uv_distance,
