@@ -12,6 +12,7 @@ down gracefully: streams are closed, running snapshots finish, the database is c
 from __future__ import annotations
 
 import argparse
+import signal
 import sqlite3
 import sys
 from dataclasses import replace
@@ -35,6 +36,7 @@ from scene_server.telemetry import log, setup_logging
 from worlds.errors import WorldError
 
 EXIT_OK, EXIT_CONFIG, EXIT_INTERRUPTED = 0, 2, 130
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         config = configure(args)
         server = SceneServer(config)
         server.host_directory()
+        # Until aiohttp's handlers are in place a stop signal would land in the middle of
+        # the event loop's start: hold it, and let it through once they are (_serving).
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     except (ConfigError, AllocationError, WorldError, OSError) as error:
         print(f"cuvr-scene-server: {error}", file=sys.stderr)
         return EXIT_CONFIG
@@ -116,8 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     def listening(_banner: str) -> None:  # aiohttp calls this once the socket is bound
         log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))
 
+    app = create_app(server)
+    app.on_startup.append(_serving)
     try:
-        web.run_app(create_app(server), host=config.host, port=config.port, print=listening,
+        web.run_app(app, host=config.host, port=config.port, print=listening,
                     handle_signals=True, shutdown_timeout=5.0)  # fmt: skip
     except OSError as error:  # the address is taken or not this machine's
         print(f"cuvr-scene-server: cannot listen on {config.host}:{config.port}: "
@@ -125,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     log("stopped")
     return EXIT_OK
+
+
+async def _serving(_app: web.Application) -> None:
+    """aiohttp starts the app after installing its SIGINT/SIGTERM handlers: a signal held
+    since the worlds loaded now stops the server gracefully."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 if __name__ == "__main__":
