@@ -387,14 +387,14 @@ def load_world(path: Path | str) -> World:
         room_names=tuple(reader.value(p, ROOM_COLUMNS[0]) for p in room_prims),
         textures=tuple(
             Texture(name, asset.path)
-            for name, asset in zip(
-                values["cuvr:textures:name"], values["cuvr:textures:path"], strict=True
+            for name, asset in reader.pairs(
+                world_prim, values, "cuvr:textures:name", "cuvr:textures:path"
             )
         ),
         channels=tuple(
             Channel(group, int(port))
-            for group, port in zip(
-                values["cuvr:channels:group"], values["cuvr:channels:port"], strict=True
+            for group, port in reader.pairs(
+                world_prim, values, "cuvr:channels:group", "cuvr:channels:port"
             )
         ),
         links=tuple(values["cuvr:links"]),
@@ -437,6 +437,18 @@ class _Reader:
                 prim, f"{column.attribute} is {attribute.GetTypeName()}, not {column.usd_type}"
             )
         return value
+
+    def pairs(self, prim: Usd.Prim, values: Mapping[str, object], first: str, second: str):
+        """Two parallel array attributes (names and paths, groups and ports), element by
+        element; a damaged file's arrays may differ in length, or hold a value USD could not
+        parse (an UnregisteredValue, not an array) under the right type name."""
+        try:
+            left, right = list(values[first]), list(values[second])
+        except TypeError:
+            raise self.fail(prim, f"{first} or {second} is not an array") from None
+        if len(left) != len(right):
+            raise self.fail(prim, f"{len(left)} {first} values but {len(right)} {second} values")
+        return list(zip(left, right, strict=True))
 
     def column(self, prim: Usd.Prim, column: Column, values, dtype: np.dtype) -> np.ndarray:
         array = np.asarray(values) if len(values) else np.zeros(0, dtype)

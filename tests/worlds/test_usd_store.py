@@ -320,6 +320,24 @@ def test_mismatched_arrays_name_the_room_and_attribute(tmp_path):
         load_world(tmp_path / "w.usda")
 
 
+@pytest.mark.parametrize(
+    ("damaged", "problem"),
+    [
+        ("uniform string[] auvr:channels:group", "0 cuvr:channels:group values but 3"),
+        ("uniform0string[] cuvr:channels:group", "is not an array"),
+    ],
+)
+def test_parallel_arrays_that_do_not_pair_are_a_world_error(tmp_path, damaged, problem):
+    """Found by the mutation fuzz below in a fresh clone: a renamed or unparsable channel
+    array raised ValueError or TypeError out of load_world."""
+    save_world(rich_world(), tmp_path / "w.usda", geometry=False)
+    text = (tmp_path / "w.usda").read_text()
+    assert "uniform string[] cuvr:channels:group" in text
+    (tmp_path / "w.usda").write_text(text.replace("uniform string[] cuvr:channels:group", damaged))
+    with pytest.raises(WorldError, match=problem):
+        load_world(tmp_path / "w.usda")
+
+
 @settings(
     max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
