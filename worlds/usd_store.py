@@ -430,6 +430,10 @@ class _Reader:
             if column.usd_type.endswith("[]"):
                 return ()
             raise self.fail(prim, f"has no {column.attribute}")
+        if isinstance(value, Sdf.UnregisteredValue):  # text USD could not parse as its type
+            raise self.fail(
+                prim, f"{column.attribute} holds a value that is not a {column.usd_type}"
+            )
         # Checking every attribute's type name would double the cost of a load; the table
         # readers check numeric kinds with numpy instead.
         if check_type and str(attribute.GetTypeName()) != column.usd_type:
@@ -440,12 +444,8 @@ class _Reader:
 
     def pairs(self, prim: Usd.Prim, values: Mapping[str, object], first: str, second: str):
         """Two parallel array attributes (names and paths, groups and ports), element by
-        element; a damaged file's arrays may differ in length, or hold a value USD could not
-        parse (an UnregisteredValue, not an array) under the right type name."""
-        try:
-            left, right = list(values[first]), list(values[second])
-        except TypeError:
-            raise self.fail(prim, f"{first} or {second} is not an array") from None
+        element; a damaged file's may differ in length."""
+        left, right = list(values[first]), list(values[second])
         if len(left) != len(right):
             raise self.fail(prim, f"{len(left)} {first} values but {len(right)} {second} values")
         return list(zip(left, right, strict=True))

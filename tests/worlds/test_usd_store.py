@@ -321,20 +321,25 @@ def test_mismatched_arrays_name_the_room_and_attribute(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("damaged", "problem"),
+    ("rooms", "intact", "damaged", "problem"),
     [
-        ("uniform string[] auvr:channels:group", "0 cuvr:channels:group values but 3"),
-        ("uniform0string[] cuvr:channels:group", "is not an array"),
+        (False, "string[] cuvr:channels:group", "string[] auvr:channels:group",
+         "0 cuvr:channels:group values but 3"),
+        (False, "uniform string[] cuvr:channels:group", "uniform0string[] cuvr:channels:group",
+         "cuvr:channels:group holds a value that is not a string"),
+        (True, "uniform int[] cuvr:walls:flags", "uniform0int[] cuvr:walls:flags",
+         "cuvr:walls:flags holds a value that is not a int"),
     ],
-)
-def test_parallel_arrays_that_do_not_pair_are_a_world_error(tmp_path, damaged, problem):
-    """Found by the mutation fuzz below in a fresh clone: a renamed or unparsable channel
-    array raised ValueError or TypeError out of load_world."""
+)  # fmt: skip
+def test_damaged_arrays_are_a_world_error(tmp_path, rooms, intact, damaged, problem):
+    """Found by the mutation fuzz below in fresh clones: a renamed channel array, or an array
+    USD could not parse under its type name, raised ValueError or TypeError."""
     save_world(rich_world(), tmp_path / "w.usda", geometry=False)
-    text = (tmp_path / "w.usda").read_text()
-    assert "uniform string[] cuvr:channels:group" in text
-    (tmp_path / "w.usda").write_text(text.replace("uniform string[] cuvr:channels:group", damaged))
-    with pytest.raises(WorldError, match=problem):
+    layer = rooms_layer_path(tmp_path / "w.usda") if rooms else tmp_path / "w.usda"
+    text = layer.read_text()
+    assert intact in text
+    layer.write_text(text.replace(intact, damaged))
+    with pytest.raises(WorldError, match=re.escape(problem)):
         load_world(tmp_path / "w.usda")
 
 
