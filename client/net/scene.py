@@ -316,12 +316,15 @@ class SceneLink:
 
 
 def _journal_updates(status: int, body: bytes) -> list[str]:
-    """The hex updates of a `GET /worlds/{id}/updates` answer: SceneError for anything else,
+    """The hex updates of a `GET /worlds/{id}/updates` answer, none for a resync (too far
+    behind: the refresh after the repair fetches the manifest); SceneError for anything else,
     so a broken server costs one repair, not the link's task."""
     try:
         answer = json.loads(body) if status == 200 else None
     except ValueError:
         answer = None
+    if isinstance(answer, dict) and answer.get("resync") is True:
+        return []
     updates = answer.get("updates") if isinstance(answer, dict) else None
     if not isinstance(updates, list) or not all(isinstance(u, str) for u in updates):
         raise SceneError(f"repair: the server's journal answer ({status}) is not a list of updates")

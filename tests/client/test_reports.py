@@ -188,7 +188,10 @@ def test_a_broken_journal_answer_costs_one_repair_not_the_link(served) -> None:
         assert step_sessions([bob], 10, lambda: bob.assembled is not None)
         refused = [(b"not json", 200), (b"[1, 2]", 200), (b'{"updates": 5}', 200),
                    (b'{"updates": [7, null]}', 200), (b'{"updates": []}', 500)]  # fmt: skip
-        for body, status in [*refused, (b'{"updates": ["zz", "00"]}', 200)]:
+        # Too far behind, the server says resync: no updates, and the refresh that follows
+        # the repair fetches the manifest (a raise would skip it, every time).
+        resync = (b'{"resync": true, "manifest": {}}', 200)
+        for body, status in [*refused, resync, (b'{"updates": ["zz", "00"]}', 200)]:
             hostile = _answering(body, status)
             bob.link.address = dataclasses.replace(
                 real, server=f"http://127.0.0.1:{hostile.server_address[1]}"
