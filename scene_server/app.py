@@ -22,7 +22,7 @@ from protocol.errors import ProtocolError
 from scene_server.config import Limits
 from scene_server.edits import EditError
 from scene_server.hosting import HostedWorld
-from scene_server.manifest import encoded_manifest, federation_links, manifest
+from scene_server.manifest import encoded_manifest, federation_links
 from scene_server.server import EditRejected, SceneServer
 from scene_server.stream import RateBucket, StreamSession, Throttle
 from scene_server.telemetry import log
@@ -148,9 +148,10 @@ def _hosted(request: web.Request) -> HostedWorld:
     return hosted
 
 
-def _manifest(request: web.Request, hosted: HostedWorld) -> dict:
+def _manifest(request: web.Request, hosted: HostedWorld, coding: str = "identity") -> bytes:
+    """The manifest's encoded bytes, built once per version (encoded_manifest's cache)."""
     server = request.app[SERVER_KEY]
-    return scene.manifest_json(manifest(hosted, server.allocator, server.public_key_hex))
+    return encoded_manifest(hosted, server.allocator, server.public_key_hex, coding)
 
 
 async def healthz(request: web.Request) -> web.Response:
@@ -173,11 +174,11 @@ async def list_worlds(request: web.Request) -> web.Response:
 
 
 async def get_manifest(request: web.Request) -> web.StreamResponse:
-    server, hosted = request.app[SERVER_KEY], _hosted(request)
+    hosted = _hosted(request)
     # Nothing streams before the manifest has arrived, so on a slow link every byte of it
     # delays the first view: send it gzipped (about a quarter the size) to whoever takes that.
     coding = "gzip" if _accepts_gzip(request) else "identity"
-    body = encoded_manifest(hosted, server.allocator, server.public_key_hex, coding)
+    body = _manifest(request, hosted, coding)
     headers = {"Content-Type": "application/json", "Vary": "Accept-Encoding"}
     if coding == "gzip":
         headers["Content-Encoding"] = "gzip"
@@ -260,7 +261,8 @@ async def updates_since(request: web.Request) -> web.Response:
     except ValueError:
         raise _problem(web.HTTPBadRequest, "since must be an integer sequence number") from None
     if hosted.state.version - since > server.config.limits.max_repair_gap:
-        return web.json_response({"resync": True, "manifest": _manifest(request, hosted)})
+        body = b'{"manifest":' + _manifest(request, hosted) + b',"resync":true}'
+        return web.Response(body=body, content_type="application/json")
     entries = server.updates_since(hosted.id, since)
     return web.json_response(
         {"version": hosted.state.version, "updates": [e.update.hex() for e in entries]}
@@ -317,7 +319,8 @@ async def put_world(request: web.Request) -> web.Response:
         hosted = await server.add_world(world_id, data)
     except EditRejected as rejected:
         raise _rejection(rejected) from None
-    return web.json_response(_manifest(request, hosted), status=201)
+    body = _manifest(request, hosted)
+    return web.Response(body=body, status=201, content_type="application/json")
 
 
 async def post_edits(request: web.Request) -> web.Response:

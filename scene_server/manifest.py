@@ -47,13 +47,10 @@ def encoded_manifest(
     """The manifest's bytes in `coding` ("identity" or "gzip"), built once per version: a
     thousand clients joining must not each cost the server a big world's encode and gzip."""
     cache = hosted.state.manifests
-    if coding not in cache:
-        plain = cache.get("identity") or scene.encode_manifest(
-            manifest(hosted, allocator, server_key)
-        )
-        cache["identity"] = plain
-        if coding == "gzip":
-            cache["gzip"] = gzip.compress(plain, compresslevel=6, mtime=0)
+    if "identity" not in cache:
+        cache["identity"] = scene.encode_manifest(manifest(hosted, allocator, server_key))
+    if coding == "gzip" and "gzip" not in cache:
+        cache["gzip"] = gzip.compress(cache["identity"], compresslevel=6, mtime=0)
     return cache[coding]
 
 
