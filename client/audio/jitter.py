@@ -11,6 +11,7 @@ rather than a click. Time is passed in; nothing here reads a clock.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,9 @@ class JitterConfig:
     max_concealed: int = 5  # frames, or one packet if longer; then silence (a pause)
     crossfade_samples: int = 32
     capacity_frames: int = 50  # bounds memory against a flood of future sequence numbers
+    # Packets whose longest length sets the delay and concealment: one odd long packet (or
+    # a sender that changed its packet size) stops costing latency once this many have come.
+    packet_window: int = 50
 
 
 @dataclass(frozen=True)
@@ -63,7 +67,7 @@ class JitterBuffer:
         self._frames: dict[int, _Frame] = {}  # by frame index on the timestamp grid
         self._highest: int | None = None  # extended RTP timestamp
         self._origin = 0  # extended timestamp where frame 0 starts
-        self._packet_samples = config.frame_samples  # the longest packet so far
+        self._recent_lengths: deque[int] = deque(maxlen=config.packet_window)
         self._next: int | None = None
         self._playing = False
         self._first_arrival = 0.0
@@ -78,7 +82,7 @@ class JitterBuffer:
     def target_delay(self) -> float:
         """One packet (it must have arrived whole) plus a few jitters, within the limits."""
         c = self.config
-        packet = max(c.frame_samples, self._packet_samples) / SAMPLE_RATE
+        packet = self._packet_samples / SAMPLE_RATE
         return float(np.clip(packet + c.jitter_multiple * self._jitter, c.min_delay, c.max_delay))
 
     def stats(self) -> JitterStats:
@@ -108,7 +112,7 @@ class JitterBuffer:
         if not self._place(start, samples, lowest, last):
             self._counts.duplicates += 1
             return
-        self._packet_samples = max(self._packet_samples, len(samples))
+        self._recent_lengths.append(len(samples))
         self._counts.received += 1
         if not self._playing and was_empty:
             self._first_arrival = arrival
@@ -171,7 +175,7 @@ class JitterBuffer:
         if not self._frames:
             return
         depth = (max(self._frames) - self._next + 1) * frame_seconds
-        packet_seconds = max(self.config.frame_samples, self._packet_samples) / SAMPLE_RATE
+        packet_seconds = self._packet_samples / SAMPLE_RATE
         limit = self.target_delay + packet_seconds + 2 * frame_seconds
         if depth > limit and self._next in self._frames:
             del self._frames[self._next]
@@ -187,6 +191,11 @@ class JitterBuffer:
             self._resynchronise()
             return np.zeros(self.config.frame_samples, np.float32)
         return self._continuation()
+
+    @property
+    def _packet_samples(self) -> int:
+        """The longest of the recent packets, at least one frame."""
+        return max(self.config.frame_samples, max(self._recent_lengths, default=0))
 
     def _concealment_limit(self) -> int:
         """Frames to conceal before falling silent: a lost packet of a long-packet sender

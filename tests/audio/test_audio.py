@@ -273,6 +273,20 @@ def test_a_lost_ffmpeg_packet_is_concealed_whole_not_silenced():
     assert buffer.stats().concealed >= 1024 // FRAME
 
 
+def test_one_long_packet_stops_costing_delay_once_short_packets_follow():
+    """A sender that once sent 1,024 samples and then 160 a packet gets back a short delay
+    and the usual concealment limit, instead of paying for that one packet forever."""
+    short = JitterBuffer()
+    for seq, samples in enumerate(sine_packets(60)):
+        short.push(seq * FRAME, samples, seq * 0.02)
+    changed = JitterBuffer()
+    changed.push(0, np.concatenate(sine_packets(1024 // FRAME + 1))[:1024], 0.0)
+    assert changed.stats().target_delay >= 1024 / RATE  # a long packet must arrive whole
+    for seq, samples in enumerate(sine_packets(60)):
+        changed.push(1024 + seq * FRAME, samples, 0.128 + seq * 0.02)
+    assert changed.stats().target_delay == short.stats().target_delay
+
+
 def test_jitter_buffer_reports_depth_and_adapts_its_delay():
     packets = sine_packets(100)
     calm, jumpy = JitterBuffer(), JitterBuffer()
