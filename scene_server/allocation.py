@@ -14,13 +14,22 @@ kept as it is, so a restart with the same range changes nothing.
 An allocation whose world no longer uses its key (a room moved to another channel, or removed)
 is released, and its group goes back to the range. The allocations of a world that is not
 served (its file gone) are kept, and keep their groups taken, for when it comes back.
+
+A released group is in quarantine for `AllocationPolicy.quarantine` seconds: nobody is given it,
+not even on request, so clients still on it (they hear of the edit by multicast, or repair it
+later) never share it with a new room. When it was freed is persisted, so a restart keeps the
+quarantine; a freed time ahead of the clock (it was set back) counts as now, which still waits
+the whole quarantine from here on without stretching it by the clock's jump.
 """
 
 from __future__ import annotations
 
 import ipaddress
-from collections.abc import Collection, Iterable
+import math
+import time
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 from scene_server.store import Allocation
 from worlds.model import NO_INDEX, Channel, World
@@ -35,6 +44,7 @@ class AllocationPolicy:
     network: ipaddress.IPv4Network = DEFAULT_NETWORK
     room_port: int = DEFAULT_ROOM_PORT
     update_port: int = DEFAULT_UPDATE_PORT
+    quarantine: float = 0.0  # seconds a freed group is kept from reuse (the server's: config)
 
     @property
     def capacity(self) -> int:
@@ -101,15 +111,24 @@ def requested(key: str) -> Channel | None:
 
 class Allocator:
     """The server's allocation table, in memory: extended as worlds are hosted or edited, and
-    released as they stop using a key."""
+    released as they stop using a key. `freed` holds when groups were last released (the
+    store's), `clock` the time that quarantine is measured against."""
 
-    def __init__(self, policy: AllocationPolicy, existing: Iterable[Allocation] = ()) -> None:
+    def __init__(
+        self,
+        policy: AllocationPolicy,
+        existing: Iterable[Allocation] = (),
+        freed: Mapping[str, float] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
         self.policy = policy
+        self.clock = clock
         self._served: dict[str, dict[str, Allocation]] = {}  # world -> key -> in force
         self._unfit: dict[str, dict[str, Allocation]] = {}  # persisted, but not allowed now
         # The one (world, key) holding each group of the range: a group carries one channel's
         # port run, whatever its base.
         self._holders: dict[str, tuple[str, str]] = {}
+        self._freed: dict[str, float] = {}  # group -> when it was released (Unix time)
         for allocation in existing:
             if self._fits(allocation):
                 self._remember(allocation)
@@ -117,6 +136,7 @@ class Allocator:
             self._unfit.setdefault(allocation.world, {})[allocation.key] = allocation
             if policy.holds(allocation.group):  # kept for its key, with the policy's port
                 self._holders[allocation.group] = (allocation.world, allocation.key)
+        self._freed.update((g, at) for g, at in (freed or {}).items() if g not in self._holders)
 
     def _port_for(self, key: str, group: str) -> int:
         """The port an allocation of `key` on `group` gets: its request's, if it is the
@@ -138,6 +158,7 @@ class Allocator:
     def _remember(self, allocation: Allocation) -> Allocation:
         self._served.setdefault(allocation.world, {})[allocation.key] = allocation
         self._holders[allocation.group] = (allocation.world, allocation.key)
+        self._freed.pop(allocation.group, None)
         return allocation
 
     def lookup(self, world_id: str, key: str) -> Allocation | None:
@@ -157,14 +178,16 @@ class Allocator:
         AllocationError, with nothing changed, if the range has too few free groups left.
         Every grantable request is honoured before anything is allocated freely, so a free
         allocation never takes a group some world asks for. Groups the worlds are about to
-        stop using are still taken: they are released only once the change is durable."""
+        stop using are still taken: they are released only once the change is durable. Groups
+        in quarantine are taken too, requested or not."""
         missing = [
             (world_id, key, requested(key))
             for world_id, world in worlds
             for key in (UPDATES_KEY, *channel_keys(world))
             if self.lookup(world_id, key) is None
         ]
-        taken = set(self._holders)
+        quarantined = self.quarantined()
+        taken = set(self._holders) | quarantined.keys()
         chosen: dict[tuple[str, str], Allocation] = {}
 
         def take(world_id: str, key: str, group: str) -> None:
@@ -179,7 +202,7 @@ class Allocator:
             if (world_id, key) not in chosen and self._grantable(request, taken):
                 take(world_id, key, request.group)
         unplaced = [(w, k) for w, k, _ in missing if (w, k) not in chosen]
-        free = self._free_groups(taken, len(unplaced))
+        free = self._free_groups(taken, len(unplaced), quarantined)
         for (world_id, key), group in zip(unplaced, free, strict=True):
             take(world_id, key, group)
         return list(chosen.values())
@@ -196,14 +219,25 @@ class Allocator:
         rows = {**self._unfit.get(world_id, {}), **self._served.get(world_id, {})}
         return [allocation for key, allocation in rows.items() if key not in used]
 
-    def release(self, allocations: Iterable[Allocation]) -> None:
-        """Forget allocations (deleted from the store first), so their groups are free."""
+    def release(self, allocations: Iterable[Allocation], at: float | None = None) -> None:
+        """Forget allocations (deleted from the store first, as freed `at`, now by default),
+        so their groups are free once their quarantine is over."""
+        at = self.clock() if at is None else at
         for allocation in allocations:
             world, key = allocation.world, allocation.key
             self._served.get(world, {}).pop(key, None)
             self._unfit.get(world, {}).pop(key, None)
             if self._holders.get(allocation.group) == (world, key):
                 del self._holders[allocation.group]
+                self._freed[allocation.group] = at
+
+    def quarantined(self) -> dict[str, float]:
+        """The groups of the range in quarantine now, with when each is free again."""
+        now, span = self.clock(), self.policy.quarantine
+        # A freed time ahead of the clock is brought back to it, once: else it would slide.
+        self._freed = {group: min(at, now) for group, at in self._freed.items()}
+        until = {g: at + span for g, at in self._freed.items() if self.policy.holds(g)}
+        return {group: end for group, end in until.items() if end > now}
 
     def held_apart_from(self, world_ids: Collection[str]) -> int:
         """How many groups of the range are held by worlds other than `world_ids`."""
@@ -214,7 +248,9 @@ class Allocator:
             return False
         return self.policy.holds(request.group) and request.group not in taken
 
-    def _free_groups(self, taken: set[str], count: int) -> list[str]:
+    def _free_groups(
+        self, taken: set[str], count: int, quarantined: Mapping[str, float]
+    ) -> list[str]:
         """The first `count` groups of the range not in `taken`, lowest first."""
         network = self.policy.network
         free = self.policy.capacity - sum(1 for group in taken if self.policy.holds(group))
@@ -222,6 +258,7 @@ class Allocator:
             raise AllocationError(
                 f"the multicast range {network} is full: {count} more groups needed, "
                 f"only {free} of its {self.policy.capacity} left"
+                f"{self._quarantine_note(quarantined)}"
             )
         groups: list[str] = []
         address = int(network.network_address) + 1
@@ -232,6 +269,16 @@ class Allocator:
             address += 1
         return groups
 
+    def _quarantine_note(self, quarantined: Mapping[str, float]) -> str:
+        if not quarantined:
+            return ""
+        first = min(quarantined.values())
+        wait = math.ceil(max(first - self.clock(), 0.0))
+        return (
+            f" ({len(quarantined)} more are in quarantine for {self.policy.quarantine:g} s "
+            f"after being freed; the first is free again in {wait} s, at {utc(first)})"
+        )
+
     def room_channel(self, world_id: str, world: World, room: int) -> Channel:
         allocation = self._served[world_id][channel_key(world, room)]
         return Channel(allocation.group, allocation.port)
@@ -239,3 +286,9 @@ class Allocator:
     def update_channel(self, world_id: str) -> Channel:
         allocation = self._served[world_id][UPDATES_KEY]
         return Channel(allocation.group, allocation.port)
+
+
+def utc(at: float) -> str:
+    """A Unix time as the operator reads it: ISO 8601 in UTC, rounded up to the second (a
+    group named free at a time is free by then)."""
+    return datetime.fromtimestamp(math.ceil(at), UTC).strftime("%Y-%m-%dT%H:%M:%SZ")

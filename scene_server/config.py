@@ -12,7 +12,12 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from scene_server.allocation import DEFAULT_NETWORK, DEFAULT_ROOM_PORT, DEFAULT_UPDATE_PORT
+from scene_server.allocation import (
+    DEFAULT_NETWORK,
+    DEFAULT_ROOM_PORT,
+    DEFAULT_UPDATE_PORT,
+    AllocationPolicy,
+)
 
 ROLES = ("visitor", "editor", "owner")
 
@@ -60,6 +65,9 @@ class ServerConfig:
     network: ipaddress.IPv4Network = DEFAULT_NETWORK
     room_port: int = DEFAULT_ROOM_PORT
     update_port: int = DEFAULT_UPDATE_PORT
+    # Seconds a freed group waits before it is given out again: long enough for clients still
+    # on it to hear that their room moved (by multicast, or repair on their next request).
+    mcast_quarantine: float = 60.0
     throttle_bytes_per_second: float = 0.0  # pace every stream and download (benchmarks)
     compact_every: int = 200  # edits between USD snapshots
     sap: bool = False
@@ -69,14 +77,23 @@ class ServerConfig:
 
     def __post_init__(self) -> None:
         throttle = self.throttle_bytes_per_second
-        if not (isinstance(throttle, int | float) and 0 <= throttle < math.inf):
+        if not _non_negative(throttle):
             raise ConfigError(f"throttle {throttle!r} is not 0 (off) or a number of bytes/s")
+        if not _non_negative(self.mcast_quarantine):
+            raise ConfigError(f"multicast quarantine {self.mcast_quarantine!r} is not 0 (off) "
+                              "or a number of seconds")  # fmt: skip
         try:
             ipaddress.IPv4Address(self.mcast_interface)
         except ValueError:
             address = self.mcast_interface
             raise ConfigError(f"multicast interface {address!r} is not an IPv4 address "
                               "(give this machine's, e.g. 127.0.0.1)") from None  # fmt: skip
+
+    @property
+    def allocation_policy(self) -> AllocationPolicy:
+        return AllocationPolicy(
+            self.network, self.room_port, self.update_port, float(self.mcast_quarantine)
+        )
 
     @property
     def snapshot_dir(self) -> Path:
@@ -87,6 +104,11 @@ class ServerConfig:
             if grant.token == token:
                 return grant.role_for(world_id)
         return None
+
+
+def _non_negative(value: object) -> bool:
+    """A finite number from 0 up (not a bool, which is an int too)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value < math.inf
 
 
 def parse_listen(text: str) -> tuple[str, int]:

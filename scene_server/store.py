@@ -1,5 +1,6 @@
 """The server's durable state in one SQLite file: the edit journal, channel allocations,
-compacted snapshots and the signing key.
+compacted snapshots, the groups freed lately (kept out of use for a while, see
+`scene_server.allocation`) and the signing key.
 
 Durability comes from SQLite itself: WAL mode with synchronous=FULL, so a journaled batch is on
 disk before the client hears it was accepted.
@@ -8,6 +9,7 @@ disk before the client hears it was accepted.
 from __future__ import annotations
 
 import sqlite3
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +29,10 @@ CREATE TABLE IF NOT EXISTS allocations (
     port INTEGER NOT NULL,
     PRIMARY KEY (world, key),
     UNIQUE (grp, port)
+);
+CREATE TABLE IF NOT EXISTS freed (
+    grp TEXT PRIMARY KEY,
+    at REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS snapshots (
     world TEXT PRIMARY KEY,
@@ -100,21 +106,37 @@ class StateStore:
         return [Allocation(*row) for row in rows]
 
     def save_allocations(self, allocations: list[Allocation]) -> None:
-        """Add allocations, replacing any row of the same world and key, all or none."""
+        """Add allocations, replacing any row of the same world and key, all or none. Their
+        groups are held again, so no longer freed."""
         with self._db:
             self._db.executemany(
                 "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?) "
                 "ON CONFLICT (world, key) DO UPDATE SET grp=excluded.grp, port=excluded.port",
                 [(a.world, a.key, a.group, a.port) for a in allocations],
             )
+            self._db.executemany("DELETE FROM freed WHERE grp=?", [(a.group,) for a in allocations])
 
-    def free_allocations(self, allocations: list[Allocation]) -> None:
-        """Delete exactly these rows (a row since replaced stays), all or none."""
+    def free_allocations(self, allocations: list[Allocation], at: float | None = None) -> None:
+        """Delete exactly these rows (a row since replaced stays), all or none, and note each
+        group no row holds any more as freed `at` (now by default), in the same transaction:
+        a crash never leaves a group deleted but not known to be freed."""
+        at = time.time() if at is None else at
         with self._db:
-            self._db.executemany(
-                "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
-                [(a.world, a.key, a.group, a.port) for a in allocations],
-            )
+            for a in allocations:
+                deleted = self._db.execute(
+                    "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
+                    (a.world, a.key, a.group, a.port),
+                ).rowcount
+                if deleted:
+                    self._db.execute(
+                        "INSERT OR REPLACE INTO freed (grp, at) SELECT ?, ? "
+                        "WHERE NOT EXISTS (SELECT 1 FROM allocations WHERE grp=?)",
+                        (a.group, at, a.group),
+                    )
+
+    def freed(self) -> dict[str, float]:
+        """The groups freed and not allocated since, with when they were freed (Unix time)."""
+        return {str(g): float(at) for g, at in self._db.execute("SELECT grp, at FROM freed")}
 
     # -- snapshots --
 
