@@ -279,6 +279,20 @@ def whereabouts(session: Session, now: float) -> list[str]:
     return lines
 
 
+def scene_server_line(session: Session) -> str | None:
+    """What the summary says of the scene server when it was not there throughout."""
+    losses = sum(event.kind == "scene-lost" for event in session.events)
+    if session.link is not None and not session.link.shared.connected:
+        version = session.assembled.version if session.assembled else 0
+        return (
+            f"scene server: lost and not back at the end; what you saw is world version"
+            f" {version} as last received (lost {max(losses, 1)} time(s) in all)"
+        )
+    if losses:
+        return f"scene server: lost {losses} time(s), back each time"
+    return None
+
+
 def run_headless(
     session: Session,
     script: Script | None,

@@ -26,6 +26,7 @@ from client.headless import (
     ScriptError,
     load_script,
     run_headless,
+    scene_server_line,
     whereabouts,
 )
 from client.net.groups import Reach
@@ -194,6 +195,8 @@ def _run_headless(args: argparse.Namespace, session: Session) -> None:
         here = session.compiled.world.room_names[session.room] if session.room >= 0 else "?"
         print(f"{session.config.name} (you): {here} at ({session.x:.1f}, {session.y:.1f})")
         for line in whereabouts(session, time.monotonic()):
+            print(line)
+        if (line := scene_server_line(session)) is not None:
             print(line)
     finally:
         if sheet is not None and session.compiled is not None:
