@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import math
 import threading
 import time
@@ -22,18 +23,30 @@ from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
 import aiohttp
+import cv2
 import numpy as np
 
+from client.render.scene import SIDE_TEXTURES
 from protocol import scene
 from protocol.errors import ProtocolError
 from protocol.multicast import join, open_receiver
-from worlds.chunks import ChunkError, assemble_world, decode_container, decode_texture
-from worlds.compiled import MAX_TEXTURE_SIZE
-from worlds.model import NO_INDEX, WallFlag, World
+from worlds.chunks import ChunkError, assemble_world, decode_container, decode_texture, png_size
+from worlds.compiled import MAX_TEXTURE_SIZE, PLACEHOLDER_SIZE
+from worlds.model import NO_INDEX, ThingKind, WallFlag, World
 
 STREAM_FOV = math.radians(90)
 CONNECT_TIMEOUT_S = 10.0
 RECONNECT_S = (0.25, 2.0)  # first and longest wait between attempts while the server is away
+# Full-size texture images a client holds for one world, placeholders included (the atlas
+# copies each again, with its mips): a manifest may name one tiny chunk under thousands of
+# textures at a high mip level. Freedoom2 MAP12, the largest world we serve, takes 4.7 MiB.
+TEXTURE_BUDGET_BYTES = 128 * 2**20
+# Texture names a world may have; later ones are dropped and the surfaces naming them drawn
+# untextured. MAP12 has 200; every name costs a placeholder in the atlas.
+MAX_WORLD_TEXTURES = 4096
+PLACEHOLDER_BYTES = PLACEHOLDER_SIZE * PLACEHOLDER_SIZE * 3
+
+log = logging.getLogger(__name__)
 
 
 class SceneError(RuntimeError):
@@ -59,11 +72,34 @@ class WorldAddress:
 
 
 @dataclass(frozen=True)
+class TextureRefusal:
+    """What one assembly of a world left out to stay within the texture budget."""
+
+    world: str
+    textures: int  # images refused: they keep their placeholder
+    nbytes: int  # what those images would have taken at full size
+    names_dropped: int = 0  # texture names past MAX_WORLD_TEXTURES
+
+    def message(self) -> str:
+        parts = []
+        if self.textures:
+            mib = self.nbytes / 2**20
+            budget = TEXTURE_BUDGET_BYTES >> 20
+            parts.append(f"{self.textures} texture images ({mib:.1f} MiB) refused by the "
+                         f"{budget} MiB texture budget")  # fmt: skip
+        if self.names_dropped:
+            parts.append(f"{self.names_dropped} texture names past the {MAX_WORLD_TEXTURES} "
+                         "a world may have dropped")  # fmt: skip
+        return f"world {self.world!r}: {' and '.join(parts)}; drawn with placeholders instead"
+
+
+@dataclass(frozen=True)
 class Assembled:
     world: World
     version: int
     textures: dict[str, np.ndarray]
     rooms_present: frozenset[int]
+    refused: TextureRefusal | None = None
 
 
 @dataclass
@@ -92,6 +128,7 @@ class SceneLink:
         self._ready = threading.Event()
         self._stop: asyncio.Event | None = None
         self._pose_changed: asyncio.Event | None = None
+        self._refusal_reported: tuple[str, int] | None = None  # world and version
         self._thread = threading.Thread(target=self._run, name="scene-link", daemon=True)
         self._thread.start()
 
@@ -136,7 +173,16 @@ class SceneLink:
         manifest = self.shared.manifest
         if manifest is None:
             return None
-        return assemble_partial(manifest, self.shared.chunks)
+        assembled = assemble_partial(manifest, self.shared.chunks)
+        if assembled is not None and assembled.refused is not None:
+            self._report_once(assembled.refused, manifest.version)
+        return assembled
+
+    def _report_once(self, refusal: TextureRefusal, version: int) -> None:
+        """One warning per world version, not one per rebuild while chunks arrive."""
+        if self._refusal_reported != (refusal.world, version):
+            self._refusal_reported = (refusal.world, version)
+            log.warning("cuvr-client: %s", refusal.message())
 
     # network thread
 
@@ -331,26 +377,98 @@ def _journal_updates(status: int, body: bytes) -> list[str]:
     return updates
 
 
-def _best_textures(manifest: scene.Manifest, chunks: dict[str, bytes]) -> dict[str, np.ndarray]:
-    """Per texture, the finest mip level that has arrived, at the texture's full size."""
-    images = {}
-    for texture in manifest.textures:
-        held = [manifest.chunks[c] for c in texture.levels if manifest.chunks[c].id in chunks]
-        if held:
-            best = min(held, key=lambda ref: ref.level)
-            with contextlib.suppress(ChunkError):
-                images[texture.name] = full_size(decode_texture(chunks[best.id]), best.level)
-    return images
+def _best_textures(
+    manifest: scene.Manifest, chunks: dict[str, bytes], world: World, names_dropped: int = 0
+) -> tuple[dict[str, np.ndarray], TextureRefusal | None]:
+    """Per texture the world names, the finest mip level that has arrived, at the texture's
+    full size, while the budget lasts; a texture past it keeps its placeholder. Textures on
+    the world's surfaces are served first, and every texture showing the same level of the
+    same chunk shares one array."""
+    entries = {t.name: t for t in manifest.textures}
+    names = _shown_first(world)
+    spent = len(names) * PLACEHOLDER_BYTES  # each name costs a placeholder until its image comes
+    shared: dict[tuple[str, int], np.ndarray | None] = {}
+    images: dict[str, np.ndarray] = {}
+    refused = refused_bytes = 0
+    for name in names:
+        best = _finest_held(manifest, entries.get(name), chunks)
+        if best is None:
+            continue
+        try:
+            width, height = png_size(chunks[best.id])
+        except ChunkError:
+            continue
+        full_h, full_w = full_shape(width, height, best.level)
+        cost = full_h * full_w * 3 - PLACEHOLDER_BYTES
+        if spent + cost > TEXTURE_BUDGET_BYTES:
+            refused, refused_bytes = refused + 1, refused_bytes + cost + PLACEHOLDER_BYTES
+            continue
+        key = (best.id, best.level)
+        if key not in shared:
+            shared[key] = _decoded_full_size(chunks[best.id], best.level)
+        if shared[key] is not None:
+            images[name] = shared[key]
+            spent += cost
+    if not (refused or names_dropped):
+        return images, None
+    return images, TextureRefusal(manifest.world, refused, refused_bytes, names_dropped)
+
+
+def _finest_held(
+    manifest: scene.Manifest, entry: scene.TextureEntry | None, chunks: dict[str, bytes]
+) -> scene.ChunkRef | None:
+    if entry is None:
+        return None
+    held = [manifest.chunks[c] for c in entry.levels if manifest.chunks[c].id in chunks]
+    return min(held, key=lambda ref: ref.level, default=None)
+
+
+def _decoded_full_size(data: bytes, level: int) -> np.ndarray | None:
+    try:
+        return full_size(decode_texture(data), level)
+    except ChunkError:
+        return None
+
+
+def _shown_first(world: World) -> list[str]:
+    """The world's texture names (each once), those its walls, flats and exhibits show first:
+    under the budget, what is on screen wins over what is merely declared."""
+    names = list(dict.fromkeys(world.texture_names))
+    columns = [world.walls[side] for side in SIDE_TEXTURES]
+    indices = np.concatenate([*columns, world.rooms["floor_tex"], world.rooms["ceiling_tex"]])
+    shown = {world.texture_names[i] for i in np.unique(indices[indices >= 0]).tolist()}
+    refs = world.things["ref"][world.things["kind"] == ThingKind.EXHIBIT]
+    shown.update(world.sources[r] for r in refs.tolist() if 0 <= r < len(world.sources))
+    return sorted(names, key=lambda name: name not in shown)
+
+
+def _factor(width: int, height: int, level: int) -> int:
+    """How many times each texel of a `level` image is repeated: 2**level, capped at the
+    largest texture size, whatever level a server claims."""
+    factor = 1 << max(level, 0)
+    while factor > 1 and max(width, height) * factor > MAX_TEXTURE_SIZE:
+        factor //= 2
+    return factor
+
+
+def full_shape(width: int, height: int, level: int) -> tuple[int, int]:
+    """(height, width) of `full_size`'s image for a `width` x `height` level `level`, known
+    from a PNG's header before anything is decoded."""
+    factor = _factor(width, height, level)
+    return min(height * factor, MAX_TEXTURE_SIZE), min(width * factor, MAX_TEXTURE_SIZE)
 
 
 def full_size(image: np.ndarray, level: int) -> np.ndarray:
     """A mip level blown up to level 0's size, each texel repeated: the renderer measures
     textures in full-size texels per metre, and this image's own 2x2 reductions give back
     that level and every coarser one exactly, so what the view samples there is the real thing.
-    Capped at the largest texture size, whatever level a server claims."""
-    factor = 1 << max(level, 0)
-    while factor > 1 and max(image.shape[:2]) * factor > MAX_TEXTURE_SIZE:
-        factor //= 2
+    A level 0 over the largest texture size (no honest server sends one: its mips are built
+    at most that size) is shrunk to it here rather than held at up to 4096x4096."""
+    height, width = image.shape[:2]
+    factor = _factor(width, height, level)
+    if max(height, width) > MAX_TEXTURE_SIZE:
+        size = (min(width, MAX_TEXTURE_SIZE), min(height, MAX_TEXTURE_SIZE))
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     return np.repeat(np.repeat(image, factor, axis=0), factor, axis=1)
 
 
@@ -375,7 +493,29 @@ def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Asse
     except ChunkError:
         return None
     world = _without_missing_walls(world, np.concatenate(wall_rows))
-    return Assembled(world, manifest.version, _best_textures(manifest, chunks), frozenset(present))
+    world, dropped = _textures_in_range(world)
+    images, refused = _best_textures(manifest, chunks, world, dropped)
+    return Assembled(world, manifest.version, images, frozenset(present), refused)
+
+
+def _textures_in_range(world: World) -> tuple[World, int]:
+    """At most MAX_WORLD_TEXTURES texture names, and every surface naming one past the end
+    drawn untextured: the renderer's kernels index the atlas without a bounds check, and a
+    room chunk's texture columns are the server's word. Also says how many names went."""
+    textures = world.textures[:MAX_WORLD_TEXTURES]
+    count = len(textures)
+    walls, rooms = world.walls, world.rooms
+    wall_bad = [walls[side] >= count for side in SIDE_TEXTURES]
+    room_bad = [rooms[flat] >= count for flat in ("floor_tex", "ceiling_tex")]
+    if count == len(world.textures) and not any(bad.any() for bad in (*wall_bad, *room_bad)):
+        return world, 0
+    walls, rooms = walls.copy(), rooms.copy()
+    for side, bad in zip(SIDE_TEXTURES, wall_bad, strict=True):
+        walls[side][bad] = NO_INDEX
+    for flat, bad in zip(("floor_tex", "ceiling_tex"), room_bad, strict=True):
+        rooms[flat][bad] = NO_INDEX
+    dropped = len(world.textures) - count
+    return world.with_changes(walls=walls, rooms=rooms, textures=textures), dropped
 
 
 def _wall_rows(room_chunk: bytes, index: int) -> np.ndarray:
