@@ -19,7 +19,7 @@ from protocol.edit_batch import decode_batch
 from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
 from protocol.sdp import RoomSession, room_sdp
-from scene_server.allocation import AllocationError, AllocationPolicy, Allocator, check_capacity
+from scene_server.allocation import AllocationError, Allocator, check_capacity
 from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
@@ -63,8 +63,9 @@ class SceneServer:
         self.config = config
         config.state_path.parent.mkdir(parents=True, exist_ok=True)
         self.store = StateStore(config.state_path)
-        policy = AllocationPolicy(config.network, config.room_port, config.update_port)
-        self.allocator = Allocator(policy, self.store.allocations())
+        self.allocator = Allocator(
+            config.allocation_policy, self.store.allocations(), self.store.freed()
+        )
         self.signing_key = self._signing_key()
         self.metrics = Metrics()
         self.worlds: dict[str, HostedWorld] = {}
@@ -179,12 +180,14 @@ class SceneServer:
         crash before the delete leaves a row that the next start-up frees, whereas freeing
         first could hand a group that a room still uses to another."""
         unused = self.allocator.unused(world_id, world)
+        at = self.allocator.clock()
         if unused:
-            self.store.free_allocations(unused)
-            self.allocator.release(unused)
+            self.store.free_allocations(unused, at)
+            self.allocator.release(unused, at)
         for allocation in unused:
             log("channel freed", world=allocation.world, key=allocation.key,
-                group=allocation.group, port=allocation.port)  # fmt: skip
+                group=allocation.group, port=allocation.port,
+                quarantine_s=self.allocator.policy.quarantine)  # fmt: skip
 
     def _log_allocation(self, allocation: Allocation) -> None:
         old = self.allocator.superseded(allocation)

@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--listen", help="HOST:PORT to serve HTTP on (default 127.0.0.1:8700)")
     parser.add_argument("--mcast-if", help="interface address for multicast (default 127.0.0.1)")
     parser.add_argument("--mcast-range", help="admin-scoped range to allocate from")
+    parser.add_argument("--mcast-quarantine", type=float, metavar="SECONDS",
+                        help="keep a freed group from reuse this long (default 60)")  # fmt: skip
     parser.add_argument("--token", action="append", default=[], metavar="TOKEN:ROLE",
                         help="a bearer token and its role on every world (repeatable)")  # fmt: skip
     parser.add_argument("--sap", action="store_true", help="announce rooms with SAP")
@@ -75,6 +77,8 @@ def configure(args: argparse.Namespace) -> ServerConfig:
         changes["mcast_interface"] = args.mcast_if
     if args.mcast_range is not None:
         changes["network"] = parse_network(args.mcast_range)
+    if args.mcast_quarantine is not None:
+        changes["mcast_quarantine"] = args.mcast_quarantine
     if args.token:
         changes["tokens"] = config.tokens + tuple(_token(t) for t in args.token)
     if args.sap:

@@ -73,7 +73,8 @@ def test_a_moved_or_removed_room_frees_its_group_once_for_others_to_take(
     gallery_dir, gallery, server_process, tmp_path
 ):
     network = ipaddress.IPv4Network("239.255.1.0/24")  # the gallery's requests lie inside it
-    flags = ("--mcast-range", str(network))
+    # Freed groups handed out again at once (no quarantine: test_quarantine has that).
+    flags = ("--mcast-range", str(network), "--mcast-quarantine", "0")
     state = tmp_path / "state.sqlite"
     north, hidden_a = gallery.room_names.index("north"), gallery.room_names.index("hidden_a")
     (moved_key, moved), (removed_key, removed) = (
