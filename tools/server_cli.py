@@ -7,6 +7,12 @@ or `cuvr-scene-server --config server.toml`, whose keys are the ServerConfig fie
 (worlds_dir, state_path, listen, mcast_interface, network, tokens = [{token, role, worlds}],
 [limits], ...). Flags given on the command line override the file. SIGTERM or Ctrl-C shut it
 down gracefully: streams are closed, running snapshots finish, the database is closed.
+
+    cuvr-scene-server --config server.toml --list-groups
+    cuvr-scene-server --config server.toml --release-groups WORLD
+
+list the multicast groups the state file holds per world (and those in quarantine), or release
+those of a world whose file is gone for good, instead of serving (see scene_server.groups).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from pathlib import Path
 
 from aiohttp import web
 
-from scene_server.allocation import AllocationError
+from scene_server.allocation import AllocationError, utc
 from scene_server.app import create_app
 from scene_server.config import (
     ConfigError,
@@ -31,6 +37,7 @@ from scene_server.config import (
     parse_listen,
     parse_network,
 )
+from scene_server.groups import GroupTable, ReleaseRefused, group_table, release_world
 from scene_server.server import SceneServer
 from scene_server.telemetry import log, setup_logging
 from worlds.errors import WorldError
@@ -56,6 +63,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a bearer token and its role on every world (repeatable)")  # fmt: skip
     parser.add_argument("--sap", action="store_true", help="announce rooms with SAP")
     parser.add_argument("--throttle", type=float, help="pace streams to this many bytes/s")
+    operator = parser.add_mutually_exclusive_group()
+    operator.add_argument(
+        "--list-groups",
+        action="store_true",
+        help="print the groups the state file holds per world, and exit",
+    )
+    operator.add_argument(
+        "--release-groups",
+        metavar="WORLD",
+        help="release the groups of WORLD, whose file is gone, and exit",
+    )
     return parser
 
 
@@ -101,6 +119,8 @@ def _token(text: str) -> TokenGrant:
 def main(argv: list[str] | None = None) -> int:
     setup_logging()
     args = build_parser().parse_args(argv)
+    if args.list_groups or args.release_groups is not None:
+        return groups_command(args)
     try:
         config = configure(args)
         server = SceneServer(config)
@@ -112,12 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cuvr-scene-server: {error}", file=sys.stderr)
         return EXIT_CONFIG
     except sqlite3.Error as error:
-        print(
-            f"cuvr-scene-server: state file {config.state_path}: {error} "
-            "(give --state a new or cuvr state file in a writable folder)",
-            file=sys.stderr,
-        )
-        return EXIT_CONFIG
+        return state_error(config, error)
     except KeyboardInterrupt:  # before serving there is nothing to shut down but the process
         print("cuvr-scene-server: interrupted while loading the worlds", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -136,6 +151,50 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     log("stopped")
     return EXIT_OK
+
+
+def state_error(config: ServerConfig, error: sqlite3.Error) -> int:
+    hint = "give --state a new or cuvr state file in a writable folder"
+    if "locked" in str(error):
+        hint = "another process, a running server perhaps, holds it: try again, or stop it"
+    print(f"cuvr-scene-server: state file {config.state_path}: {error} ({hint})", file=sys.stderr)
+    return EXIT_CONFIG
+
+
+def groups_command(args: argparse.Namespace) -> int:
+    """--list-groups or --release-groups: read or change the state file, serve nothing."""
+    try:
+        config = configure(args)
+    except ConfigError as error:
+        print(f"cuvr-scene-server: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        if args.list_groups:
+            print(describe(group_table(config)), end="")
+            return EXIT_OK
+        released = release_world(config, args.release_groups)
+    except (ConfigError, ReleaseRefused, OSError) as error:
+        print(f"cuvr-scene-server: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except sqlite3.Error as error:
+        return state_error(config, error)
+    for allocation in released:
+        print(f"released {allocation.group}:{allocation.port} {allocation.key}")
+    print(f"released {len(released)} groups of world {args.release_groups!r}; they are in "
+          f"quarantine for {config.mcast_quarantine:g} s")  # fmt: skip
+    return EXIT_OK
+
+
+def describe(table: GroupTable) -> str:
+    """The group table as the operator reads it: one line per world, then one per group."""
+    lines = []
+    for world in table.worlds:
+        status = "served: its file is in the worlds directory" if world.served else "not served"
+        lines.append(f"world {world.world} ({status}): {len(world.allocations)} groups")
+        lines += [f"  {a.group}:{a.port} {a.key}" for a in world.allocations]
+    lines.append(f"quarantine: {len(table.quarantined)} groups")
+    lines += [f"  {group} free again at {utc(until)}" for group, until in table.quarantined]
+    return "".join(f"{line}\n" for line in lines)
 
 
 async def _serving(_app: web.Application) -> None:
