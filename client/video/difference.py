@@ -43,6 +43,40 @@ def luma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def _uv(f: np.ndarray, b: np.ndarray, i: int) -> np.float32:
+    """max(|dY|, |(dU, dV)|) of pixel i of flat YUV planes."""
+    d_luma = abs(np.float32(f[3 * i]) - b[3 * i])
+    d_u = np.float32(f[3 * i + 1]) - b[3 * i + 1]
+    d_v = np.float32(f[3 * i + 2]) - b[3 * i + 2]
+    return max(d_luma, np.sqrt(d_u * d_u + d_v * d_v))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _dimming(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, np.float32]:
+    """Pixel i of flat YUV planes (U and V offset by 128) as the background dimmed: the
+    factor a that brings the background closest to the frame, and the distance left.
+
+    Dimming a colour c by a factor a scales (Y, U - 128, V - 128) by a, so the projection
+    of the frame on the background vector gives a, and what remains is a colour change.
+    """
+    offset, one = np.float32(128.0), np.float32(1.0)
+    fy, fu, fv = (
+        np.float32(f[3 * i]),
+        np.float32(f[3 * i + 1]) - offset,
+        np.float32(f[3 * i + 2]) - offset,
+    )
+    by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
+    a = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, one)
+    ey, eu, ev = fy - a * by, fu - a * bu, fv - a * bv
+    return a, np.sqrt(ey * ey + eu * eu + ev * ev)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _in_shadow_band(dimming: np.float32) -> bool:
+    return (dimming >= np.float32(SHADOW_MIN_RATIO)) & (dimming < np.float32(1.0))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """max(|dY|, |(dU, dV)|) per pixel over YUV planes.
 
@@ -53,10 +87,47 @@ def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     f, b = frame.reshape(-1), background.reshape(-1)
     out = np.empty(height * width, np.uint8)
     for i in range(height * width):
-        d_luma = abs(np.float32(f[3 * i]) - b[3 * i])
-        d_u = np.float32(f[3 * i + 1]) - b[3 * i + 1]
-        d_v = np.float32(f[3 * i + 2]) - b[3 * i + 2]
-        out[i] = _saturate(max(d_luma, np.sqrt(d_u * d_u + d_v * d_v)))
+        out[i] = _saturate(_uv(f, b, i))
+    return out.reshape(height, width)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _is_shadow(f: np.ndarray, b: np.ndarray, i: int, tolerance: np.float32) -> bool:
+    """Is pixel i the background dimmed by a factor in [SHADOW_MIN_RATIO, 1), to within
+    `tolerance` levels of colour distortion? Multiplied out (no division, no root): with
+    p = f.b and n = |b|^2 the factor is p / n and the distortion^2 is |f|^2 - p^2 / n."""
+    offset = np.float32(128.0)
+    fy, fu, fv = (
+        np.float32(f[3 * i]),
+        np.float32(f[3 * i + 1]) - offset,
+        np.float32(f[3 * i + 2]) - offset,
+    )
+    by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
+    p = fy * by + fu * bu + fv * bv
+    n = by * by + bu * bu + bv * bv
+    distortion_n = (fy * fy + fu * fu + fv * fv) * n - p * p
+    in_band = (p >= np.float32(SHADOW_MIN_RATIO) * n) & (p < n)
+    return in_band & (distortion_n <= tolerance * tolerance * n)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def uv_shadowless_distance(
+    frame: np.ndarray, background: np.ndarray, tolerance: float
+) -> np.ndarray:
+    """UV distance, but 0 where the frame is the background dimmed by a factor in
+    [SHADOW_MIN_RATIO, 1) to within `tolerance` levels of colour distortion: a shadow.
+
+    It is the kind of shadow test OpenCV's MOG2 makes. A figure darker than the background
+    is still seen where its colour differs by more than the tolerance; where it does not
+    (dark grey clothes on grey pavement) it is lost, so the tolerance stays a few levels.
+    """
+    height, width = frame.shape[:2]
+    f, b = frame.reshape(-1), background.reshape(-1)
+    out = np.empty(height * width, np.uint8)
+    limit = np.float32(tolerance)
+    for i in range(height * width):
+        lit = np.float32(~_is_shadow(f, b, i, limit))
+        out[i] = _saturate(_uv(f, b, i) * lit)
     return out.reshape(height, width)
 
 
@@ -91,30 +162,17 @@ def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.
 
 @njit(cache=True, nogil=True, fastmath=True)
 def shadow_tolerant_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """UV distance, except where the frame is the background dimmed: then the colour
-    distortion, in levels, after the best dimming (YUV planes, U and V offset by 128).
-
-    Dimming a colour c by a factor a scales (Y, U - 128, V - 128) by a. The projection of
-    the frame on the background vector gives that factor; a pixel whose factor lies in
-    [SHADOW_MIN_RATIO, 1) may be shadow, and its distance is how far it lies from the dimmed
-    background (a colour change), not how much darker it is. Unlike normalised chroma nothing
-    is divided by luma, so dark pixels' noise is not amplified.
+    """UV distance, except where the frame is the background dimmed by a factor in
+    [SHADOW_MIN_RATIO, 1): then the colour distortion left after the best dimming, in
+    levels, so a shadow counts by its colour change, not by how much darker it is. Unlike
+    normalised chroma nothing is divided by luma, so dark pixels' noise is not amplified.
     """
     height, width = frame.shape[:2]
     f, b = frame.reshape(-1), background.reshape(-1)
     out = np.empty(height * width, np.uint8)
-    offset, one, low = np.float32(128.0), np.float32(1.0), np.float32(SHADOW_MIN_RATIO)
     for i in range(height * width):
-        fy = np.float32(f[3 * i])
-        fu = np.float32(f[3 * i + 1]) - offset
-        fv = np.float32(f[3 * i + 2]) - offset
-        by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
-        dimming = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, one)
-        ey, eu, ev = fy - dimming * by, fu - dimming * bu, fv - dimming * bv
-        du, dv = fu - bu, fv - bv
-        distortion = np.sqrt(ey * ey + eu * eu + ev * ev)
-        full = max(abs(fy - by), np.sqrt(du * du + dv * dv))
-        out[i] = _saturate(distortion if (dimming >= low and dimming < one) else full)
+        dimming, distortion = _dimming(f, b, i)
+        out[i] = _saturate(distortion if _in_shadow_band(dimming) else _uv(f, b, i))
     return out.reshape(height, width)
 
 

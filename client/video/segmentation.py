@@ -4,7 +4,8 @@ The user captures the empty background; each frame is differenced against it, th
 with the user's visibility setting, and cleaned with a 3x3 binary median. The paper's
 variants (separable median, colour metrics, multiresolution) are options of the config, and
 so are our additions: a background captured from several views, whose measured noise sets
-the threshold (for the whole scene, or per pixel), a shadow-tolerant metric, and drift.
+the threshold (for the whole scene, or per pixel), a shadow-tolerant metric, shadow
+suppression on the UV metric, and drift.
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ class SegmenterConfig:
     max(noise_floor, ceil(noise_k * sigma)) (the UI's control can move it afterwards).
     per_pixel_noise: each pixel's threshold is also at least noise_k times that pixel's own
     measured sigma, so flickering or noisy spots need a larger change than quiet ones.
+    shadow_tolerance: with the UV metric, a pixel that is the background dimmed (a shadow,
+    to within this many levels of colour change) is background; 0 for none.
     The defaults are the paper's algorithm: one view, luma, exact median, one threshold.
     """
 
@@ -59,6 +62,7 @@ class SegmenterConfig:
     noise_k: float = 3.0
     noise_floor: int = 8
     per_pixel_noise: bool = False
+    shadow_tolerance: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.threshold <= 255:
@@ -67,6 +71,10 @@ class SegmenterConfig:
             raise ValueError(f"drift_rate {self.drift_rate} is outside 0..1")
         if self.capture_views < 1:
             raise ValueError(f"capture_views {self.capture_views} must be at least 1")
+        if not 0.0 <= self.shadow_tolerance <= 255.0:
+            raise ValueError(f"shadow_tolerance {self.shadow_tolerance} is outside 0..255")
+        if self.shadow_tolerance > 0 and self.metric is not ColourMetric.UV:
+            raise ValueError(f"shadow_tolerance works with the uv metric, not {self.metric.value}")
         if self.noise_k <= 0 or not 0 <= self.noise_floor <= 255:
             raise ValueError(
                 f"noise rule k={self.noise_k}, floor={self.noise_floor}: k must be > 0 and the"
@@ -81,11 +89,12 @@ class SegmenterConfig:
 # The paper's algorithm, and the configuration benchmarks/segmentation.py's held-out
 # protocol chose on its training sequences only (it prints whether its choice still is this
 # one); on the held-out sequences it beats the paper's on every one (benchmarks/RESULTS.md).
+# Its 16-pixel median tables are a speed choice: the same masks as 8-pixel ones, faster.
 PRESETS = {
     "paper": SegmenterConfig(),
     "tuned": SegmenterConfig(
-        metric=ColourMetric.UV, multiresolution=True, drift_rate=0.1, capture_views=30,
-        noise_k=1.0, noise_floor=20, per_pixel_noise=True,
+        metric=ColourMetric.UV, median=MedianFilter.EXACT_16, multiresolution=True,
+        drift_rate=0.1, capture_views=30, noise_k=1.0, noise_floor=20, per_pixel_noise=True,
     ),
 }  # fmt: skip
 
@@ -228,7 +237,12 @@ class Segmenter:
                 f"frame shape {planes.shape} differs from the background's "
                 f"{self._background.shape}; recapture the background after resizing"
             )
-        distance = _DISTANCE[self.config.metric](planes, self._background)
+        if self.config.shadow_tolerance > 0:
+            distance = difference.uv_shadowless_distance(
+                planes, self._background, self.config.shadow_tolerance
+            )
+        else:
+            distance = _DISTANCE[self.config.metric](planes, self._background)
         if self.config.multiresolution:
             packed = difference.multiresolution_threshold_packed(distance, self._thresholds)
         else:

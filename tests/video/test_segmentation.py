@@ -11,7 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from client.video.capture import FrameSize, SyntheticScene
-from client.video.difference import shadow_tolerant_distance
+from client.video.difference import (
+    shadow_tolerant_distance,
+    uv_distance,
+    uv_shadowless_distance,
+)
 from client.video.segmentation import (
     ColourMetric,
     MedianFilter,
@@ -317,6 +321,68 @@ def test_shadow_tolerant_distance_counts_any_brightening_in_full(
     assert distance.min() >= min(luma_step, 255) - 0.5
 
 
+def shadow_reference(frame: np.ndarray, background: np.ndarray, tolerance: float):
+    """The shadow test in float64, by its definition: the dimming factor a = f.b / |b|^2
+    of (Y, U - 128, V - 128), then the distance |f - a b| left. Returns (is shadow, how
+    close the pixel lies to a boundary of the test, in the test's own units)."""
+    offset = np.array([0.0, 128.0, 128.0])
+    f = frame.astype(np.float64) - offset
+    b = background.astype(np.float64) - offset
+    a = np.sum(f * b, axis=-1) / np.maximum(np.sum(b * b, axis=-1), 1e-9)
+    distortion = np.linalg.norm(f - a[..., None] * b, axis=-1)
+    shadow = (a >= 0.5) & (a < 1.0) & (distortion <= tolerance)
+    margin = np.minimum.reduce(
+        [abs(a - 0.5) * 100, abs(a - 1.0) * 100, abs(distortion - tolerance)]
+    )
+    return shadow, margin
+
+
+@settings(max_examples=300, deadline=None)
+@given(colours, colours, st.floats(0.5, 8.0))
+def test_uv_shadowless_distance_is_zero_on_shadows_and_uv_elsewhere(
+    colour: tuple[int, int, int], other: tuple[int, int, int], tolerance: float
+) -> None:
+    background, frame = (yuv(np.full((1, 8, 3), c, np.uint8)) for c in (colour, other))
+    shadow, margin = shadow_reference(frame, background, tolerance)
+    if margin.min() < 0.05:
+        return  # float32 and float64 may round a pixel on the boundary either way
+    distance = uv_shadowless_distance(frame, background.astype(np.float32), tolerance)
+    plain = uv_distance(frame, background.astype(np.float32))
+    assert np.array_equal(distance, np.where(shadow, 0, plain))
+
+
+@settings(max_examples=200, deadline=None)
+@given(colours, st.floats(0.55, 0.98))
+def test_uv_shadowless_distance_ignores_a_dimmed_background(
+    colour: tuple[int, int, int], factor: float
+) -> None:
+    # The dimmed background is the frame up to rounding: at most 3 levels (see above).
+    background = np.full((1, 8, 3), colour, np.uint8)
+    frame = np.rint(background * factor).astype(np.uint8)
+    distance = uv_shadowless_distance(yuv(frame), yuv(background).astype(np.float32), 3.5)
+    assert not distance.any()
+
+
+def test_shadow_suppression_drops_a_cast_shadow_but_keeps_a_dark_figure() -> None:
+    # Grey-green pavement; a shadow (the pavement at 0.6) and a dark blue coat beside it.
+    background = np.empty((32, 64, 3), np.uint8)
+    background[:] = (110, 140, 120)
+    frame = background.copy()
+    frame[8:24, 8:24] = np.rint(np.array((110, 140, 120)) * 0.6).astype(np.uint8)
+    frame[8:24, 40:56] = (90, 30, 20)
+    masks = {}
+    for tolerance in (0.0, 3.0):
+        config = SegmenterConfig(
+            metric=ColourMetric.UV, median=MedianFilter.NONE, shadow_tolerance=tolerance
+        )
+        segmenter = Segmenter(config)
+        segmenter.capture_background(background)
+        masks[tolerance] = segmenter.segment(frame)
+    assert masks[0.0][8:24, 8:24].all()  # plain UV sees the shadow
+    assert not masks[3.0][:, :32].any()  # suppression drops it
+    assert masks[3.0][8:24, 40:56].all() and masks[3.0][:, 32:].sum() == 16 * 16
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.integers(0, 40), min_size=1, max_size=60), st.integers(0, 200))
 def test_grouped_median_lies_in_the_median_bin_and_moves_with_the_data(
@@ -450,6 +516,10 @@ def test_misuse_gets_clear_errors() -> None:
         SegmenterConfig(capture_views=0)
     with pytest.raises(ValueError, match="k must be > 0"):
         SegmenterConfig(noise_k=0.0)
+    with pytest.raises(ValueError, match="works with the uv metric, not luma"):
+        SegmenterConfig(shadow_tolerance=3.0)
+    with pytest.raises(ValueError, match=r"shadow_tolerance -1\.0 is outside"):
+        SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=-1.0)
     with pytest.raises(SegmentationError, match="12x8 does not fit"):
         segmenter.capture_background(np.zeros((8, 12, 3), np.uint8))
     with pytest.raises(SegmentationError, match="16 pixels at a time"):
