@@ -234,10 +234,11 @@ class Allocator:
     def quarantined(self) -> dict[str, float]:
         """The groups of the range in quarantine now, with when each is free again."""
         now, span = self.clock(), self.policy.quarantine
-        # A freed time ahead of the clock is brought back to it, once: else it would slide.
-        self._freed = {group: min(at, now) for group, at in self._freed.items()}
-        until = {g: at + span for g, at in self._freed.items() if self.policy.holds(g)}
-        return {group: end for group, end in until.items() if end > now}
+        # A freed time ahead of the clock is brought back to it, once (else it would slide);
+        # groups whose quarantine is over, or outside the range, are free and forgotten here.
+        clamped = ((group, min(at, now)) for group, at in self._freed.items())
+        self._freed = {g: at for g, at in clamped if at + span > now and self.policy.holds(g)}
+        return {group: at + span for group, at in self._freed.items()}
 
     def held_apart_from(self, world_ids: Collection[str]) -> int:
         """How many groups of the range are held by worlds other than `world_ids`."""
