@@ -30,9 +30,17 @@ from client.render.scene import SIDE_TEXTURES
 from protocol import scene
 from protocol.errors import ProtocolError
 from protocol.multicast import join, open_receiver
-from worlds.chunks import ChunkError, assemble_world, decode_container, decode_texture, png_size
+from worlds.chunks import (
+    TABLE_DTYPES,
+    ChunkError,
+    assemble_world,
+    decode_container,
+    decode_texture,
+    png_size,
+)
 from worlds.compiled import MAX_TEXTURE_SIZE, PLACEHOLDER_SIZE
-from worlds.model import NO_INDEX, ThingKind, WallFlag, World
+from worlds.model import NO_INDEX, ROOM_DTYPE, ThingKind, WallFlag, World
+from worlds.validate import SAFE_COORDINATE
 
 STREAM_FOV = math.radians(90)
 CONNECT_TIMEOUT_S = 10.0
@@ -100,6 +108,7 @@ class Assembled:
     textures: dict[str, np.ndarray]
     rooms_present: frozenset[int]
     refused: TextureRefusal | None = None
+    malformed: tuple[Malformed, ...] = ()  # room and exhibit chunks left out
 
 
 @dataclass
@@ -112,10 +121,15 @@ class _Shared:
     updates_seen: list[int] = field(default_factory=list)
     repairs: int = 0
     updates_rejected: int = 0  # not signed by our server, or not an update at all
-    scene_malformed: int = 0  # stream frames and texture chunks that did not decode
+    scene_malformed: int = 0  # stream frames, and geometry chunks assembly left out
     connected: bool = True  # the stream is up (or being set up for the first time)
     error: str | None = None
     serial: int = 0  # bumped whenever something new arrived
+    lock: threading.Lock = field(default_factory=threading.Lock)  # for counts both threads bump
+
+    def count_malformed(self) -> None:
+        with self.lock:
+            self.scene_malformed += 1
 
 
 class SceneLink:
@@ -129,6 +143,7 @@ class SceneLink:
         self._stop: asyncio.Event | None = None
         self._pose_changed: asyncio.Event | None = None
         self._refusal_reported: tuple[str, int] | None = None  # world and version
+        self._malformed_seen: set[str] = set()  # chunk ids, each counted and logged once
         self._thread = threading.Thread(target=self._run, name="scene-link", daemon=True)
         self._thread.start()
 
@@ -173,10 +188,25 @@ class SceneLink:
         manifest = self.shared.manifest
         if manifest is None:
             return None
-        assembled = assemble_partial(manifest, self.shared.chunks)
-        if assembled is not None and assembled.refused is not None:
-            self._report_once(assembled.refused, manifest.version)
+        try:
+            assembled = assemble_partial(manifest, self.shared.chunks)
+        except ChunkError as error:
+            meta = next(c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD)
+            self._malformed_once(Malformed(meta, str(error)))
+            return None
+        if assembled is not None:
+            for problem in assembled.malformed:
+                self._malformed_once(problem)
+            if assembled.refused is not None:
+                self._report_once(assembled.refused, manifest.version)
         return assembled
+
+    def _malformed_once(self, problem: Malformed) -> None:
+        """Count and log a chunk left out once, not at every rebuild while chunks arrive."""
+        if problem.chunk not in self._malformed_seen:
+            self._malformed_seen.add(problem.chunk)
+            self.shared.count_malformed()
+            log.warning("cuvr-client: world %r: %s; left out", self.address.world, problem.message)
 
     def _report_once(self, refusal: TextureRefusal, version: int) -> None:
         """One warning per world version, not one per rebuild while chunks arrive."""
@@ -293,7 +323,7 @@ class SceneLink:
         try:
             frame = scene.decode_server_frame(data)
         except ProtocolError:
-            self.shared.scene_malformed += 1
+            self.shared.count_malformed()
             return
         if isinstance(frame, scene.Chunk):
             self.shared.chunks[frame.ref.id] = frame.data
@@ -473,29 +503,30 @@ def full_size(image: np.ndarray, level: int) -> np.ndarray:
 
 
 def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Assembled | None:
-    """A World from the meta chunk and the room chunks present; absent rooms have no walls."""
+    """A World from the meta chunk and the room chunks present; absent rooms have no walls.
+
+    A server's chunks are as untrusted as its manifest. A room or exhibit chunk that is
+    malformed, or whose indices or numbers are not the world's, is left out (the room stays
+    empty) and listed in `Assembled.malformed`; a malformed meta chunk is a ChunkError."""
     meta = next((c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD), None)
     if meta is None or meta not in chunks:
         return None
-    present, room_data = set(), []
-    for room in range(len(manifest.rooms)):
-        geometry = manifest.room_geometry(room)
-        if geometry is not None and geometry.id in chunks:
-            present.add(room)
-            room_data.append(chunks[geometry.id])
-    if not present:
+    base = _meta_world(chunks[meta])
+    room_chunks, exhibit_chunks = _candidates(manifest, chunks)
+    rooms, bad_rooms = _screened(room_chunks, chunks, base)
+    if not rooms:
         return None
-    exhibit_kind = scene.ChunkKind.EXHIBIT
-    exhibits = [chunks[c.id] for c in manifest.chunks if c.kind == exhibit_kind and c.id in chunks]
-    try:  # a server's chunks are as untrusted as its manifest: malformed ones assemble nothing
-        world = assemble_world(chunks[meta], room_data, exhibits)
-        wall_rows = [_wall_rows(data, i) for i, data in enumerate(room_data)]
-    except ChunkError:
-        return None
-    world = _without_missing_walls(world, np.concatenate(wall_rows))
+    exhibits, bad_exhibits = _screened(exhibit_chunks, chunks, base)
+    world = assemble_world(
+        chunks[meta], [chunks[c.chunk] for c, _ in rooms], [chunks[c.chunk] for c, _ in exhibits]
+    )
+    received = [t["wall_index"] for _, t in rooms if "walls" in t]
+    world = _without_missing_walls(world, np.concatenate([np.empty(0, np.int32), *received]))
     world, dropped = _textures_in_range(world)
     images, refused = _best_textures(manifest, chunks, world, dropped)
-    return Assembled(world, manifest.version, images, frozenset(present), refused)
+    present = frozenset(c.room for c, _ in rooms)
+    malformed = tuple(bad_rooms + bad_exhibits)
+    return Assembled(world, manifest.version, images, present, refused, malformed)
 
 
 def _textures_in_range(world: World) -> tuple[World, int]:
@@ -518,13 +549,6 @@ def _textures_in_range(world: World) -> tuple[World, int]:
     return world.with_changes(walls=walls, rooms=rooms, textures=textures), dropped
 
 
-def _wall_rows(room_chunk: bytes, index: int) -> np.ndarray:
-    """The world's wall rows a room chunk filled: assemble_world checked those of its walls in
-    range, and scattered none from a chunk without walls (whatever index it carries)."""
-    tables = decode_container(room_chunk, f"room chunk {index}")[1]
-    return tables["wall_index"] if "walls" in tables else np.empty(0, np.int32)
-
-
 def _without_missing_walls(world: World, received: np.ndarray) -> World:
     """Walls of rooms not yet arrived are zero rows; make them inert, impassable points."""
     missing = np.ones(len(world.walls), bool)
@@ -539,3 +563,238 @@ def _without_missing_walls(world: World, received: np.ndarray) -> World:
                  "back_lower", "link", "source"):  # fmt: skip
         walls[side][missing] = NO_INDEX
     return world.with_changes(walls=walls)
+
+
+# -- untrusted geometry chunks -----------------------------------------------------------------
+# assemble_world checks that a chunk decodes and scatters inside the world's tables; the rows'
+# own indices and numbers reach numpy indexing in compile_world and the render kernels (which
+# do not bounds-check), so they are checked here, against the meta chunk's tables, to the
+# limits the server's validator holds its worlds to (an honest chunk always passes). The rows
+# of all chunks are checked together: MAP12 has 1,661 rooms, and per-chunk numpy calls would
+# double the cost of an assembly.
+
+# Rows per table a meta chunk may declare: 100k-wall worlds are the largest we design for.
+MAX_TABLE_ROWS = 1 << 20
+MAX_CYLINDER_FACETS = 1024  # one facet per pose-less participant; the builder's default is 8
+INDEX_COLUMNS = {"vertices": "vertex_index", "walls": "wall_index", "things": "thing_index"}
+TABLE_OR_ROOM = {**TABLE_DTYPES, "room": ROOM_DTYPE}
+ROW_NAMES = {"vertices": "vertex", "walls": "wall", "things": "thing", "room": "room"}
+FINITE_COLUMNS = {
+    "walls": ("front_xoff", "front_yoff", "back_xoff", "back_yoff"),
+    "room": ("floor", "ceiling", "light", "absorption"),
+    "things": ("z", "angle", "width", "height", "radius", "speed"),
+}
+
+
+@dataclass(frozen=True)
+class Malformed:
+    """A chunk assembly left out, and why (one line naming the chunk and the offending row)."""
+
+    chunk: str  # its id
+    message: str
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    chunk: str  # id
+    where: str
+    room: int = NO_INDEX  # the room a geometry chunk is of
+
+
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """One table's rows from several chunks: the world row each fills and whose they are."""
+
+    name: str
+    rows: np.ndarray
+    index: np.ndarray  # world row (a room row: its room)
+    owner: np.ndarray  # position of the chunk in the batch
+    room: np.ndarray  # the room of that chunk, NO_INDEX for none
+
+    def note(self, faults: dict[int, str], ok: np.ndarray, problem: Callable[[int], str]) -> None:
+        """Give each chunk with a row not `ok` its first problem, `problem(row)`."""
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            owners, first = np.unique(self.owner[bad], return_index=True)
+            for owner, row in zip(owners.tolist(), bad[first].tolist(), strict=True):
+                faults.setdefault(owner, problem(row))
+
+    def label(self, row: int) -> str:
+        return f"{ROW_NAMES[self.name]} {self.index[row]}"
+
+
+def _candidates(
+    manifest: scene.Manifest, chunks: dict[str, bytes]
+) -> tuple[list[_Candidate], list[_Candidate]]:
+    """The room geometry and exhibit chunks held."""
+    rooms = []
+    for room in range(len(manifest.rooms)):
+        geometry = manifest.room_geometry(room)
+        if geometry is not None and geometry.id in chunks:
+            rooms.append(_Candidate(geometry.id, f"room chunk of room {room}", room))
+    exhibit = scene.ChunkKind.EXHIBIT
+    held = [c for c in manifest.chunks if c.kind == exhibit and c.id in chunks]
+    return rooms, [_Candidate(c.id, "exhibit chunk") for c in held]
+
+
+def _meta_world(data: bytes) -> World:
+    """The world the meta chunk declares: every table at its size, loose rows scattered."""
+    header, tables = decode_container(data, "meta chunk")
+    counts = header.get("counts")
+    sizes = [counts.get(name) for name in TABLE_DTYPES] if isinstance(counts, dict) else [None]
+    if not all(type(n) is int and 0 <= n <= MAX_TABLE_ROWS for n in sizes):
+        raise ChunkError("meta chunk", f"table sizes {counts!r} are not counts up to "
+                         f"{MAX_TABLE_ROWS}")  # fmt: skip
+    _check_layout(tables, "meta chunk")
+    base = assemble_world(data, ())
+    faults = _row_faults([tables], [NO_INDEX], base)
+    if faults:
+        raise ChunkError("meta chunk", faults[0])
+    return base
+
+
+def _screened(
+    candidates: list[_Candidate], chunks: dict[str, bytes], base: World
+) -> tuple[list[tuple[_Candidate, dict[str, np.ndarray]]], list[Malformed]]:
+    """The candidates whose chunks are sound, with their tables; the rest, and why."""
+    decoded, malformed = [], []
+    for candidate in candidates:
+        try:
+            header, tables = decode_container(chunks[candidate.chunk], candidate.where)
+            _check_layout(tables, candidate.where)
+            if candidate.room != NO_INDEX:
+                _check_room_header(header, tables, candidate, base)
+        except ChunkError as error:
+            malformed.append(Malformed(candidate.chunk, str(error)))
+            continue
+        decoded.append((candidate, tables))
+    faults = _row_faults([t for _, t in decoded], [c.room for c, _ in decoded], base)
+    for i, problem in sorted(faults.items()):
+        candidate = decoded[i][0]
+        malformed.append(Malformed(candidate.chunk, f"{candidate.where}: {problem}"))
+    return [d for i, d in enumerate(decoded) if i not in faults], malformed
+
+
+def _check_layout(tables: dict[str, np.ndarray], where: str) -> None:
+    """Each table in its own dtype beside an int32 index of as many rows (the container
+    lets any array name any of its dtypes)."""
+    for name, index_name in INDEX_COLUMNS.items():
+        if name not in tables:
+            continue
+        index = tables.get(index_name)
+        if tables[name].dtype != TABLE_DTYPES[name] or index is None or index.dtype != np.int32:
+            raise ChunkError(where, f"{name} are not {name} rows with an int32 {index_name}")
+        if len(index) != len(tables[name]):
+            raise ChunkError(where, f"{name} come without a matching index")
+
+
+def _check_room_header(
+    header: dict, tables: dict[str, np.ndarray], candidate: _Candidate, base: World
+) -> None:
+    room = header.get("room")
+    if type(room) is not int or room != candidate.room or room >= len(base.rooms):
+        raise ChunkError(candidate.where, f"names room {room!r} (the world has "
+                         f"{len(base.rooms)})")  # fmt: skip
+    rows = tables.get("room")
+    if rows is None or rows.dtype != ROOM_DTYPE or len(rows) != 1:
+        raise ChunkError(candidate.where, "does not hold exactly one room row")
+
+
+def _row_faults(
+    tables: list[dict[str, np.ndarray]], rooms: list[int], base: World
+) -> dict[int, str]:
+    """Per chunk (position in `tables`) with a row whose indices do not point into `base`'s
+    tables, or whose numbers are not finite, its first problem; `rooms[i]`'s walls must all
+    bound it."""
+    faults: dict[int, str] = {}
+    for name in ("vertices", "walls", "things", "room"):
+        batch = _gathered(tables, rooms, name)
+        if batch is None:
+            continue
+        if name != "room":
+            _require_index(batch, faults, batch.index, len(getattr(base, name)))
+        for column in FINITE_COLUMNS.get(name, ()):
+            _require_finite(batch, faults, column)
+        _CHECKS[name](batch, faults, base)
+    return faults
+
+
+def _gathered(tables: list[dict[str, np.ndarray]], rooms: list[int], name: str) -> _Rows | None:
+    held = [(i, t) for i, t in enumerate(tables) if name in t and len(t[name])]
+    if not held:
+        return None
+    index_name = INDEX_COLUMNS.get(name)
+    sizes = [len(t[name]) for _, t in held]
+    index = [t[index_name] if index_name else np.full(1, rooms[i]) for i, t in held]
+    # As bytes: concatenating structured arrays resolves their dtypes field by field, per array.
+    rows = np.concatenate([t[name].view(np.uint8) for _, t in held]).view(TABLE_OR_ROOM[name])
+    return _Rows(
+        name,
+        rows,
+        np.concatenate(index),
+        np.repeat([i for i, _ in held], sizes),
+        np.repeat([rooms[i] for i, _ in held], sizes),
+    )
+
+
+def _require_index(
+    batch: _Rows, faults: dict[int, str], values: np.ndarray, count: int, column: str = "",
+    none_ok: bool = False,
+) -> None:  # fmt: skip
+    """`values` (the batch's world rows, or one of its columns) index a table of `count`."""
+    low = NO_INDEX if none_ok else 0
+    span = f"{low}..{count - 1}" if count > low else "nothing"
+    row = f"a {ROW_NAMES[batch.name]} row"  # the chunk's index says which world row it fills
+    what = (lambda r: f"{batch.label(r)}'s {column}") if column else (lambda r: row)
+    batch.note(faults, (values >= low) & (values < count),
+               lambda r: f"{what(r)} is {values[r]}, not in {span}")  # fmt: skip
+
+
+def _require_finite(batch: _Rows, faults: dict[int, str], column: str) -> None:
+    values = batch.rows[column]
+    batch.note(faults, np.isfinite(values), lambda r: f"{batch.label(r)}'s {column} is {values[r]}")
+
+
+def _check_positions(batch: _Rows, faults: dict[int, str], base: World) -> None:
+    x, y = batch.rows["x"], batch.rows["y"]
+    ok = np.isfinite(x) & np.isfinite(y) & (np.abs(x) <= SAFE_COORDINATE)
+    batch.note(faults, ok & (np.abs(y) <= SAFE_COORDINATE),
+               lambda r: f"{batch.label(r)} at ({x[r]:g}, {y[r]:g}) is beyond |x|, |y| <= "
+               f"{SAFE_COORDINATE:g} m")  # fmt: skip
+
+
+def _check_walls(batch: _Rows, faults: dict[int, str], base: World) -> None:
+    walls, rooms = batch.rows, len(base.rooms)
+    for column, count, none_ok in (
+        ("v0", len(base.vertices), False), ("v1", len(base.vertices), False),
+        ("front", rooms, False), ("back", rooms, True),
+        ("link", len(base.links), True), ("source", len(base.sources), True),
+    ):  # fmt: skip
+        _require_index(batch, faults, walls[column], count, column, none_ok)
+    bounds = (
+        (batch.room == NO_INDEX) | (walls["front"] == batch.room) | (walls["back"] == batch.room)
+    )
+    batch.note(faults, bounds, lambda r: f"{batch.label(r)} does not bound room {batch.room[r]}")
+
+
+def _check_things(batch: _Rows, faults: dict[int, str], base: World) -> None:
+    _check_positions(batch, faults, base)
+    things = batch.rows
+    _require_index(batch, faults, things["ref"], len(base.sources), "ref", none_ok=True)
+    facets, radius = things["facets"], things["radius"]
+    sound = (facets >= 3) & (facets <= MAX_CYLINDER_FACETS) & (radius > 0)
+    batch.note(faults, (things["kind"] != ThingKind.CYLINDER) | sound,
+               lambda r: f"cylinder {batch.index[r]} has {facets[r]} facets and radius "
+               f"{radius[r]:g} (needs 3..{MAX_CYLINDER_FACETS} and a positive radius)")  # fmt: skip
+
+
+def _check_room(batch: _Rows, faults: dict[int, str], base: World) -> None:
+    _require_index(batch, faults, batch.rows["channel"], len(base.channels), "channel", True)
+
+
+_CHECKS = {
+    "vertices": _check_positions,
+    "walls": _check_walls,
+    "things": _check_things,
+    "room": _check_room,
+}

@@ -1,5 +1,5 @@
 """A scene server's chunks are as untrusted as its manifest: assembling the world a client
-holds turns malformed room chunks into "nothing to show yet", never an exception that would
+holds leaves malformed room chunks out (their rooms empty), never an exception that would
 end the client's loop. Real chunks of a real packed world, some replaced by hostile ones."""
 
 from __future__ import annotations
@@ -52,11 +52,14 @@ def test_honest_chunks_assemble_the_whole_world() -> None:
     np.testing.assert_array_equal(assembled.world.walls, world.walls)
 
 
-def test_a_room_chunk_that_does_not_decode_assembles_nothing() -> None:
-    _, packed, manifest = _packed()
+def test_a_room_chunk_that_does_not_decode_is_left_out_and_the_rest_shows() -> None:
+    world, packed, manifest = _packed()
     garbage = b"not a geometry chunk"
     held = {c.id: c.data for c in packed.chunks.values()} | {scene.chunk_id(garbage): garbage}
-    assert assemble_partial(_with_room_chunk(manifest, 0, garbage), held) is None
+    assembled = assemble_partial(_with_room_chunk(manifest, 0, garbage), held)
+    assert assembled is not None
+    assert assembled.rooms_present == frozenset(range(1, len(world.rooms)))
+    assert [p.chunk for p in assembled.malformed] == [scene.chunk_id(garbage)]
 
 
 def test_a_wall_index_without_walls_does_not_reach_outside_the_world() -> None:
