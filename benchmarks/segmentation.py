@@ -17,7 +17,9 @@ Sequences, all at 160x120:
   sigma N added per channel and frame. The camera and background are static. Every method
   gets 30 noisy views of the empty scene.
 - vtest: OpenCV's pedestrian clip (static camera). MediaPipe's selfie model is meant for one
-  near person, not small full-body pedestrians, so it is no ground truth here. The pseudo
+  near person, not small full-body pedestrians, so it is no ground truth here (the benchmark
+  prints how little its masks agree with the pseudo ground truth: they miss most of the
+  small distant pedestrians and mark bushes and roadside gravel). The pseudo
   ground truth is the majority of GSOC, MOG2 and KNN run adaptively at 320x240 over the whole
   clip, then area-reduced to 160x120. It is built from three of our peers and not from us,
   so it favours them. No empty view exists: the capture period (frames with pedestrians)
@@ -77,6 +79,7 @@ METRICS = tuple(ColourMetric)
 DRIFT_RATES = (0.0, 0.02, DRIFT_RATE, 0.1)
 NOISE_KS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 NOISE_FLOORS = (4, 8, 12, 16, 20, 24, 32)
+SHADOW_TOLERANCES = (0.0, 2.0, 3.0, 4.0)  # levels of colour change; the UV metric only
 TRAIN_FRAMES = 150  # per training synthetic sequence: half the test length, for time
 MANY_VIEWS = PRIMING_VIEWS  # capture_views of many-view configurations
 
@@ -209,15 +212,13 @@ def vtest_truth(frames_320: list[np.ndarray]) -> list[np.ndarray]:
             subtractor.apply(background_320)
         for index, frame in enumerate(frames_320):
             votes[index] += subtractor.apply(frame) == 255
-    return [
-        (
-            cv2.resize(
-                (vote >= 2).astype(np.float32), FrameSize.SMALL.value, interpolation=cv2.INTER_AREA
-            )
-            >= 0.5
-        ).astype(np.uint8)
-        for vote in votes
-    ]
+    return [area_reduced(vote >= 2) for vote in votes]
+
+
+def area_reduced(mask: np.ndarray) -> np.ndarray:
+    """A full-resolution mask at 160x120: a pixel is foreground when at least half its area is."""
+    small = cv2.resize(mask.astype(np.float32), FrameSize.SMALL.value, interpolation=cv2.INTER_AREA)
+    return (small >= 0.5).astype(np.uint8)
 
 
 def vtest_sequence(
@@ -287,6 +288,7 @@ VARIANTS = {
     "ours-uv": SegmenterConfig(metric=ColourMetric.UV),
     "ours-normchroma": SegmenterConfig(metric=ColourMetric.NORMALISED_CHROMA),
     "ours-shadow": SegmenterConfig(metric=ColourMetric.SHADOW_TOLERANT),
+    "ours-uv-shadowless": SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=3.0),
     "ours-drift": SegmenterConfig(drift_rate=DRIFT_RATE),
     "ours-views": SegmenterConfig(capture_views=MANY_VIEWS),
     "ours-views-perpixel": SegmenterConfig(capture_views=MANY_VIEWS, per_pixel_noise=True),
@@ -305,26 +307,30 @@ PEERS: dict[str, tuple[Callable[[], cv2.BackgroundSubtractor], bool]] = {
 
 
 def candidates() -> list[SegmenterConfig]:
-    """The training grid: every metric, multiresolution, drift and noise rule, with one view
-    (a global threshold) or many (a global or per-pixel threshold)."""
+    """The training grid: every metric (UV with and without shadow suppression),
+    multiresolution, drift and noise rule, with one view (a global threshold) or many (a
+    global or per-pixel threshold)."""
     grid = []
     for metric, multires, drift, k, floor in itertools.product(
         METRICS, (False, True), DRIFT_RATES, NOISE_KS, NOISE_FLOORS
     ):
-        base = SegmenterConfig(
-            metric=metric, multiresolution=multires, drift_rate=drift, noise_k=k, noise_floor=floor
-        )
-        grid.append(base)
-        grid.append(replace(base, capture_views=MANY_VIEWS))
-        grid.append(replace(base, capture_views=MANY_VIEWS, per_pixel_noise=True))
+        for tolerance in SHADOW_TOLERANCES if metric is ColourMetric.UV else (0.0,):
+            base = SegmenterConfig(
+                metric=metric, multiresolution=multires, drift_rate=drift, noise_k=k,
+                noise_floor=floor, shadow_tolerance=tolerance,
+            )  # fmt: skip
+            grid.append(base)
+            grid.append(replace(base, capture_views=MANY_VIEWS))
+            grid.append(replace(base, capture_views=MANY_VIEWS, per_pixel_noise=True))
     return grid
 
 
 def describe(config: SegmenterConfig) -> str:
     views = "1 view" if config.capture_views == 1 else "many views"
     noise = "per-pixel" if config.per_pixel_noise else "global"
+    shadows = f", shadows within {config.shadow_tolerance:g}" if config.shadow_tolerance else ""
     return (
-        f"{config.metric.value}, {config.median.value} median,"
+        f"{config.metric.value}{shadows}, {config.median.value} median,"
         f" multires {'on' if config.multiresolution else 'off'}, drift {config.drift_rate:g},"
         f" {views}, {noise} threshold, k {config.noise_k:g}, floor {config.noise_floor}"
     )
@@ -338,8 +344,11 @@ def segment_all(sequence: Sequence, method: OursMethod | PeerMethod) -> list[np.
 def select_default(training: list[Sequence]) -> SegmenterConfig:
     """The grid's configuration with the highest mean F over the training sequences."""
     models: list[dict[ColourMetric, BackgroundModel]] = [{} for _ in training]
-    results = []
-    for config in candidates():
+    results, grid, start = [], candidates(), time.perf_counter()
+    for done, config in enumerate(grid):
+        if done % 1000 == 0:  # progress, on stderr: the whole grid takes many minutes
+            elapsed = time.perf_counter() - start
+            print(f"  training: {done}/{len(grid)} in {elapsed:.0f} s", file=sys.stderr)
         f_values = [
             pooled_scores(segment_all(seq, OursMethod(config, cache)), seq.truth).f_measure
             for seq, cache in zip(training, models, strict=True)
@@ -481,17 +490,44 @@ def carphone_check(frames: list[np.ndarray], person: list[np.ndarray]) -> None:
     print(f"  pixels that are the speaker in every frame: {always_person:.1%}")
 
 
-def mediapipe_masks(frames: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
-    """MediaPipe 0.10.14 selfie segmentation (general model), thresholded at 0.5; and fps."""
+def mediapipe_on_vtest(frames: list[np.ndarray], truth: list[np.ndarray]) -> None:
+    """Why MediaPipe is not vtest's ground truth: its masks, run on the clip's full-size
+    frames and reduced as the truth is, against the peers' majority."""
+    masks, fps = mediapipe_masks(frames)
+    scores = pooled_scores([area_reduced(mask) for mask in masks], truth)
+    share = np.mean([mask.mean() for mask in masks])
+    print("\nvtest under MediaPipe (not scored)")
+    print(
+        f"  against the pseudo ground truth: precision {scores.precision:.3f}, recall"
+        f" {scores.recall:.3f}, F {scores.f_measure:.3f}; it calls {share:.2%} of pixels"
+        f" person, the truth {np.mean([t.mean() for t in truth]):.2%}; {fps:.0f} fps at"
+        f" {frames[0].shape[1]}x{frames[0].shape[0]}"
+    )
+
+
+def read_full_size(path: Path) -> list[np.ndarray]:
+    capture, frames = cv2.VideoCapture(str(path)), []
+    while (frame := capture.read()[1]) is not None:
+        frames.append(frame)
+    capture.release()
+    return frames
+
+
+def require_mediapipe() -> None:
+    """Fail before the long run, not after it, when MediaPipe cannot be imported."""
     try:
-        import mediapipe
+        import mediapipe  # noqa: F401
     except ImportError as error:
         raise SystemExit(
-            "MediaPipe is not installed. Install it without its opencv-contrib-python pin,"
-            " which would replace the headless OpenCV: .venv/bin/pip install --no-deps"
-            " mediapipe==0.10.14 absl-py flatbuffers 'protobuf>=4.25.3,<5' matplotlib;"
-            " or pass --no-mediapipe"
+            f"MediaPipe cannot be imported ({error}). Install it beside the venv, without its"
+            " opencv-contrib-python pin, as the README's Measurements section says, and run"
+            " with PYTHONPATH pointing there; or pass --no-mediapipe"
         ) from error
+
+
+def mediapipe_masks(frames: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
+    """MediaPipe 0.10.14 selfie segmentation (general model), thresholded at 0.5; and fps."""
+    import mediapipe
 
     with mediapipe.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0) as model:
         rgb = [cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) for frame in frames]
@@ -505,8 +541,12 @@ def mediapipe_masks(frames: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="frames per synthetic sequence")
-    parser.add_argument("--no-mediapipe", action="store_true", help="skip the carphone check")
+    parser.add_argument(
+        "--no-mediapipe", action="store_true", help="skip the carphone and MediaPipe checks"
+    )
     args = parser.parse_args()
+    if not args.no_mediapipe:
+        require_mediapipe()
 
     vtest_160 = read_all(VTEST, FrameSize.SMALL)
     truth = vtest_truth(read_all(VTEST, FrameSize.LARGE))
@@ -527,7 +567,9 @@ def main() -> None:
     training.append(
         vtest_sequence("train-vtest-q2", vtest_160, truth, slice(0, quarter), slice(quarter, half))
     )
-    chosen = select_default(training)
+    # The median's table width is a speed choice, not searched: 16-pixel tables give the
+    # masks of 8-pixel ones (tests/video/test_median.py), faster.
+    chosen = replace(select_default(training), median=MedianFilter.EXACT_16)
     preset = "is" if chosen == PRESETS["tuned"] else "is NOT"
     print(f"chosen on training data: {describe(chosen)} (the client's 'tuned' preset {preset} "
           "this choice)")  # fmt: skip
@@ -563,6 +605,7 @@ def main() -> None:
         person, mediapipe_fps = mediapipe_masks(carphone)
         carphone_check(carphone, person)
         print(f"  MediaPipe selfie segmentation at 160x120: {mediapipe_fps:.0f} fps")
+        mediapipe_on_vtest(read_full_size(VTEST), truth)
 
     print(f"\nheld-out verdicts ({SELECTED}: {describe(chosen)}; vs the best peer row)")
     for v in verdicts:

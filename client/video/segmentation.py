@@ -93,8 +93,9 @@ class SegmenterConfig:
 PRESETS = {
     "paper": SegmenterConfig(),
     "tuned": SegmenterConfig(
-        metric=ColourMetric.UV, median=MedianFilter.EXACT_16, multiresolution=True,
-        drift_rate=0.1, capture_views=30, noise_k=1.0, noise_floor=20, per_pixel_noise=True,
+        metric=ColourMetric.UV, shadow_tolerance=4.0, median=MedianFilter.EXACT_16,
+        multiresolution=True, drift_rate=0.02, capture_views=30, noise_k=1.0, noise_floor=12,
+        per_pixel_noise=True,
     ),
 }  # fmt: skip
 
