@@ -577,6 +577,8 @@ def _spec_text(prim: Usd.Prim) -> str:
 
 def read_texture(path: Path) -> np.ndarray | str:
     """An RGB uint8 image, or why it could not be read."""
+    if path.is_dir():  # an empty texture path: the world names no file for it
+        return "no image file (drawn as a placeholder)"
     if not path.is_file():
         return f"{path}: missing"
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -26,6 +26,7 @@ from worlds.doom import (
 )
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX, ThingKind, WallFlag
+from worlds.usd_store import load_textures, load_world
 from worlds.wad import combine_wads, decode_picture, parse_wad, read_wad
 
 DOOM_DIR = Path("/usr/share/games/doom")
@@ -331,6 +332,27 @@ def test_a_different_texture_of_the_same_name_is_never_overwritten(tmp_path, wad
     assert write_texture(tmp_path, name, image) == ours  # identical: shared, not a third
     assert write_texture(tmp_path, name, other) == theirs  # theirs, identical: shared too
     assert sorted(theirs.parent.iterdir()) == sorted([theirs, ours])  # nothing left beside
+
+
+def test_a_texture_the_wad_lacks_gets_a_placeholder_not_another_worlds_image(raw, tmp_path):
+    data = bytearray(raw.data)
+    sidedefs = raw.map_lump("MAP30", "SIDEDEFS").offset
+    x, y, upper, lower, _, sector = struct.unpack_from(SIDEDEF, data, sidedefs)
+    struct.pack_into(SIDEDEF, data, sidedefs, x, y, upper, lower, b"NOSUCHTX", sector)
+    wad = tmp_path / "lacking.wad"
+    wad.write_bytes(bytes(data))
+    stranger = np.full((8, 8, 3), (0, 0, 255), np.uint8)  # another world's NOSUCHTX.png
+    (tmp_path / "textures").mkdir()
+    cv2.imwrite(str(tmp_path / "textures" / "NOSUCHTX.png"), stranger)
+    out = tmp_path / "o.usda"
+    result = _cli(str(wad), "MAP30", "-o", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "wall texture NOSUCHTX" in result.stdout  # reported as a repair
+    world = load_world(out)
+    (texture,) = [t for t in world.textures if t.name == "NOSUCHTX"]
+    assert texture.path == ""
+    images = load_textures(world, out)
+    assert "NOSUCHTX" not in images and len(images) == len(world.textures) - 1
 
 
 def test_channels_are_sequential_admin_scoped_groups(imported):

@@ -72,9 +72,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _pointing_at(world: World, written: dict[str, Path], folder: Path) -> World:
-    """`world` with each texture's path the file written for it (NAME-2.png after a clash)."""
+    """`world` with each texture's path the file written for it (NAME-2.png after a clash),
+    and no path for a texture the WAD lacks: textures/NAME.png may be another world's image
+    of that name, and the texture must get a placeholder instead."""
     textures = tuple(
-        replace(t, path=written[t.name].relative_to(folder).as_posix()) if t.name in written else t
+        replace(t, path=written[t.name].relative_to(folder).as_posix() if t.name in written else "")
         for t in world.textures
     )
     return world.with_changes(textures=textures)
