@@ -8,6 +8,7 @@ those arrays, so their cost follows what a ray or point touches, not the size of
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -322,19 +323,44 @@ def placeholder_texture(seed: int) -> np.ndarray:
 
 
 def build_mip_atlas(names: tuple[str, ...], images: Mapping[str, np.ndarray]) -> MipAtlas:
+    """Each texture's mip chain, packed once per distinct image: names whose images are the
+    same array, or arrays of equal content, share one chain (the client gives every texture
+    showing one chunk the same array, so thousands of names may show one image). The kernels
+    reach a texture's levels only through first_level and level_count, so sharing rows
+    changes no texel they read."""
     chunks: list[np.ndarray] = []
     rows: list[tuple[int, int, int]] = []
     first = np.zeros(len(names), np.int32)
     count = np.zeros(len(names), np.int32)
+    chains: dict[tuple, tuple[int, int]] = {}  # image key -> (first level row, level count)
+    keys = _ImageKeys()
     offset = 0
     for i, name in enumerate(names):
         image = images.get(name)
-        chain = mip_chain(image if image is not None else placeholder_texture(i))
-        first[i], count[i] = len(rows), len(chain)
-        for level in chain:
-            h, w = level.shape[:2]
-            rows.append((offset, w, h))
-            chunks.append(level.reshape(-1, 3))
-            offset += w * h
+        key = ("placeholder", i) if image is None else keys.of(image)
+        if key not in chains:
+            chain = mip_chain(image if image is not None else placeholder_texture(i))
+            chains[key] = (len(rows), len(chain))
+            for level in chain:
+                h, w = level.shape[:2]
+                rows.append((offset, w, h))
+                chunks.append(level.reshape(-1, 3))
+                offset += w * h
+        first[i], count[i] = chains[key]
     texels = np.concatenate(chunks) if chunks else np.zeros((0, 3), np.uint8)
     return MipAtlas(np.ascontiguousarray(texels), np.array(rows, MIP_DTYPE), first, count)
+
+
+class _ImageKeys:
+    """Content keys of images, each array hashed once however many names it is under."""
+
+    def __init__(self) -> None:
+        self._by_id: dict[int, tuple] = {}
+
+    def of(self, image: np.ndarray) -> tuple:
+        # id() is stable here: the caller's mapping keeps every image alive for the build.
+        key = self._by_id.get(id(image))
+        if key is None:
+            digest = hashlib.blake2b(np.ascontiguousarray(image), digest_size=32).digest()
+            key = self._by_id[id(image)] = (image.shape, image.dtype.str, digest)
+        return key
