@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from client import movement
@@ -101,8 +101,8 @@ def _with_header(data: bytes, change) -> bytes:
 
 
 def _exercise(assembled: Assembled) -> None:
-    """What the session does with an assembled world: compile, render from each room,
-    walk, and build exhibit and cylinder sprites. None of it may raise."""
+    """What the session does with an assembled world: compile, build exhibit and cylinder
+    sprites, render them from each room and walk. None of it may raise."""
     world = assembled.world
     walls = world.walls
     assert ((walls["v0"] >= 0) & (walls["v0"] < len(world.vertices))).all()
@@ -115,18 +115,17 @@ def _exercise(assembled: Assembled) -> None:
     refs = world.things["ref"][world.things["kind"] != 0]  # kind 0: not arrived, a zero row
     assert ((refs >= NO_INDEX) & (refs < len(world.sources))).all()
     compiled = compile_world(world, assembled.textures)
+    sprites = exhibit_sprites(world, np.zeros(len(world.things)))
+    for thing in np.flatnonzero(world.things["kind"] == ThingKind.CYLINDER):
+        sprites += cylinder_sprites(world, int(thing), 1.0, [None, None])
     for room in sorted(assembled.rooms_present):
         mine = (walls["front"] == room) | (walls["back"] == room)
         if not mine.any():
             continue
         x = float(np.mean(compiled.x0[mine]))
         y = float(np.mean(compiled.y0[mine]))
-        RENDERER.render(compiled, camera_in_room(compiled, x, y, 0.3))
+        RENDERER.render(compiled, camera_in_room(compiled, x, y, 0.3), sprites)
         movement.walk(compiled, x, y, 0.4, 0.1)
-    floors = np.zeros(len(world.things))
-    exhibit_sprites(world, floors)
-    for thing in np.flatnonzero(world.things["kind"] == ThingKind.CYLINDER):
-        cylinder_sprites(world, int(thing), 1.0, [None])
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLES))
@@ -327,6 +326,7 @@ def test_fuzzed_room_chunks_assemble_or_are_left_out(name: str, draw: st.DataObj
     assembled = assemble_partial(manifest, held)
     assert assembled is not None  # at most three of its seven or more rooms are left out
     left_out = {p.chunk for p in assembled.malformed}
+    event(f"{len(left_out)} of {len(set(targets))} mutated chunks left out")
     for room in range(len(world.rooms)):
         chunk = manifest.room_geometry(room).id
         assert (room in assembled.rooms_present) != (chunk in left_out)
