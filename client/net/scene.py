@@ -645,6 +645,8 @@ def _meta_world(data: bytes) -> World:
     if not all(type(n) is int and 0 <= n <= MAX_TABLE_ROWS for n in sizes):
         raise ChunkError("meta chunk", f"table sizes {counts!r} are not counts up to "
                          f"{MAX_TABLE_ROWS}")  # fmt: skip
+    if counts["walls"] and not counts["vertices"]:  # walls not yet arrived point at vertex 0
+        raise ChunkError("meta chunk", f"table sizes {counts!r} give walls but no vertices")
     _check_layout(tables, "meta chunk")
     base = assemble_world(data, ())
     faults = _row_faults([tables], [NO_INDEX], base)

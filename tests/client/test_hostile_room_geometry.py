@@ -18,7 +18,13 @@ from hypothesis import strategies as st
 
 from client import movement
 from client.net import scene as net
-from client.net.scene import MAX_CYLINDER_FACETS, MAX_TABLE_ROWS, Assembled, assemble_partial
+from client.net.scene import (
+    INDEX_COLUMNS,
+    MAX_CYLINDER_FACETS,
+    MAX_TABLE_ROWS,
+    Assembled,
+    assemble_partial,
+)
 from client.render.renderer import Renderer, camera_in_room
 from client.render.sprites import cylinder_sprites, exhibit_sprites
 from client.session import Session, SessionConfig
@@ -253,8 +259,9 @@ def test_a_wall_of_another_room_is_not_this_rooms_to_send() -> None:
 
 @pytest.mark.parametrize(
     "counts",
-    [{"vertices": -1}, {"walls": MAX_TABLE_ROWS + 1}, {"rooms": "7"}, {"things": 2.5}, None],
-)
+    [{"vertices": -1}, {"walls": MAX_TABLE_ROWS + 1}, {"rooms": "7"}, {"things": 2.5}, None,
+     {"vertices": 0}],
+)  # fmt: skip
 def test_a_meta_chunk_with_bad_table_sizes_is_one_chunk_error(counts) -> None:
     manifest, held, packed = _served(SAMPLES["museum"])
 
@@ -293,14 +300,21 @@ def _column_value(dtype: np.dtype, data: st.DataObject):
 
 
 def _mutated(data: bytes, draw: st.DataObject, how: str | None = None) -> bytes:
-    """One hostile edit of a geometry chunk: a value of an array, a byte, or its end."""
-    how = how or draw.draw(st.sampled_from(["value", "value", "value", "byte", "truncate"]))
+    """One hostile edit of a geometry chunk: a value of an array, a table (with its index)
+    taken out, a byte, or its end."""
+    how = how or draw.draw(
+        st.sampled_from(["value", "value", "value", "strip", "byte", "truncate"])
+    )
     if how == "byte":
         at = draw.draw(st.integers(0, len(data) - 1))
         return data[:at] + bytes([data[at] ^ draw.draw(st.integers(1, 255))]) + data[at + 1 :]
     if how == "truncate":
         return data[: draw.draw(st.integers(0, len(data) - 1))]
     header, tables = decode_container(data)
+    if how == "strip":
+        name = draw.draw(st.sampled_from(sorted(tables)))
+        gone = {name, INDEX_COLUMNS.get(name)}
+        return encode_container(header, {k: v for k, v in tables.items() if k not in gone})
     name = draw.draw(st.sampled_from(sorted(n for n, a in tables.items() if len(a))))
     array = tables[name].copy()
     column = draw.draw(st.sampled_from(array.dtype.names)) if array.dtype.names else None
@@ -353,12 +367,18 @@ def _mutated_meta(data: bytes, draw: st.DataObject) -> bytes:
     return _with_header(data, change)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(sorted(SAMPLES)), st.data())
 def test_a_fuzzed_meta_chunk_assembles_or_is_one_chunk_error(name: str, draw) -> None:
+    """The meta chunk mutated, and up to two room chunks beside it (a meta's sizes and the
+    rooms' rows are checked against each other)."""
     manifest, held, packed = _served(SAMPLES[name])
-    hostile = _mutated_meta(held[packed.meta], draw)
-    manifest, held = _replaced(manifest, held, packed.meta, hostile)
+    rooms = draw.draw(st.lists(st.sampled_from(packed.rooms), max_size=2, unique=True))
+    for chunk in [packed.meta, *rooms]:
+        mutate = _mutated_meta if chunk == packed.meta else _mutated
+        hostile = mutate(held[chunk], draw)
+        assume(hostile == held[chunk] or scene.chunk_id(hostile) not in held)
+        manifest, held = _replaced(manifest, held, chunk, hostile)
     try:
         assembled = assemble_partial(manifest, held)
     except ChunkError as error:
