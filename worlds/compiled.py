@@ -9,6 +9,7 @@ those arrays, so their cost follows what a ray or point touches, not the size of
 from __future__ import annotations
 
 import hashlib
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -23,6 +24,11 @@ MAX_TEXTURE_SIZE = 512
 PLACEHOLDER_SIZE = 64
 # Rays stop being collected past this many walls: no view or sound path crosses more.
 MAX_RAY_HITS = 4096
+# Grid caps: a world spanning the whole legal coordinate range, or walls of every legal
+# length, still compile in bounded time and memory (the cells grow instead).
+MAX_GRID_CELLS = 1 << 20
+MAX_GRID_STEPS = 1 << 22  # cells walked along all walls' major axes together
+_BATCH_STEPS = 1 << 18
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,9 +171,7 @@ def build_blockmap(
     hi_x = float(max(x0.max(initial=1.0), x1.max(initial=1.0))) + 1e-3
     hi_y = float(max(y0.max(initial=1.0), y1.max(initial=1.0))) + 1e-3
     if cell is None:
-        # About two walls' worth of area per cell, within sane bounds.
-        area = (hi_x - lo_x) * (hi_y - lo_y)
-        cell = float(np.clip(2.0 * np.sqrt(area / max(len(x0), 1)), 0.5, 16.0))
+        cell = _cell_size(x0, y0, x1, y1, hi_x - lo_x, hi_y - lo_y)
     nx = int(np.ceil((hi_x - lo_x) / cell))
     ny = int(np.ceil((hi_y - lo_y) / cell))
     cells, walls = _wall_cells(x0, y0, x1, y1, lo_x, lo_y, cell, nx, ny)
@@ -177,19 +181,72 @@ def build_blockmap(
     return Blockmap(lo_x, lo_y, cell, nx, ny, start, walls[order].astype(np.int32))
 
 
+def _cell_size(x0, y0, x1, y1, width: float, height: float) -> float:
+    """About two walls' worth of area per cell, within sane bounds; larger where the grid
+    would pass MAX_GRID_CELLS or its walls would walk more than MAX_GRID_STEPS cells."""
+    cell = float(np.clip(2.0 * np.sqrt(width * height / max(len(x0), 1)), 0.5, 16.0))
+    walked = float(np.maximum(np.abs(x1 - x0), np.abs(y1 - y0)).sum())
+    return max(cell, float(np.sqrt(width * height / MAX_GRID_CELLS)), walked / MAX_GRID_STEPS)
+
+
 def _wall_cells(x0, y0, x1, y1, ox, oy, cell, nx, ny) -> tuple[np.ndarray, np.ndarray]:
-    """(cell, wall) pairs: each wall's bounding-box cells, less those the segment misses."""
-    cx0 = np.clip(((np.minimum(x0, x1) - ox) // cell).astype(np.int64), 0, nx - 1)
-    cx1 = np.clip(((np.maximum(x0, x1) - ox) // cell).astype(np.int64), 0, nx - 1)
-    cy0 = np.clip(((np.minimum(y0, y1) - oy) // cell).astype(np.int64), 0, ny - 1)
-    cy1 = np.clip(((np.maximum(y0, y1) - oy) // cell).astype(np.int64), 0, ny - 1)
-    w = cx1 - cx0 + 1
-    counts = w * (cy1 - cy0 + 1)
-    wall = np.repeat(np.arange(len(x0)), counts)
-    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    cx = cx0[wall] + local % w[wall]
-    cy = cy0[wall] + local // w[wall]
-    # A cell is missed when all four of its corners lie strictly on one side of the line.
+    """(cell, wall) pairs, wall by wall: every cell whose closed square the wall touches."""
+    # Walls go in batches of about _BATCH_STEPS cells walked, which bounds the work arrays.
+    walked = np.cumsum(np.maximum(np.abs(x1 - x0), np.abs(y1 - y0)) / cell + 2.0)
+    total = float(walked[-1]) if len(walked) else 0.0
+    cuts = np.searchsorted(walked, np.arange(_BATCH_STEPS, total, _BATCH_STEPS))
+    edges = np.unique(np.concatenate(([0], cuts, [len(x0)])))
+    cells, walls = [np.empty(0, np.int64)], [np.empty(0, np.int64)]
+    for a, b in itertools.pairwise(edges):
+        c, w = _walk(x0[a:b], y0[a:b], x1[a:b], y1[a:b], ox, oy, cell, nx, ny)
+        cells.append(c)
+        walls.append(w + a)
+    return np.concatenate(cells), np.concatenate(walls)
+
+
+def _walk(x0, y0, x1, y1, ox, oy, cell, nx, ny) -> tuple[np.ndarray, np.ndarray]:
+    """`_wall_cells` for one batch. Each wall steps cell by cell along its major axis u and
+    lists the few cells of its minor axis v that it spans in that step; the corner test then
+    keeps exactly the cells the segment touches, so the result is the bounding-box scan's."""
+    steep = np.abs(y1 - y0) > np.abs(x1 - x0)
+    u0, u1, v0, v1 = (np.where(steep, a, b) for a, b in ((y0, x0), (y1, x1), (x0, y0), (x1, y1)))
+    ou, ov = np.where(steep, oy, ox), np.where(steep, ox, oy)
+    nu, nv = np.where(steep, ny, nx), np.where(steep, nx, ny)
+    u_min, u_max = np.minimum(u0, u1), np.maximum(u0, u1)
+    v_first = _cell_of(np.minimum(v0, v1), ov, cell, nv)
+    v_last = _cell_of(np.maximum(v0, v1), ov, cell, nv)
+    wall, k = _ranges(_cell_of(u_min, ou, cell, nu), _cell_of(u_max, ou, cell, nu))
+    du = u1 - u0
+    slope = np.divide(v1 - v0, du, out=np.zeros_like(du), where=du != 0)[wall]
+    ua = np.maximum(ou[wall] + k * cell, u_min[wall])
+    ub = np.minimum(ou[wall] + (k + 1) * cell, u_max[wall])
+    va = v0[wall] + (ua - u0[wall]) * slope
+    vb = v0[wall] + (ub - u0[wall]) * slope
+    # A millionth of a cell of margin covers float rounding; the corner test has the last word.
+    low = np.floor((np.minimum(va, vb) - ov[wall]) / cell - 1e-6).astype(np.int64)
+    high = np.floor((np.maximum(va, vb) - ov[wall]) / cell + 1e-6).astype(np.int64)
+    low = np.clip(low, v_first[wall], v_last[wall])
+    step, r = _ranges(low, np.clip(high, v_first[wall], v_last[wall]))
+    wall, k = wall[step], k[step]
+    cx = np.where(steep[wall], r, k)
+    cy = np.where(steep[wall], k, r)
+    hit = _touches(x0, y0, x1, y1, wall, cx, cy, ox, oy, cell)
+    return (cy * nx + cx)[hit], wall[hit]
+
+
+def _cell_of(value: np.ndarray, origin, cell: float, n) -> np.ndarray:
+    return np.clip(((value - origin) // cell).astype(np.int64), 0, n - 1)
+
+
+def _ranges(first: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every integer of each inclusive range first[i]..last[i], with its i."""
+    counts = last - first + 1
+    item = np.repeat(np.arange(len(first)), counts)
+    return item, first[item] + np.arange(len(item)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+def _touches(x0, y0, x1, y1, wall, cx, cy, ox, oy, cell) -> np.ndarray:
+    """Whether cell (cx, cy) meets wall's line: not all four corners strictly on one side."""
     dx, dy = x1[wall] - x0[wall], y1[wall] - y0[wall]
     sides = []
     for ex in (0, 1):
@@ -198,8 +255,7 @@ def _wall_cells(x0, y0, x1, y1, ox, oy, cell, nx, ny) -> tuple[np.ndarray, np.nd
             py = oy + (cy + ey) * cell - y0[wall]
             sides.append(np.sign(dx * py - dy * px))
     sides = np.stack(sides)
-    hit = ~((sides > 0).all(axis=0) | (sides < 0).all(axis=0))
-    return (cy * nx + cx)[hit], wall[hit]
+    return ~((sides > 0).all(axis=0) | (sides < 0).all(axis=0))
 
 
 @njit(cache=True, nogil=True)
