@@ -25,7 +25,7 @@ from client.mapview import MapMarker, draw_map
 from client.net.budget import Candidates, choose_decoded
 from client.net.groups import Reach, wanted_rooms
 from client.net.media import AUDIO, POSE, VIDEO, MediaNet
-from client.net.scene import Assembled, SceneLink, WorldAddress
+from client.net.scene import Assembled, SceneError, SceneLink, WorldAddress
 from client.outgoing import VIDEO_FPS, LocalVideo, MicVoice, Outgoing, WavVoice
 from client.participants import (
     FirstFrame,
@@ -182,6 +182,11 @@ class Session:
         self.address = address or self.address
         self.link = SceneLink(self.address, self.config.interface)
         manifest = self.link.wait_manifest()
+        if not manifest.rooms:
+            raise SceneError(
+                f"{self.address.server}: the server's world {self.address.world!r} has no rooms; "
+                "there is nowhere to arrive"
+            )
         spawns = manifest.spawns
         spawn = spawns[self.config.spawn % len(spawns)] if spawns else None
         self.x, self.y = (spawn.x, spawn.y) if spawn else _bbox_centre(manifest.rooms[0].bbox)
@@ -200,6 +205,9 @@ class Session:
                 f"{WORLD_WAIT_S:.0f} s; check the scene server's log"
             )
         self.room = self.compiled.room_at(self.x, self.y)
+        if self.room == NO_INDEX:  # a spawn (or a room's box centre) outside every room
+            self.x, self.y = _standing_point(self.compiled, start_room, (self.x, self.y))
+            self.room = self.compiled.room_at(self.x, self.y)
         self.z = movement.eye_z(self.compiled, self.room)
 
     def hop(self, url: str, now: float, now_fn: Callable[[], float]) -> None:
@@ -645,3 +653,24 @@ def _group(channel: Channel | None) -> str:
 
 def _bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
     return (bbox[0] + bbox[2]) / 2, (bbox[1] + bbox[3]) / 2
+
+
+STANDING_PROBES = 4096  # walls tried for a point inside a room: bounded on a hostile world
+STANDING_OFFSET = 0.01  # metres in front of a wall's middle
+
+
+def _standing_point(
+    compiled: CompiledWorld, room: int, fallback: tuple[float, float]
+) -> tuple[float, float]:
+    """A point just in front of the middle of one of `room`'s walls (its front room lies on its
+    right), else of any room's; `fallback` when no probe lands in the room it faces."""
+    dx, dy = compiled.x1 - compiled.x0, compiled.y1 - compiled.y0
+    length = np.maximum(compiled.length, 1e-9)
+    px = (compiled.x0 + compiled.x1) / 2 + STANDING_OFFSET * dy / length
+    py = (compiled.y0 + compiled.y1) / 2 - STANDING_OFFSET * dx / length
+    own_first = np.argsort(compiled.front != room, kind="stable")[:STANDING_PROBES]
+    for wall in own_first[compiled.length[own_first] > 2 * STANDING_OFFSET]:
+        x, y = float(px[wall]), float(py[wall])
+        if compiled.room_at(x, y) == compiled.front[wall]:
+            return x, y
+    return fallback
