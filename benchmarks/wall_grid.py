@@ -44,23 +44,27 @@ def old_module(rev: str) -> ModuleType:
     source = subprocess.run(
         ["git", "show", f"{rev}:worlds/compiled.py"], cwd=REPO, check=True, capture_output=True
     ).stdout
-    folder = Path(tempfile.mkdtemp(prefix="wall_grid_old_"))
-    (folder / "old_compiled.py").write_bytes(source)
-    spec = importlib.util.spec_from_file_location("old_compiled", folder / "old_compiled.py")
+    # Kept for the module's life and removed at exit: numba writes its cache beside the
+    # source when a kernel is first called, long after the import.
+    folder = tempfile.TemporaryDirectory(prefix="wall_grid_old_")
+    path = Path(folder.name) / "old_compiled.py"
+    path.write_bytes(source)
+    spec = importlib.util.spec_from_file_location("old_compiled", path)
     module = importlib.util.module_from_spec(spec)
+    module.source_folder = folder
     sys.modules["old_compiled"] = module  # dataclasses look their module up while defining
     spec.loader.exec_module(module)
     return module
 
 
 def map12() -> World:
-    folder = Path(tempfile.mkdtemp(prefix="wall_grid_map12_"))
-    subprocess.run(
-        [sys.executable, "-m", "tools.world_cli", "import-doom", str(FREEDOOM2), "MAP12",
-         "-o", str(folder / "map12.usdc")],
-        cwd=REPO, check=True, capture_output=True,
-    )  # fmt: skip
-    return load_world(folder / "map12.usdc")
+    with tempfile.TemporaryDirectory(prefix="wall_grid_map12_") as name:
+        subprocess.run(
+            [sys.executable, "-m", "tools.world_cli", "import-doom", str(FREEDOOM2), "MAP12",
+             "-o", f"{name}/map12.usdc"],
+            cwd=REPO, check=True, capture_output=True,
+        )  # fmt: skip
+        return load_world(Path(name) / "map12.usdc")
 
 
 def diagonal_world() -> World:
