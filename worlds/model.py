@@ -59,6 +59,10 @@ WALL_DTYPE = np.dtype(
         ("source", "i4"),  # window walls: index into World.sources
     ]
 )
+# The wall columns that hold texture indices.
+SIDE_TEXTURES = (
+    "front_upper", "front_middle", "front_lower", "back_upper", "back_middle", "back_lower"
+)  # fmt: skip
 
 # light is 0..1 (Doom's 0..255 scaled); absorption is the fraction of sound energy a solid
 # wall of this room absorbs (0 passes everything, 1 blocks everything).

@@ -40,7 +40,7 @@ from numba import njit
 
 from worlds.compiled import Blockmap, build_blockmap, compile_world
 from worlds.errors import WorldError
-from worlds.model import NO_INDEX, Channel, ThingKind, WallFlag, World
+from worlds.model import NO_INDEX, SIDE_TEXTURES, Channel, ThingKind, WallFlag, World
 from worlds.predicates import UNCERTAIN, orient_filtered, segments_cross
 
 EPSILON = 1e-6
@@ -52,9 +52,6 @@ EXHIBIT_CLEARANCE = 1e-3  # an exhibit plane closer to a wall than this is insid
 # How far inside a room its containment probe sits, off the middle of its longest wall.
 PROBE_OFFSET = 1e-4
 
-SIDE_TEXTURES = (
-    "front_upper", "front_middle", "front_lower", "back_upper", "back_middle", "back_lower"
-)  # fmt: skip
 
 _CROSS, _OVERLAP = 1, 3  # pair kinds; 2 is UNCERTAIN, from the orientation filter
 

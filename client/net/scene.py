@@ -26,7 +26,6 @@ import aiohttp
 import cv2
 import numpy as np
 
-from client.render.scene import SIDE_TEXTURES
 from protocol import scene
 from protocol.errors import ProtocolError
 from protocol.multicast import join, open_receiver
@@ -39,7 +38,7 @@ from worlds.chunks import (
     png_size,
 )
 from worlds.compiled import MAX_TEXTURE_SIZE, PLACEHOLDER_SIZE
-from worlds.model import NO_INDEX, ROOM_DTYPE, ThingKind, WallFlag, World
+from worlds.model import NO_INDEX, ROOM_DTYPE, SIDE_TEXTURES, ThingKind, WallFlag, World
 from worlds.validate import SAFE_COORDINATE
 
 STREAM_FOV = math.radians(90)

@@ -11,10 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from worlds.compiled import CompiledWorld
-from worlds.model import NO_INDEX
+from worlds.model import NO_INDEX, SIDE_TEXTURES
 
-SIDE_TEXTURES = ("front_upper", "front_middle", "front_lower", "back_upper", "back_middle",
-                 "back_lower")  # fmt: skip
 SIDE_OFFSETS = ("front_xoff", "front_yoff", "back_xoff", "back_yoff")
 
 

@@ -30,7 +30,6 @@ from client.net.scene import (
     full_shape,
     full_size,
 )
-from client.render.scene import SIDE_TEXTURES
 from client.session import Session, SessionConfig
 from protocol import scene
 from scene_server.manifest import chunk_ref
@@ -38,7 +37,7 @@ from tests.client.conftest import step_sessions, two_rooms
 from tests.protocol.test_scene import VECTORS
 from worlds.chunks import encode_container, pack_world
 from worlds.compiled import compile_world
-from worlds.model import NO_INDEX, Texture, World
+from worlds.model import NO_INDEX, SIDE_TEXTURES, Texture, World
 from worlds.usd_store import load_textures, load_world
 
 REPO = Path(__file__).resolve().parents[2]
