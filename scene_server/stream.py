@@ -82,14 +82,16 @@ def view_pose(pose: scene.PoseUpdate) -> ViewPose:
 async def full_order(state: WorldState, pose: ViewPose) -> tuple[str, ...]:
     """Every chunk of `state` in the order `pose` wants them; a client's own order is this
     less what it holds (the scheduler's contract), so thousands of clients share the work.
-    It is worked out once per pose, in a thread, so streams keep sending meanwhile."""
+    It is worked out once per pose, in a thread, so streams keep sending meanwhile. Shielded:
+    a client that goes away while it is worked out must not cancel it for the others (and
+    for every later client at that pose)."""
     pending = state.orders.get(pose)
     if pending is None:
         if len(state.orders) >= ORDERS_PER_STATE:
             del state.orders[next(iter(state.orders))]  # the oldest pose
         work = asyncio.to_thread(lambda: tuple(schedule(pose, state.compiled, state.packed)))
         pending = state.orders[pose] = asyncio.ensure_future(work)
-    return await pending
+    return await asyncio.shield(pending)
 
 
 def chunk_frame(state: WorldState, chunk_id: str) -> bytes:
