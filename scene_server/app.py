@@ -148,10 +148,10 @@ def _hosted(request: web.Request) -> HostedWorld:
     return hosted
 
 
-def _manifest(request: web.Request, hosted: HostedWorld, coding: str = "identity") -> bytes:
-    """The manifest's encoded bytes, built once per version (encoded_manifest's cache)."""
+async def _manifest(request: web.Request, hosted: HostedWorld, coding: str = "identity") -> bytes:
+    """The manifest's encoded bytes, made once per version (encoded_manifest's cache)."""
     server = request.app[SERVER_KEY]
-    return encoded_manifest(hosted, server.allocator, server.public_key_hex, coding)
+    return await encoded_manifest(hosted, server.allocator, server.public_key_hex, coding)
 
 
 async def healthz(request: web.Request) -> web.Response:
@@ -178,7 +178,7 @@ async def get_manifest(request: web.Request) -> web.StreamResponse:
     # Nothing streams before the manifest has arrived, so on a slow link every byte of it
     # delays the first view: send it gzipped (about a quarter the size) to whoever takes that.
     coding = "gzip" if _accepts_gzip(request) else "identity"
-    body = _manifest(request, hosted, coding)
+    body = await _manifest(request, hosted, coding)
     headers = {"Content-Type": "application/json", "Vary": "Accept-Encoding"}
     if coding == "gzip":
         headers["Content-Encoding"] = "gzip"
@@ -261,7 +261,7 @@ async def updates_since(request: web.Request) -> web.Response:
     except ValueError:
         raise _problem(web.HTTPBadRequest, "since must be an integer sequence number") from None
     if hosted.state.version - since > server.config.limits.max_repair_gap:
-        body = b'{"manifest":' + _manifest(request, hosted) + b',"resync":true}'
+        body = b'{"manifest":' + await _manifest(request, hosted) + b',"resync":true}'
         return web.Response(body=body, content_type="application/json")
     entries = server.updates_since(hosted.id, since)
     return web.json_response(
@@ -319,7 +319,7 @@ async def put_world(request: web.Request) -> web.Response:
         hosted = await server.add_world(world_id, data)
     except EditRejected as rejected:
         raise _rejection(rejected) from None
-    body = _manifest(request, hosted)
+    body = await _manifest(request, hosted)
     return web.Response(body=body, status=201, content_type="application/json")
 
 

@@ -30,7 +30,7 @@ class WorldState:
     version: int
     orders: dict[object, asyncio.Future] = field(default_factory=dict, repr=False)
     frames: dict[str, bytes] = field(default_factory=dict, repr=False)
-    manifests: dict[str, bytes] = field(default_factory=dict, repr=False)
+    manifests: dict[str, asyncio.Future[bytes]] = field(default_factory=dict, repr=False)
 
 
 def build_state(world: World, images: Mapping[str, np.ndarray], version: int) -> WorldState:

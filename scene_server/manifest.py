@@ -9,6 +9,7 @@ walls and the URLs they lead to).
 
 from __future__ import annotations
 
+import asyncio
 import gzip
 
 import numpy as np
@@ -41,17 +42,28 @@ def manifest(hosted: HostedWorld, allocator: Allocator, server_key: str) -> scen
     )
 
 
-def encoded_manifest(
+async def encoded_manifest(
     hosted: HostedWorld, allocator: Allocator, server_key: str, coding: str
 ) -> bytes:
-    """The manifest's bytes in `coding` ("identity" or "gzip"), built once per version: a
-    thousand clients joining must not each cost the server a big world's encode and gzip."""
+    """The manifest's bytes in `coding` ("identity" or "gzip"), made once per version: a
+    thousand clients joining must not each cost the server a big world's encode and gzip.
+
+    The message is built here, on the event loop, because it reads the allocator and the
+    world state that the loop changes; encoding and gzip (28 of MAP12's 68 ms) run in a
+    thread, shared by every request that comes meanwhile and shielded from their going away.
+    """
     cache = hosted.state.manifests
     if "identity" not in cache:
-        cache["identity"] = scene.encode_manifest(manifest(hosted, allocator, server_key))
+        message = manifest(hosted, allocator, server_key)
+        cache["identity"] = asyncio.ensure_future(asyncio.to_thread(scene.encode_manifest, message))
     if coding == "gzip" and "gzip" not in cache:
-        cache["gzip"] = gzip.compress(cache["identity"], compresslevel=6, mtime=0)
-    return cache[coding]
+        cache["gzip"] = asyncio.ensure_future(_gzipped(cache["identity"]))
+    return await asyncio.shield(cache[coding])
+
+
+async def _gzipped(identity: asyncio.Future[bytes]) -> bytes:
+    body = await identity
+    return await asyncio.to_thread(gzip.compress, body, compresslevel=6, mtime=0)
 
 
 def chunk_ref(world: World, chunk: Chunk) -> scene.ChunkRef:
