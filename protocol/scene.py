@@ -151,17 +151,22 @@ class ChunkRef:
             raise ProtocolError("scene.chunk.kind", f"{self.kind!r} is not a ChunkKind")
 
 
+def _is_multicast_group(text: str) -> bool:
+    """An IPv4 multicast group in canonical dotted form?"""
+    try:
+        address = ipaddress.IPv4Address(text)
+    except ValueError:
+        return False
+    return address.is_multicast and str(address) == text
+
+
 @dataclass(frozen=True)
 class ChannelRef:
     group: str
     port: int  # even; RTP sessions on port, port+2, port+4, RTCP one above each
 
     def __post_init__(self) -> None:
-        try:
-            multicast = ipaddress.IPv4Address(self.group).is_multicast
-        except ValueError:
-            multicast = False
-        if not multicast or str(ipaddress.IPv4Address(self.group)) != self.group:
+        if not _is_multicast_group(self.group):
             raise ProtocolError(
                 "scene.channel.group", f"{self.group!r} is not an IPv4 multicast group"
             )
