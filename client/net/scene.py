@@ -721,7 +721,13 @@ def _row_faults(
 
 
 def _gathered(tables: list[dict[str, np.ndarray]], rooms: list[int], name: str) -> _Rows | None:
-    held = [(i, t) for i, t in enumerate(tables) if name in t and len(t[name])]
+    # A room row counts only in a room chunk (checked to hold exactly one): assembly ignores
+    # a `room` array anywhere else, whatever its dtype or length.
+    held = [
+        (i, t)
+        for i, t in enumerate(tables)
+        if name in t and len(t[name]) and (name != "room" or rooms[i] != NO_INDEX)
+    ]
     if not held:
         return None
     index_name = INDEX_COLUMNS.get(name)
