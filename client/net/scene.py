@@ -558,8 +558,7 @@ def _without_missing_walls(world: World, received: np.ndarray) -> World:
     walls["v0"][missing] = walls["v1"][missing] = 0
     walls["front"][missing] = walls["back"][missing] = NO_INDEX
     walls["flags"][missing] = WallFlag.IMPASSABLE
-    for side in ("front_upper", "front_middle", "front_lower", "back_upper", "back_middle",
-                 "back_lower", "link", "source"):  # fmt: skip
+    for side in (*SIDE_TEXTURES, "link", "source"):
         walls[side][missing] = NO_INDEX
     return world.with_changes(walls=walls)
 
