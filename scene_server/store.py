@@ -8,8 +8,10 @@ disk before the client hears it was accepted.
 
 from __future__ import annotations
 
+import contextlib
 import sqlite3
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +77,20 @@ class StateStore:
     def close(self) -> None:
         self._db.close()
 
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """Several statements, all or none. The connection autocommits each statement, and
+        `with connection:` only commits a transaction already begun, so this one begins its
+        own (IMMEDIATE: it waits for another writer up front, not halfway)."""
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+            self._db.execute("COMMIT")
+        except BaseException:
+            if self._db.in_transaction:  # some errors roll back by themselves
+                self._db.execute("ROLLBACK")
+            raise
+
     # -- journal --
 
     def append_edit(self, entry: JournalEntry, received: float) -> None:
@@ -108,7 +124,7 @@ class StateStore:
     def save_allocations(self, allocations: list[Allocation]) -> None:
         """Add allocations, replacing any row of the same world and key, all or none. Their
         groups are held again, so no longer freed."""
-        with self._db:
+        with self._transaction():
             self._db.executemany(
                 "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?) "
                 "ON CONFLICT (world, key) DO UPDATE SET grp=excluded.grp, port=excluded.port",
@@ -121,7 +137,7 @@ class StateStore:
         group no row holds any more as freed `at` (now by default), in the same transaction:
         a crash never leaves a group deleted but not known to be freed."""
         at = time.time() if at is None else at
-        with self._db:
+        with self._transaction():
             for a in allocations:
                 deleted = self._db.execute(
                     "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
