@@ -21,8 +21,8 @@ from worlds.model import World
 @dataclass(frozen=True, eq=False)
 class WorldState:
     """One version of a world. The caches hold what clients derive from it (chunk orders by
-    pose, as futures, encoded chunk frames, and the encoded manifest by content coding), so
-    they go when the version does."""
+    pose and the encoded manifest by content coding, both as futures, and encoded chunk
+    frames), so they go when the version does."""
 
     world: World
     compiled: CompiledWorld

@@ -49,7 +49,7 @@ async def encoded_manifest(
     thousand clients joining must not each cost the server a big world's encode and gzip.
 
     The message is built here, on the event loop, because it reads the allocator and the
-    world state that the loop changes; encoding and gzip (28 of MAP12's 68 ms) run in a
+    world state that the loop changes; encoding and gzip (28 ms for MAP12) run in a
     thread, shared by every request that comes meanwhile and shielded from their going away.
     """
     cache = hosted.state.manifests
