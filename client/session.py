@@ -87,7 +87,7 @@ class Stats:
     heard: int  # participants heard now
     concealed: int  # audio frames concealed, over the participants heard now
     updates_rejected: int  # scene updates that failed the server's signature, or did not parse
-    scene_malformed: int  # scene stream frames that did not decode
+    scene_malformed: int  # scene stream frames that did not decode, geometry chunks left out
     repairs: int  # scene updates missed on the group and fetched from the server's journal
     version: int
     digest: str  # world_digest of the world as assembled now
