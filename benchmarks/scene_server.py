@@ -16,7 +16,7 @@
      those by path, so the plain side is not charged the manifest it here takes their ids from.
    Two floors: the complete view's bytes over the link rate, and those plus the manifest's.
    A check: the frame a client draws from the chunks held when the view was complete
-   (assembled and compiled as client.net.scene does) against the whole world's, in pixels.
+   (assembled and compiled as client.net.assembly does) against the whole world's, in pixels.
 2. N stream clients on loopback (a small world, every client fully loaded): time from an
    edit's POST to each client's receipt of its signed update, p50 and p99 over all clients
    and edits; the server's resident memory per connected client.
@@ -51,7 +51,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from client.net.scene import assemble_partial  # noqa: E402
+from client.net.assembly import assemble_partial  # noqa: E402
 from client.render.kernels import mip_level  # noqa: E402
 from client.render.renderer import TEXELS_PER_METRE, Renderer, camera_in_room  # noqa: E402
 from protocol import scene  # noqa: E402
@@ -228,7 +228,7 @@ def render_view(renderer: Renderer, compiled, x: float, y: float, yaw: float) ->
 
 def pixels_off(manifest: scene.Manifest, held: dict[str, bytes], full) -> int:
     """Pixels in which the frame a client draws from `held` (assembled and compiled as
-    client.net.scene does) differs from the full world's frame, from the first spawn."""
+    client.net.assembly does) differs from the full world's frame, from the first spawn."""
     assembled = assemble_partial(manifest, held)
     if assembled is None:
         return VIEW_WIDTH * VIEW_HEIGHT

@@ -22,10 +22,11 @@ from client.audio.mixer import Sources, SpatialMixer
 from client.audio.reverb import Reverb, RoomAcoustics
 from client.audio.spatial import Listener
 from client.mapview import MapMarker, draw_map
+from client.net.assembly import Assembled
 from client.net.budget import Candidates, choose_decoded
 from client.net.groups import Reach, wanted_rooms
 from client.net.media import AUDIO, POSE, VIDEO, MediaNet
-from client.net.scene import Assembled, SceneError, SceneLink, WorldAddress
+from client.net.scene import SceneError, SceneLink, WorldAddress
 from client.outgoing import VIDEO_FPS, LocalVideo, MicVoice, Outgoing, WavVoice
 from client.participants import (
     FirstFrame,

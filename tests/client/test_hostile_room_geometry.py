@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from client import movement
 from client.net import scene as net
-from client.net.scene import (
+from client.net.assembly import (
     INDEX_COLUMNS,
     MAX_CYLINDER_FACETS,
     MAX_TABLE_ROWS,

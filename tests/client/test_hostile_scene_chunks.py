@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from client.net.scene import assemble_partial
+from client.net.assembly import assemble_partial
 from protocol import scene
 from scene_server.manifest import chunk_ref
 from tests.protocol.test_scene import VECTORS

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from client.net.scene import assemble_partial
+from client.net.assembly import assemble_partial
 from tests.client.test_hostile_room_geometry import SAMPLES, _exercise, _replaced, _served
 from worlds.chunks import decode_container, encode_container
 from worlds.model import ROOM_DTYPE

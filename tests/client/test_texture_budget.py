@@ -22,7 +22,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from client.net import scene as net
-from client.net.scene import (
+from client.net.assembly import (
     MAX_WORLD_TEXTURES,
     PLACEHOLDER_BYTES,
     TEXTURE_BUDGET_BYTES,

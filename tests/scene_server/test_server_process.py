@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from client.net.scene import assemble_partial
+from client.net.assembly import assemble_partial
 from protocol import sap, scene
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver

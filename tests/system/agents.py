@@ -26,7 +26,7 @@ import time
 import urllib.error
 import urllib.request
 
-from client.net.scene import assemble_partial
+from client.net.assembly import assemble_partial
 from client.session import world_digest
 from protocol import pose, rtp, scene
 from protocol.edit_batch import encode_batch
