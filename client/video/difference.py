@@ -52,6 +52,17 @@ def _uv(f: np.ndarray, b: np.ndarray, i: int) -> np.float32:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def _centred(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, ...]:
+    """Pixel i of flat YUV frame and background planes as (Y, U - 128, V - 128) each: the
+    vectors that dimming scales."""
+    offset = np.float32(128.0)
+    return (
+        np.float32(f[3 * i]), np.float32(f[3 * i + 1]) - offset, np.float32(f[3 * i + 2]) - offset,
+        b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset,
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def _dimming(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, np.float32]:
     """Pixel i of flat YUV planes (U and V offset by 128) as the background dimmed: the
     factor a that brings the background closest to the frame, and the distance left.
@@ -59,14 +70,8 @@ def _dimming(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, np.float
     Dimming a colour c by a factor a scales (Y, U - 128, V - 128) by a, so the projection
     of the frame on the background vector gives a, and what remains is a colour change.
     """
-    offset, one = np.float32(128.0), np.float32(1.0)
-    fy, fu, fv = (
-        np.float32(f[3 * i]),
-        np.float32(f[3 * i + 1]) - offset,
-        np.float32(f[3 * i + 2]) - offset,
-    )
-    by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
-    a = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, one)
+    fy, fu, fv, by, bu, bv = _centred(f, b, i)
+    a = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, np.float32(1.0))
     ey, eu, ev = fy - a * by, fu - a * bu, fv - a * bv
     return a, np.sqrt(ey * ey + eu * eu + ev * ev)
 
@@ -96,13 +101,7 @@ def _is_shadow(f: np.ndarray, b: np.ndarray, i: int, tolerance: np.float32) -> b
     """Is pixel i the background dimmed by a factor in [SHADOW_MIN_RATIO, 1), to within
     `tolerance` levels of colour distortion? Multiplied out (no division, no root): with
     p = f.b and n = |b|^2 the factor is p / n and the distortion^2 is |f|^2 - p^2 / n."""
-    offset = np.float32(128.0)
-    fy, fu, fv = (
-        np.float32(f[3 * i]),
-        np.float32(f[3 * i + 1]) - offset,
-        np.float32(f[3 * i + 2]) - offset,
-    )
-    by, bu, bv = b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset
+    fy, fu, fv, by, bu, bv = _centred(f, b, i)
     p = fy * by + fu * bu + fv * bv
     n = by * by + bu * bu + bv * bv
     distortion_n = (fy * fy + fu * fu + fv * fv) * n - p * p
