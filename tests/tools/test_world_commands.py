@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
@@ -10,10 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
+from tools import world_cli
 from worlds import samples
 from worlds.compare import world_differences
 from worlds.mapview import PORTAL, channel_colour
-from worlds.usd_store import load_world, rooms_layer_path
+from worlds.usd_store import load_textures, load_world, rooms_layer_path
 
 ROOT = Path(__file__).parents[2]
 CUVR_WORLD = ROOT / ".venv" / "bin" / "cuvr-world"
@@ -65,6 +67,28 @@ def test_new_worlds_in_one_folder_share_alike_textures_and_keep_others(tmp_path)
             sample / texture.path
         ).read_bytes()
     assert len(list(theirs.parent.iterdir())) == len(paths["a"]) + 1
+
+
+@pytest.mark.parametrize("template", ["empty", "office"])
+def test_a_texture_the_template_lacks_gets_a_placeholder_not_another_worlds_image(
+    tmp_path, monkeypatch, capsys, template
+):
+    copied = tmp_path / "samples"  # the real samples, one image gone
+    shutil.copytree(samples.SAMPLES_DIR, copied, ignore=shutil.ignore_patterns("*.py*"))
+    (copied / "textures" / "wood.png").unlink()
+    monkeypatch.setattr(samples, "SAMPLES_DIR", copied)
+    stranger = tmp_path / "out" / "textures" / "wood.png"  # another world's wood
+    stranger.parent.mkdir(parents=True)
+    cv2.imwrite(str(stranger), np.full((8, 8, 3), (0, 0, 255), np.uint8))
+    out = tmp_path / "out" / "w.usda"
+    assert world_cli.main(["new", str(out), "--template", template]) == 0
+    world = load_world(out)
+    paths = {t.name: t.path for t in world.textures}
+    assert paths["wood"] == "" and "wood" not in load_textures(world, out)
+    assert len(load_textures(world, out)) == len(world.textures) - 1  # the others are copied
+    warnings = capsys.readouterr().err.splitlines()
+    assert len(warnings) == 1 and "warning: texture 'wood'" in warnings[0], warnings
+    assert "placeholder" in warnings[0]
 
 
 def test_info_json_describes_the_world(tmp_path):

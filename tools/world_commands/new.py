@@ -1,11 +1,14 @@
 """`cuvr-world new OUT.usda [--template NAME]`: start a world from an empty room or a sample.
 
 The template's textures are copied into `textures/` beside the new world, so it stands alone.
+A texture whose image the template lacks gets no path (a placeholder) and a warning: the
+`textures/NAME.png` there may be another world's image of that name.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
@@ -54,22 +57,34 @@ def run(args: argparse.Namespace) -> int:
 
     refuse_existing(args.output, args.force)
     world, source = template_world(args.template, args.name or args.output.stem)
-    world = world.with_changes(textures=_copy_textures(world, source, args.output.parent))
+    textures, missing = _copy_textures(world, source, args.output.parent)
+    for name, why in missing:
+        print(f"cuvr-world new: warning: texture {name!r} of template {args.template!r}: "
+              f"{why}; it is drawn as a placeholder", file=sys.stderr)  # fmt: skip
+    world = world.with_changes(textures=textures)
     save_world(world, args.output)
     print(f"{args.output}: new world {world.name!r} from template {args.template!r}, "
           f"{len(world.rooms)} rooms, {len(world.textures)} textures")  # fmt: skip
     return EXIT_OK
 
 
-def _copy_textures(world: World, source_dir: Path, target_dir: Path) -> tuple[Texture, ...]:
+def _copy_textures(
+    world: World, source_dir: Path, target_dir: Path
+) -> tuple[tuple[Texture, ...], list[tuple[str, str]]]:
+    """The world's textures pointing at their copies beside it, and (name, why) for those
+    whose image the template lacks: they get no path (a placeholder), as import-doom gives a
+    texture its WAD lacks, since textures/NAME.png may hold another world's image."""
     (target_dir / "textures").mkdir(parents=True, exist_ok=True)
-    textures = []
+    textures, missing = [], []
     for texture in world.textures:
         source = source_dir / texture.path
-        target = Path("textures") / f"{texture.name}.png"
-        if source.is_file():  # another world's different NAME.png there is never replaced
-            data = source.read_bytes()
-            path = write_by_content(target_dir / "textures", texture.name, ".png", data)
-            target = path.relative_to(target_dir)
-        textures.append(Texture(texture.name, target.as_posix()))
-    return tuple(textures)
+        if not texture.path or not source.is_file():
+            missing.append(
+                (texture.name, f"{source} is missing" if texture.path else "names no image file")
+            )
+            textures.append(Texture(texture.name, ""))
+            continue
+        # Another world's different NAME.png there is never replaced.
+        path = write_by_content(target_dir / "textures", texture.name, ".png", source.read_bytes())
+        textures.append(Texture(texture.name, path.relative_to(target_dir).as_posix()))
+    return tuple(textures), missing
