@@ -7,6 +7,7 @@ import asyncio
 import logging
 import shutil
 import socket
+import sqlite3
 import tempfile
 import time
 from pathlib import Path
@@ -170,20 +171,37 @@ class SceneServer:
         """Persist planned allocations, then make them (they are used once made)."""
         if fresh:
             self.store.save_allocations(fresh)
-            self.allocator.commit(fresh)
-            for allocation in fresh:
-                self._log_allocation(allocation)
+            self._made(fresh)
+
+    def _made(self, fresh: list[Allocation]) -> None:
+        """Make allocations already persisted."""
+        self.allocator.commit(fresh)
+        for allocation in fresh:
+            self._log_allocation(allocation)
 
     def _free_unused(self, world_id: str, world: World) -> None:
         """Release the allocations `world` no longer uses, their groups free for later ones.
         Called only once `world` is durable (its edit journaled, or its file in place): a
         crash before the delete leaves a row that the next start-up frees, whereas freeing
-        first could hand a group that a room still uses to another."""
+        first could hand a group that a room still uses to another.
+
+        So a failed delete (a full disk, say) is not the change's failure: it is logged, and
+        the groups stay held, in memory as in the file, until the world's next edit or the
+        next start-up frees them."""
         unused = self.allocator.unused(world_id, world)
+        if not unused:
+            return
         at = self.allocator.clock()
-        if unused:
+        try:
             self.store.free_allocations(unused, at)
-            self.allocator.release(unused, at)
+        except sqlite3.Error as error:
+            log("channel free failed", logging.ERROR, world=world_id, error=str(error),
+                groups=[f"{a.group}:{a.port}" for a in unused], state=str(self.store.path),
+                action="nothing is lost: the groups stay held, and the world's next edit or "
+                "the next start frees them; if this repeats, free space for the state file "
+                "or check it with sqlite3 PRAGMA integrity_check")  # fmt: skip
+            return
+        self.allocator.release(unused, at)
         for allocation in unused:
             log("channel freed", world=allocation.world, key=allocation.key,
                 group=allocation.group, port=allocation.port,
@@ -244,7 +262,9 @@ class SceneServer:
         """Check, journal, apply and broadcast one batch; returns its sequence number.
 
         The batch is journaled (and on disk) before the new state is swapped in and before
-        anyone hears of it, so an acknowledged edit survives a crash."""
+        anyone hears of it, so an acknowledged edit survives a crash. It is journaled with the
+        allocations it needs, in one transaction; what fails after that commit (freeing groups
+        it stops using) is logged and retried, the edit accepted all the same."""
         try:
             ops = decode_batch(body)
         except ProtocolError as error:
@@ -264,8 +284,9 @@ class SceneServer:
             next_state = await asyncio.to_thread(build_state, world, hosted.images, seq)
             # Refused before it is journaled; from the plan to its commit nothing awaits.
             fresh = self._plan_or_refuse(hosted.id, world, "nothing applied")
-            self.store.append_edit(JournalEntry(hosted.id, seq, body, signed), time.time())
-            self._keep_allocations(fresh)
+            entry = JournalEntry(hosted.id, seq, body, signed)
+            self.store.append_edit(entry, time.time(), fresh)  # durable from here on
+            self._made(fresh)
             self._publish(hosted, next_state)
             self._free_unused(hosted.id, world)
             self.metrics.edits += 1

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import sqlite3
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,13 +93,18 @@ class StateStore:
 
     # -- journal --
 
-    def append_edit(self, entry: JournalEntry, received: float) -> None:
-        """Journal an accepted batch; raises sqlite3.IntegrityError if `seq` is taken."""
-        with self._db:
+    def append_edit(
+        self, entry: JournalEntry, received: float, allocations: Sequence[Allocation] = ()
+    ) -> None:
+        """Journal an accepted batch with the allocations it needs (as `save_allocations`),
+        all or none: an edit on disk always has its groups. Raises sqlite3.IntegrityError if
+        `seq` is taken."""
+        with self._transaction():
             self._db.execute(
                 "INSERT INTO edits (world, seq, batch, update_bytes, received) VALUES (?,?,?,?,?)",
                 (entry.world, entry.seq, entry.batch, entry.update, received),
             )
+            self._save(allocations)
 
     def edits_since(self, world: str, since: int, limit: int = 10_000) -> list[JournalEntry]:
         rows = self._db.execute(
@@ -125,12 +130,15 @@ class StateStore:
         """Add allocations, replacing any row of the same world and key, all or none. Their
         groups are held again, so no longer freed."""
         with self._transaction():
-            self._db.executemany(
-                "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?) "
-                "ON CONFLICT (world, key) DO UPDATE SET grp=excluded.grp, port=excluded.port",
-                [(a.world, a.key, a.group, a.port) for a in allocations],
-            )
-            self._db.executemany("DELETE FROM freed WHERE grp=?", [(a.group,) for a in allocations])
+            self._save(allocations)
+
+    def _save(self, allocations: Sequence[Allocation]) -> None:
+        self._db.executemany(
+            "INSERT INTO allocations (world, key, grp, port) VALUES (?,?,?,?) "
+            "ON CONFLICT (world, key) DO UPDATE SET grp=excluded.grp, port=excluded.port",
+            [(a.world, a.key, a.group, a.port) for a in allocations],
+        )
+        self._db.executemany("DELETE FROM freed WHERE grp=?", [(a.group,) for a in allocations])
 
     def free_allocations(self, allocations: list[Allocation], at: float | None = None) -> None:
         """Delete exactly these rows (a row since replaced stays), all or none, and note each

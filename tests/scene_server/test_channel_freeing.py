@@ -10,6 +10,7 @@ import ipaddress
 import json
 import random
 import signal
+import sqlite3
 import time
 from pathlib import Path
 
@@ -209,3 +210,111 @@ def test_kill_9_among_acknowledged_moves_frees_nothing_in_use(
     assert all(after[k] == row for k, row in before.items() if k in used)
     unused = sorted((a.world, a.key, a.group, a.port) for k, a in before.items() if k not in used)
     assert sorted(_freed(restarted)) == unused
+
+
+def _deletes_fail(state: Path, failing: bool) -> None:
+    """Make every delete of an allocation row fail for real, as a full disk would (or not)."""
+    db = sqlite3.connect(state, isolation_level=None)
+    try:
+        db.execute("DROP TRIGGER IF EXISTS disk_full")
+        if failing:
+            db.execute(
+                "CREATE TRIGGER disk_full BEFORE DELETE ON allocations "
+                "BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END"
+            )
+    finally:
+        db.close()
+
+
+def _events(server: ServerProcess, event: str) -> list[dict]:
+    lines = (json.loads(line) for line in server.log.read_text().splitlines())
+    return [e for e in lines if e["event"] == event]
+
+
+def test_a_free_that_fails_after_the_journal_accepts_the_edit_and_frees_later(
+    gallery_dir, gallery, server_process, tmp_path
+):
+    """The edit is durable once journaled, so a delete that fails after it must not turn it
+    into a 500: it is accepted and broadcast, the failure is one line saying what to do, and
+    the group stays held until the world's next edit (or the next start) frees it."""
+    flags = _mcast_range()
+    network = ipaddress.IPv4Network(flags[1])
+    state = tmp_path / "state.sqlite"
+    north, east = gallery.room_names.index("north"), gallery.room_names.index("east")
+    server = server_process(gallery_dir, *flags, state=state)
+    before = _rows(state, "gallery")
+    _deletes_fail(state, True)
+
+    async def edit(target, ops):
+        async with aiohttp.ClientSession() as session:
+            status, body = await _post(session, target.url, "gallery", ops)
+            return status, body, await _manifest(session, target.url, "gallery")
+
+    moved = scene.SetChannel(north, str(network[300]), 50000)
+    status, body, manifest = run(edit(server, [moved]))
+    assert (status, body["seq"]) == (200, 1), body
+    assert manifest.version == 1 and _channels(manifest)["north"] == (moved.group, 50000)
+    _, journal = manifest_and_journal(server.url, "gallery")
+    assert journal == [(moved,)]
+    north_key, _ = _request_key(gallery, north)
+    (failed,) = _events(server, "channel free failed")
+    old = before[north_key]
+    assert failed["level"] == "error" and failed["groups"] == [f"{old.group}:{old.port}"]
+    assert "database or disk is full" in failed["error"] and "next start" in failed["action"]
+    assert _events(server, "request failed") == [] and _freed(server) == []
+    assert _rows(state, "gallery")[north_key] == old  # still held, not lost
+
+    # The next edit of the world retries the free, and it goes through now.
+    _deletes_fail(state, False)
+    status, _, manifest = run(edit(server, [scene.SetHeights(east, 0.0, 3.5)]))
+    assert status == 200 and _freed(server) == [("gallery", north_key, old.group, old.port)]
+    assert_allocated_exactly(_rows(state, "gallery"), manifest)
+
+    # Failing again, and the server stopped before any edit retried: the start frees it.
+    _deletes_fail(state, True)
+    east_key, _ = _request_key(gallery, east)
+    status, _, _ = run(edit(server, [scene.SetChannel(east, str(network[301]), 50000)]))
+    assert status == 200 and len(_events(server, "channel free failed")) == 2
+    server.kill(signal.SIGTERM)
+    _deletes_fail(state, False)
+    restarted = server_process(gallery_dir, *flags, state=state)
+    manifest, _ = manifest_and_journal(restarted.url, "gallery")
+    restarted.kill(signal.SIGTERM)
+    gone = before[east_key]
+    assert manifest.version == 3
+    assert _freed(restarted) == [("gallery", east_key, gone.group, gone.port)]
+    assert_allocated_exactly(_rows(state, "gallery"), manifest)
+
+
+def test_an_edit_whose_new_group_cannot_be_saved_is_not_journaled(
+    gallery_dir, gallery, server_process, tmp_path
+):
+    """The journal entry and the allocation it needs commit together: when the allocation
+    cannot be written the edit is refused whole (not journaled without its group, which left
+    the journal a version ahead of the server and refused every edit after it)."""
+    flags = _mcast_range()
+    state = tmp_path / "state.sqlite"
+    server = server_process(gallery_dir, *flags, state=state)
+    db = sqlite3.connect(state, isolation_level=None)
+    db.execute(
+        "CREATE TRIGGER disk_full BEFORE INSERT ON allocations "
+        "BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END"
+    )
+    moved = [scene.SetChannel(gallery.room_names.index("north"), "239.254.0.1", 50000)]
+
+    async def edit():
+        async with aiohttp.ClientSession() as session:
+            return await _post(session, server.url, "gallery", moved)
+
+    status, _ = run(edit())
+    assert status == 500
+    _, journal = manifest_and_journal(server.url, "gallery")
+    assert journal == []
+    db.execute("DROP TRIGGER disk_full")
+    db.close()
+    status, body = run(edit())
+    assert (status, body["seq"]) == (200, 1), body
+    manifest, journal = manifest_and_journal(server.url, "gallery")
+    server.kill(signal.SIGTERM)
+    assert journal == [tuple(moved)]
+    assert_allocated_exactly(_rows(state, "gallery"), manifest)
