@@ -60,6 +60,15 @@ class AllocationError(Exception):
     """The configured range has no free group left, or too few for the worlds served."""
 
 
+class QuarantineWait(AllocationError):
+    """Too few groups are free now, but enough will be once `groups` (the soonest of those in
+    quarantine) are out of it, at `until` (Unix time)."""
+
+    def __init__(self, message: str, groups: tuple[str, ...], until: float) -> None:
+        super().__init__(message)
+        self.groups, self.until = groups, until
+
+
 def channel_key(world: World, room: int) -> str:
     """What a room's allocation is keyed by: its requested channel, or the room itself."""
     index = int(world.rooms["channel"][room])
@@ -175,7 +184,8 @@ class Allocator:
 
     def plan(self, worlds: Iterable[tuple[str, World]]) -> list[Allocation]:
         """The allocations the worlds need that they do not have yet, without making them;
-        AllocationError, with nothing changed, if the range has too few free groups left.
+        AllocationError, with nothing changed, if the range has too few free groups left
+        (QuarantineWait if enough are in quarantine to be free later).
         Every grantable request is honoured before anything is allocated freely, so a free
         allocation never takes a group some world asks for. Groups the worlds are about to
         stop using are still taken: they are released only once the change is durable. Groups
@@ -256,11 +266,15 @@ class Allocator:
         network = self.policy.network
         free = self.policy.capacity - sum(1 for group in taken if self.policy.holds(group))
         if count > free:
-            raise AllocationError(
+            message = (
                 f"the multicast range {network} is full: {count} more groups needed, "
                 f"only {free} of its {self.policy.capacity} left"
                 f"{self._quarantine_note(quarantined)}"
             )
+            if count > free + len(quarantined):
+                raise AllocationError(message)
+            soonest = sorted(quarantined, key=lambda g: (quarantined[g], g))[: count - free]
+            raise QuarantineWait(message, tuple(soonest), quarantined[soonest[-1]])
         groups: list[str] = []
         address = int(network.network_address) + 1
         while len(groups) < count:

@@ -10,6 +10,7 @@ import socket
 import sqlite3
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from aiohttp import web
@@ -20,7 +21,7 @@ from protocol.edit_batch import decode_batch
 from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
 from protocol.sdp import RoomSession, room_sdp
-from scene_server.allocation import AllocationError, Allocator, check_capacity
+from scene_server.allocation import AllocationError, Allocator, QuarantineWait, check_capacity
 from scene_server.config import ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
@@ -95,8 +96,10 @@ class SceneServer:
 
     # -- hosting --
 
-    def host_directory(self) -> None:
-        """Host every world file in the configured directory."""
+    def host_directory(self, wait_out: Callable[[QuarantineWait], None] | None = None) -> None:
+        """Host every world file in the configured directory. If they need groups still in
+        quarantine, `wait_out` waits until they are free (or raises), then the plan is made
+        again; without it, QuarantineWait is raised."""
         loaded: dict[str, HostedWorld] = {}
         for path in world_files(self.config.worlds_dir):
             try:
@@ -114,7 +117,15 @@ class SceneServer:
         check_capacity(self.allocator.policy, worlds, elsewhere)
         for world_id, world in worlds:  # as replayed from the journal, so durable
             self._free_unused(world_id, world)
-        self._keep_allocations(self.allocator.plan(worlds))
+        while True:
+            try:
+                fresh = self.allocator.plan(worlds)
+                break
+            except QuarantineWait as waiting:
+                if wait_out is None:
+                    raise
+                wait_out(waiting)
+        self._keep_allocations(fresh)
         for hosted in loaded.values():
             self.host(hosted)
 

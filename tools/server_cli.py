@@ -18,15 +18,18 @@ those of a world whose file is gone for good, instead of serving (see scene_serv
 from __future__ import annotations
 
 import argparse
+import logging
+import math
 import signal
 import sqlite3
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
 from aiohttp import web
 
-from scene_server.allocation import AllocationError, utc
+from scene_server.allocation import AllocationError, QuarantineWait, utc
 from scene_server.app import create_app
 from scene_server.config import (
     ConfigError,
@@ -44,6 +47,18 @@ from worlds.errors import WorldError
 
 EXIT_OK, EXIT_CONFIG, EXIT_INTERRUPTED = 0, 2, 130
 STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+# A start-up that needs groups in quarantine waits for them, up to this long (the default
+# quarantine is 60 s); a longer wait is refused as a configuration error.
+MAX_QUARANTINE_WAIT_S = 600.0
+PROGRESS_EVERY_S = 10.0
+
+
+class StopRequested(Exception):
+    """A stop signal arrived while the start-up waited."""
+
+    def __init__(self, signo: int) -> None:
+        super().__init__(signal.Signals(signo).name)
+        self.signo = signo
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -124,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = configure(args)
         server = SceneServer(config)
-        server.host_directory()
+        server.host_directory(wait_out_quarantine)
         # Until aiohttp's handlers are in place a stop signal would land in the middle of
         # the event loop's start: hold it, and let it through once they are (_serving).
         signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
@@ -136,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # before serving there is nothing to shut down but the process
         print("cuvr-scene-server: interrupted while loading the worlds", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except StopRequested as stop:
+        server.close()
+        log("stopped", signal=str(stop), during="the wait for groups in quarantine")
+        return EXIT_INTERRUPTED if stop.signo == signal.SIGINT else EXIT_OK
 
     def listening(_banner: str) -> None:  # aiohttp calls this once the socket is bound
         log("listening", host=config.host, port=config.port, worlds=sorted(server.worlds))
@@ -151,6 +170,37 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     log("stopped")
     return EXIT_OK
+
+
+def wait_out_quarantine(waiting: QuarantineWait) -> None:
+    """Wait until the groups a start-up needs are out of quarantine: one line saying which and
+    how long, then one every PROGRESS_EVERY_S seconds. A stop signal ends the wait
+    (StopRequested); a wait over MAX_QUARANTINE_WAIT_S is refused (AllocationError)."""
+    wait = math.ceil(waiting.until - time.time())
+    free_at, groups = utc(waiting.until), ", ".join(waiting.groups)
+    if wait > MAX_QUARANTINE_WAIT_S:
+        raise AllocationError(
+            f"{waiting}; the groups needed ({groups}) are free at {free_at}, in {wait} s, longer "
+            f"than a start waits ({MAX_QUARANTINE_WAIT_S:g} s): start it again then, or give "
+            "a wider --mcast-range or a shorter --mcast-quarantine"
+        )
+    message = (
+        f"the worlds need {len(waiting.groups)} groups in quarantine ({groups}); serving "
+        f"in {wait} s, at {free_at} (SIGTERM or Ctrl-C stops the wait)"
+    )
+    log("waiting for groups in quarantine", logging.WARNING, groups=list(waiting.groups),
+        wait_s=wait, until=free_at, message=message)  # fmt: skip
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        while (left := waiting.until - time.time()) > 0:
+            received = signal.sigtimedwait(STOP_SIGNALS, min(left, PROGRESS_EVERY_S))
+            if received is not None:
+                raise StopRequested(received.si_signo)
+            if (left := waiting.until - time.time()) > 0:
+                log("still waiting for groups in quarantine", left_s=math.ceil(left),
+                    until=free_at)  # fmt: skip
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def state_error(config: ServerConfig, error: sqlite3.Error) -> int:

@@ -99,12 +99,12 @@ def test_a_gone_worlds_groups_are_listed_released_and_reused(gallery_dir, tmp_pa
     assert _listed(again.stdout) == {"gallery": before["gallery"]}
     assert "quarantine: 7 groups" in again.stdout
 
-    # A new world fits the range only with the twin's groups: in quarantine they are not
-    # free yet; without one they are, and it gets them.
+    # A new world fits the range only with the twin's groups: in a quarantine longer than a
+    # start waits they are not free yet; without one they are, and it gets them.
     save_world(gallery_world("other"), worlds / "other.usda")
     flags = ("--worlds", worlds, "--state", state, "--listen", "127.0.0.1:0")
-    waiting = start(*flags, "--mcast-range", RANGE)
-    assert_one_line(waiting, f"{RANGE} is full", "7 more are in quarantine for 60 s")
+    waiting = start(*flags, "--mcast-range", RANGE, "--mcast-quarantine", "3600")
+    assert_one_line(waiting, f"{RANGE} is full", "7 more are in quarantine for 3600 s")
     server = server_process(worlds, "--mcast-range", RANGE, "--mcast-quarantine", "0", state=state)
     server.kill(signal.SIGTERM)
     held = _held(state)

@@ -15,6 +15,7 @@ from scene_server.allocation import (
     AllocationError,
     AllocationPolicy,
     Allocator,
+    QuarantineWait,
     channel_keys,
     utc,
 )
@@ -148,8 +149,10 @@ def test_when_only_quarantined_groups_are_left_the_refusal_says_when_one_is_free
     allocator.release(unused, clock.now)
     clock.now += 10
     apart = _world("a", [Channel("239.255.43.1", 50000)] * 4 + [None])  # room 4 moves away
-    with pytest.raises(AllocationError) as refused:
+    with pytest.raises(QuarantineWait) as refused:
         allocator.plan([("a", apart)])
+    # One group is needed: the soonest free of the four, lowest first among equals.
+    assert (refused.value.groups, refused.value.until) == (("239.255.43.2",), 1_800_000_060.5)
     message = str(refused.value)
     assert "only 0 of its 6 left" in message and "4 more are in quarantine for 60 s" in message
     assert f"free again in 50 s, at {utc(1_800_000_060.5)}" in message
@@ -165,6 +168,29 @@ def test_when_only_quarantined_groups_are_left_the_refusal_says_when_one_is_free
     (fresh,) = again.plan([("a", apart)])
     assert fresh.group == "239.255.43.2"  # the lowest of those freed, as without quarantine
     store.close()
+
+
+def test_a_need_the_quarantine_cannot_meet_is_no_wait():
+    """Waiting helps only if enough groups come out of quarantine: a need beyond the range's
+    free and quarantined groups together is the plain refusal."""
+    policy = AllocationPolicy(ipaddress.IPv4Network("239.255.43.0/29"), quarantine=QUARANTINE)
+    clock = Clock(1000.0)
+    allocator = Allocator(policy, clock=clock)
+    two = _world("a", [None, None])  # three groups with the update group's
+    allocator.allocate_world("a", two)
+    one = _world("a", [Channel(f"239.255.43.{k}", 50000) for k in (4, 4)])
+    allocator.allocate_world("a", one)
+    allocator.release(allocator.unused("a", one))  # groups 2 and 3 freed; 1 and 4 held
+    clock.now += 30
+    needs = {rooms: _world("b", [None] * rooms) for rooms in (1, 3, 4)}
+    with pytest.raises(QuarantineWait) as waiting:  # two free (5, 6), two more waited for
+        allocator.plan([("b", needs[3])])
+    assert waiting.value.groups == ("239.255.43.2", "239.255.43.3")
+    assert waiting.value.until == 1000.0 + QUARANTINE
+    with pytest.raises(AllocationError) as refused:
+        allocator.plan([("b", needs[4])])
+    assert not isinstance(refused.value, QuarantineWait), refused.value
+    assert len(allocator.plan([("b", needs[1])])) == 2
 
 
 def test_a_freed_time_ahead_of_the_clock_counts_as_now(tmp_path):
