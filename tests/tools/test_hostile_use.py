@@ -169,6 +169,21 @@ def test_map_refuses_nonsense_sizes(tmp_path, size):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("spelling", [("--size", "-5x10"), ("--size=-5x10",)])
+def test_a_negative_size_is_refused_by_its_check_however_it_is_spelt(tmp_path, spelling):
+    # argparse takes a lone "-5x10" for an option and says only "expected one argument".
+    at = "--at={},{},0".format(*office_point())
+    result = run("cuvr-world", "render", OFFICE, at, *spelling, "-o", tmp_path / "r.png")
+    assert_one_line(result, "cuvr-world render: ", "--size '-5x10'", "out of range")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("spelling", [("--at", "-50,-50,0"), ("--at=-50,-50,0",)])
+def test_a_point_west_of_the_origin_reaches_the_world_however_it_is_spelt(tmp_path, spelling):
+    result = run("cuvr-world", "render", OFFICE, *spelling, "-o", tmp_path / "r.png")
+    assert_one_line(result, "cuvr-world render: ", "(-50, -50)", "outside every room")
+
+
 def test_map_into_a_folder_that_is_a_file_is_one_line(tmp_path):
     (tmp_path / "plain").write_text("")
     result = run("cuvr-world", "map", OFFICE, tmp_path / "plain" / "m.svg")
