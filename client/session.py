@@ -199,6 +199,12 @@ class Session:
             self._follow_world(now_fn(), force=True)
             if self.assembled and start_room in self.assembled.rooms_present:
                 break
+            if self.compiled is None and self.link.rooms_all_malformed():
+                raise SceneError(
+                    f"{self.address.server}: every room of the world {self.address.world!r} "
+                    f"came malformed ({len(manifest.rooms)} room chunks left out, each logged "
+                    "above); there is nothing to arrive in: check the scene server's world"
+                )
             time.sleep(0.02)
         if self.compiled is None:
             raise RuntimeError(

@@ -70,6 +70,14 @@ class Assembled:
     malformed: tuple[Malformed, ...] = ()  # room and exhibit chunks left out
 
 
+@dataclass(frozen=True)
+class Unassembled:
+    """No world to show: every room chunk held was left out. What was is reported now, not
+    once a sound room arrives (which may be never)."""
+
+    malformed: tuple[Malformed, ...]  # room and exhibit chunks left out
+
+
 def _best_textures(
     manifest: scene.Manifest, chunks: dict[str, bytes], world: World, names_dropped: int = 0
 ) -> tuple[dict[str, np.ndarray], TextureRefusal | None]:
@@ -165,21 +173,26 @@ def full_size(image: np.ndarray, level: int) -> np.ndarray:
     return np.repeat(np.repeat(image, factor, axis=0), factor, axis=1)
 
 
-def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Assembled | None:
+def assemble_partial(
+    manifest: scene.Manifest, chunks: dict[str, bytes]
+) -> Assembled | Unassembled | None:
     """A World from the meta chunk and the room chunks present; absent rooms have no walls.
+    None while the meta chunk or every room chunk is still to come.
 
     A server's chunks are as untrusted as its manifest. A room or exhibit chunk that is
     malformed, or whose indices or numbers are not the world's, is left out (the room stays
-    empty) and listed in `Assembled.malformed`; a malformed meta chunk is a ChunkError."""
+    empty) and listed in `Assembled.malformed`, or in `Unassembled.malformed` when no room
+    chunk held is sound; a malformed meta chunk is a ChunkError."""
     meta = next((c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD), None)
     if meta is None or meta not in chunks:
         return None
     base = _meta_world(chunks[meta])
     room_chunks, exhibit_chunks = _candidates(manifest, chunks)
     rooms, bad_rooms = _screened(room_chunks, chunks, base)
-    if not rooms:
-        return None
     exhibits, bad_exhibits = _screened(exhibit_chunks, chunks, base)
+    malformed = tuple(bad_rooms + bad_exhibits)
+    if not rooms:
+        return Unassembled(malformed) if bad_rooms else None
     world = assemble_world(
         chunks[meta], [chunks[c.chunk] for c, _ in rooms], [chunks[c.chunk] for c, _ in exhibits]
     )
@@ -188,7 +201,6 @@ def assemble_partial(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Asse
     world, dropped = _textures_in_range(world)
     images, refused = _best_textures(manifest, chunks, world, dropped)
     present = frozenset(c.room for c, _ in rooms)
-    malformed = tuple(bad_rooms + bad_exhibits)
     return Assembled(world, manifest.version, images, present, refused, malformed)
 
 

@@ -24,7 +24,13 @@ from urllib.parse import urlsplit
 
 import aiohttp
 
-from client.net.assembly import Assembled, Malformed, TextureRefusal, assemble_partial
+from client.net.assembly import (
+    Assembled,
+    Malformed,
+    TextureRefusal,
+    Unassembled,
+    assemble_partial,
+)
 from protocol import scene
 from protocol.errors import ProtocolError
 from protocol.multicast import join, open_receiver
@@ -132,7 +138,9 @@ class SceneLink:
         self._thread.join(timeout=5)
 
     def assemble(self) -> Assembled | None:
-        """The world from the chunks held now; rooms not yet arrived are left empty."""
+        """The world from the chunks held now; rooms not yet arrived are left empty. None
+        while there is nothing to show, also when every room chunk held is malformed (those
+        are counted and logged as they arrive all the same)."""
         manifest = self.shared.manifest
         if manifest is None:
             return None
@@ -142,12 +150,24 @@ class SceneLink:
             meta = next(c.id for c in manifest.chunks if c.kind == scene.ChunkKind.WORLD)
             self._malformed_once(Malformed(meta, str(error)))
             return None
-        if assembled is not None:
-            for problem in assembled.malformed:
-                self._malformed_once(problem)
-            if assembled.refused is not None:
-                self._report_once(assembled.refused, manifest.version)
+        if assembled is None:
+            return None
+        for problem in assembled.malformed:
+            self._malformed_once(problem)
+        if isinstance(assembled, Unassembled):
+            return None
+        if assembled.refused is not None:
+            self._report_once(assembled.refused, manifest.version)
         return assembled
+
+    def rooms_all_malformed(self) -> bool:
+        """Every room of the manifest in force has its geometry chunk here, and assembly left
+        each one out: the world has nothing to show until an edit replaces them."""
+        manifest = self.shared.manifest
+        if manifest is None or not manifest.rooms:
+            return False
+        refs = [manifest.room_geometry(room) for room in range(len(manifest.rooms))]
+        return all(ref is not None and ref.id in self._malformed_seen for ref in refs)
 
     def _malformed_once(self, problem: Malformed) -> None:
         """Count and log a chunk left out once, not at every rebuild while chunks arrive."""

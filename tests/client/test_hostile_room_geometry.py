@@ -384,7 +384,7 @@ def test_a_fuzzed_meta_chunk_assembles_or_is_one_chunk_error(name: str, draw) ->
     except ChunkError as error:
         assert "\n" not in str(error)
         return
-    if assembled is not None:
+    if isinstance(assembled, Assembled):  # or nothing shows: every room chunk left out
         _exercise(assembled)
 
 
