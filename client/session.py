@@ -663,21 +663,26 @@ def _bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]
 
 
 STANDING_PROBES = 4096  # walls tried for a point inside a room: bounded on a hostile world
-STANDING_OFFSET = 0.01  # metres in front of a wall's middle
+STANDING_OFFSET = 0.01  # metres off a wall's middle, on the side of the room sought
 
 
 def _standing_point(
     compiled: CompiledWorld, room: int, fallback: tuple[float, float]
 ) -> tuple[float, float]:
-    """A point just in front of the middle of one of `room`'s walls (its front room lies on its
-    right), else of any room's; `fallback` when no probe lands in the room it faces."""
-    dx, dy = compiled.x1 - compiled.x0, compiled.y1 - compiled.y0
+    """A point just off the middle of one of `room`'s walls, on `room`'s side (a wall's front
+    room lies on its right, its back room on its left: a room may be only ever the back of
+    its walls), else in front of any room's wall; `fallback` when no probe lands in the room
+    it was meant for."""
+    front, back = compiled.front, compiled.back
+    behind = (back == room) & (front != room)  # room is this wall's back, on its left
+    side = np.where(behind, -STANDING_OFFSET, STANDING_OFFSET)
+    aimed = np.where(behind, room, front)  # the room each probe is meant to land in
     length = np.maximum(compiled.length, 1e-9)
-    px = (compiled.x0 + compiled.x1) / 2 + STANDING_OFFSET * dy / length
-    py = (compiled.y0 + compiled.y1) / 2 - STANDING_OFFSET * dx / length
-    own_first = np.argsort(compiled.front != room, kind="stable")[:STANDING_PROBES]
+    px = (compiled.x0 + compiled.x1) / 2 + side * (compiled.y1 - compiled.y0) / length
+    py = (compiled.y0 + compiled.y1) / 2 - side * (compiled.x1 - compiled.x0) / length
+    own_first = np.argsort(aimed != room, kind="stable")[:STANDING_PROBES]
     for wall in own_first[compiled.length[own_first] > 2 * STANDING_OFFSET]:
         x, y = float(px[wall]), float(py[wall])
-        if compiled.room_at(x, y) == compiled.front[wall]:
+        if compiled.room_at(x, y) == aimed[wall]:
             return x, y
     return fallback

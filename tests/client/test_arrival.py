@@ -1,6 +1,7 @@
 """Arriving in a world a hostile server describes: a manifest with no rooms is one clear line
 and a non-zero exit (the real `cuvr-client --headless` against a loopback server), and a spawn
-outside every room puts the client inside its spawn room instead."""
+outside every room puts the client inside its spawn room instead, also one that is only ever
+the back side of its walls."""
 
 from __future__ import annotations
 
@@ -17,6 +18,9 @@ from tests.client.conftest import REPO, step_sessions, two_rooms
 from tests.client.test_hostile_room_geometry import _served
 from tests.client.test_texture_budget import _scene_server
 from tests.protocol.test_scene import VECTORS
+from worlds.builder import RoomSpec, build_world, spawn
+from worlds.model import World
+from worlds.validate import has_errors, validate
 
 UPDATE = scene.ChannelRef("239.255.254.30", 50010)
 
@@ -47,16 +51,42 @@ def test_connect_refuses_a_world_without_rooms() -> None:
             session.link.close()
 
 
+DAIS = [(4, 2), (8, 2), (8, 6), (4, 6)]
+SIDES = ("upper", "middle", "lower", "xoff", "yoff")
+
+
+def hall_with_a_back_only_dais() -> World:
+    """A hall (0..12 x 0..8) round a raised dais (room 1) whose walls all face the hall: the
+    dais is the back of every wall it has, the front of none."""
+    rooms = [RoomSpec("hall", [(0, 0), (12, 0), (12, 8), (0, 8)], holes=[DAIS]),
+             RoomSpec("dais", DAIS, floor=0.5)]  # fmt: skip
+    world = build_world(rooms, [spawn(2, 2)], name="dais", base_group="239.255.254.0")
+    walls = world.walls.copy()
+    flip = walls["front"] == 1
+    for a, b in (("v0", "v1"), ("front", "back"), *((f"front_{s}", f"back_{s}") for s in SIDES)):
+        walls[a][flip], walls[b][flip] = walls[b][flip], walls[a][flip]
+    return world.with_changes(walls=walls)
+
+
+def test_the_dais_world_is_sound_and_its_dais_only_ever_a_back_side() -> None:
+    world = hall_with_a_back_only_dais()
+    assert not has_errors(validate(world)), validate(world)
+    walls = world.walls
+    assert not (walls["front"] == 1).any() and (walls["back"] == 1).sum() == len(DAIS)
+
+
 @pytest.mark.parametrize(
-    "x, y, room",
+    "world, x, y, room",
     [
-        (500.0, -500.0, 1),  # far outside, naming the east room
-        (10.0, 7.0, 0),  # just north of the shared wall, naming the west room
-        (1e300, 1e300, 0),  # finite but absurd
+        ("two", 500.0, -500.0, 1),  # far outside, naming the east room
+        ("two", 10.0, 7.0, 0),  # just north of the shared wall, naming the west room
+        ("two", 1e300, 1e300, 0),  # finite but absurd
+        ("dais", 500.0, -500.0, 1),  # naming a room that fronts no wall
     ],
 )
-def test_a_spawn_outside_every_room_arrives_inside_its_room(x: float, y: float, room: int):
-    manifest, held, _ = _served(two_rooms("astray", 30))
+def test_a_spawn_outside_every_room_arrives_inside_its_room(world, x: float, y: float, room: int):
+    built = two_rooms("astray", 30) if world == "two" else hall_with_a_back_only_dais()
+    manifest, held, _ = _served(built)
     spawn = scene.SpawnPoint(x, y, 0.0, 0.0, room)
     manifest = scene.Manifest(
         manifest.world, 1, manifest.rooms, (spawn,), manifest.chunks, manifest.server_key,
