@@ -1,11 +1,13 @@
-"""Background differencing kernels: distance images, thresholds, coarse-to-fine, drift.
+"""Background differencing kernels: colour planes, distance images, thresholds, coarse-to-fine,
+drift.
 
-Backgrounds are float32 planes (H, W, C) so a slow running average can update them; frames
-are uint8 planes of the same shape in the same colour space (C = 1 for luma, 3 for YUV).
-Distance images are uint8, saturating at 255, on the same scale as 8-bit luma so one
-threshold (the UI's visibility control) serves every metric. Thresholds are per-pixel uint8
-maps (H, W): a constant map is the paper's single threshold, a varying one a per-pixel
-noise model.
+Colour planes are stored planar, (C, H, W): C = 1 for luma, 3 for YUV. Each plane is read
+contiguously, so LLVM vectorises the kernels without de-interleaving (interleaved (H, W, C)
+ones ran 1.5-2x slower). Backgrounds are float32 planes so a slow running average can update
+them; frames are uint8 planes of the same shape in the same colour space. Distance images
+are uint8, saturating at 255, on the same scale as 8-bit luma so one threshold (the UI's
+visibility control) serves every metric. Thresholds are per-pixel uint8 maps (H, W): a
+constant map is the paper's single threshold, a varying one a per-pixel noise model.
 """
 
 from __future__ import annotations
@@ -21,20 +23,69 @@ NORMALISED_CHROMA_MIN_LUMA = 16.0
 SHADOW_MIN_RATIO = 0.5
 # The codec's square size; the coarse level of multiresolution differencing works on it.
 BLOCK = 8
+# OpenCV's BGR-to-YUV in 14-bit fixed point (BT.601: Y's B, G, R weights, then U's and V's
+# scale of B - Y and R - Y), so ours gives its planes bit for bit.
+_YUV_ONE = 1 << 14
+_Y_FROM_B, _Y_FROM_G, _Y_FROM_R = 1868, 9617, 4899
+_U_FROM_B_MINUS_Y, _V_FROM_R_MINUS_Y = 8061, 14369
 
 
-# The per-pixel kernels index flat views of contiguous planes, stay in float32 with fastmath
-# and select rather than branch, so LLVM vectorises them: (y, x, c) indexing, float64
-# constants or branches made them 3-8x slower.
+@njit(cache=True, nogil=True, fastmath=True)
+def _descaled(fixed: np.float32) -> np.float32:
+    """A 14-bit fixed-point value rounded to the nearest level, as OpenCV descales, and
+    clamped to 0..255. The sums stay whole numbers below 2^24, where float32 is exact, and
+    the scale is a power of two, so this is the integer arithmetic exactly; float32 runs
+    twice as fast as int32 here."""
+    level = np.floor((fixed + np.float32(_YUV_ONE // 2)) * np.float32(1.0 / _YUV_ONE))
+    return min(max(level, np.float32(0.0)), np.float32(255.0))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def yuv_planes(image: np.ndarray) -> np.ndarray:
+    """A contiguous 8-bit BGR image (H, W, 3) as YUV planes (3, H, W) uint8: exactly
+    cv2.COLOR_BGR2YUV's values, in the planar layout the kernels read."""
+    height, width = image.shape[:2]
+    count = height * width
+    bgr = image.reshape(-1)
+    out = np.empty(3 * count, np.uint8)
+    mid = np.float32(128 * _YUV_ONE)
+    for i in range(count):
+        blue, green, red = (
+            np.float32(bgr[3 * i]),
+            np.float32(bgr[3 * i + 1]),
+            np.float32(bgr[3 * i + 2]),
+        )
+        luma = _descaled(
+            blue * np.float32(_Y_FROM_B)
+            + green * np.float32(_Y_FROM_G)
+            + red * np.float32(_Y_FROM_R)
+        )
+        out[i] = np.uint8(luma)
+        out[count + i] = np.uint8(_descaled((blue - luma) * np.float32(_U_FROM_B_MINUS_Y) + mid))
+        out[2 * count + i] = np.uint8(_descaled((red - luma) * np.float32(_V_FROM_R_MINUS_Y) + mid))
+    return out.reshape(3, height, width)
+
+
+# The per-pixel kernels index flat views of contiguous planes (pixel i of plane c at
+# c * count + i), stay in float32 with fastmath and select rather than branch, so LLVM
+# vectorises them: float64 constants or branches made them 3-8x slower.
 @njit(cache=True, nogil=True, fastmath=True)
 def _saturate(value: np.float32) -> np.uint8:
     return np.uint8(min(value + np.float32(0.5), np.float32(255.0)))
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def _yuv(planes: np.ndarray, i: int, count: int) -> tuple[np.float32, np.float32, np.float32]:
+    """Pixel i of flat YUV planes of `count` pixels each, as float32 (Y, U, V)."""
+    return (
+        np.float32(planes[i]), np.float32(planes[count + i]), np.float32(planes[2 * count + i])
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def luma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """|Y - Yb| per pixel; frame (H, W, 1) uint8, background (H, W, 1) float32."""
-    height, width = frame.shape[:2]
+    """|Y - Yb| per pixel; frame (1, H, W) uint8, background (1, H, W) float32."""
+    height, width = frame.shape[1:]
     f, b = frame.reshape(-1), background.reshape(-1)
     out = np.empty(height * width, np.uint8)
     for i in range(height * width):
@@ -43,34 +94,33 @@ def luma_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _uv(f: np.ndarray, b: np.ndarray, i: int) -> np.float32:
+def _uv(f: np.ndarray, b: np.ndarray, i: int, count: int) -> np.float32:
     """max(|dY|, |(dU, dV)|) of pixel i of flat YUV planes."""
-    d_luma = abs(np.float32(f[3 * i]) - b[3 * i])
-    d_u = np.float32(f[3 * i + 1]) - b[3 * i + 1]
-    d_v = np.float32(f[3 * i + 2]) - b[3 * i + 2]
-    return max(d_luma, np.sqrt(d_u * d_u + d_v * d_v))
+    fy, fu, fv = _yuv(f, i, count)
+    by, bu, bv = _yuv(b, i, count)
+    d_u, d_v = fu - bu, fv - bv
+    return max(abs(fy - by), np.sqrt(d_u * d_u + d_v * d_v))
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _centred(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, ...]:
+def _centred(f: np.ndarray, b: np.ndarray, i: int, count: int) -> tuple[np.float32, ...]:
     """Pixel i of flat YUV frame and background planes as (Y, U - 128, V - 128) each: the
     vectors that dimming scales."""
     offset = np.float32(128.0)
-    return (
-        np.float32(f[3 * i]), np.float32(f[3 * i + 1]) - offset, np.float32(f[3 * i + 2]) - offset,
-        b[3 * i], b[3 * i + 1] - offset, b[3 * i + 2] - offset,
-    )  # fmt: skip
+    fy, fu, fv = _yuv(f, i, count)
+    by, bu, bv = _yuv(b, i, count)
+    return fy, fu - offset, fv - offset, by, bu - offset, bv - offset
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _dimming(f: np.ndarray, b: np.ndarray, i: int) -> tuple[np.float32, np.float32]:
+def _dimming(f: np.ndarray, b: np.ndarray, i: int, count: int) -> tuple[np.float32, np.float32]:
     """Pixel i of flat YUV planes (U and V offset by 128) as the background dimmed: the
     factor a that brings the background closest to the frame, and the distance left.
 
     Dimming a colour c by a factor a scales (Y, U - 128, V - 128) by a, so the projection
     of the frame on the background vector gives a, and what remains is a colour change.
     """
-    fy, fu, fv, by, bu, bv = _centred(f, b, i)
+    fy, fu, fv, by, bu, bv = _centred(f, b, i, count)
     a = (fy * by + fu * bu + fv * bv) / max(by * by + bu * bu + bv * bv, np.float32(1.0))
     ey, eu, ev = fy - a * by, fu - a * bu, fv - a * bv
     return a, np.sqrt(ey * ey + eu * eu + ev * ev)
@@ -88,20 +138,21 @@ def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     Chroma alone would miss a grey figure in front of a grey wall, so it adds evidence to
     the luma difference rather than replacing it.
     """
-    height, width = frame.shape[:2]
+    height, width = frame.shape[1:]
+    count = height * width
     f, b = frame.reshape(-1), background.reshape(-1)
-    out = np.empty(height * width, np.uint8)
-    for i in range(height * width):
-        out[i] = _saturate(_uv(f, b, i))
+    out = np.empty(count, np.uint8)
+    for i in range(count):
+        out[i] = _saturate(_uv(f, b, i, count))
     return out.reshape(height, width)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _is_shadow(f: np.ndarray, b: np.ndarray, i: int, tolerance: np.float32) -> bool:
+def _is_shadow(f: np.ndarray, b: np.ndarray, i: int, count: int, tolerance: np.float32) -> bool:
     """Is pixel i the background dimmed by a factor in [SHADOW_MIN_RATIO, 1), to within
     `tolerance` levels of colour distortion? Multiplied out (no division, no root): with
     p = f.b and n = |b|^2 the factor is p / n and the distortion^2 is |f|^2 - p^2 / n."""
-    fy, fu, fv, by, bu, bv = _centred(f, b, i)
+    fy, fu, fv, by, bu, bv = _centred(f, b, i, count)
     p = fy * by + fu * bu + fv * bv
     n = by * by + bu * bu + bv * bv
     distortion_n = (fy * fy + fu * fu + fv * fv) * n - p * p
@@ -120,13 +171,14 @@ def uv_shadowless_distance(
     is still seen where its colour differs by more than the tolerance; where it does not
     (dark grey clothes on grey pavement) it is lost, so the tolerance stays a few levels.
     """
-    height, width = frame.shape[:2]
+    height, width = frame.shape[1:]
+    count = height * width
     f, b = frame.reshape(-1), background.reshape(-1)
-    out = np.empty(height * width, np.uint8)
+    out = np.empty(count, np.uint8)
     limit = np.float32(tolerance)
-    for i in range(height * width):
-        lit = np.float32(~_is_shadow(f, b, i, limit))
-        out[i] = _saturate(_uv(f, b, i) * lit)
+    for i in range(count):
+        lit = np.float32(~_is_shadow(f, b, i, count, limit))
+        out[i] = _saturate(_uv(f, b, i, count) * lit)
     return out.reshape(height, width)
 
 
@@ -139,19 +191,20 @@ def normalised_chroma_distance(frame: np.ndarray, background: np.ndarray) -> np.
     may be shadow: only its normalised chroma counts. Any other pixel counts its luma
     difference too, so grey-on-grey figures and highlights are still seen.
     """
-    height, width = frame.shape[:2]
+    height, width = frame.shape[1:]
+    count = height * width
     f, b = frame.reshape(-1), background.reshape(-1)
-    out = np.empty(height * width, np.uint8)
-    offset, low = np.float32(128.0), np.float32(SHADOW_MIN_RATIO)
+    out = np.empty(count, np.uint8)
+    low = np.float32(SHADOW_MIN_RATIO)
     floor, scale = np.float32(NORMALISED_CHROMA_MIN_LUMA), np.float32(NORMALISED_CHROMA_SCALE)
-    for i in range(height * width):
-        luma, luma_b = np.float32(f[3 * i]), b[3 * i]
+    for i in range(count):
+        luma, u, v, luma_b, u_b, v_b = _centred(f, b, i, count)
         inverse, inverse_b = (
             np.float32(1.0) / max(luma, floor),
             np.float32(1.0) / max(luma_b, floor),
         )
-        d_u = (np.float32(f[3 * i + 1]) - offset) * inverse - (b[3 * i + 1] - offset) * inverse_b
-        d_v = (np.float32(f[3 * i + 2]) - offset) * inverse - (b[3 * i + 2] - offset) * inverse_b
+        d_u = u * inverse - u_b * inverse_b
+        d_v = v * inverse - v_b * inverse_b
         chroma = scale * np.sqrt(d_u * d_u + d_v * d_v)
         shading = low * luma_b <= luma and luma < luma_b
         d_luma = np.float32(0.0) if shading else abs(luma - luma_b)
@@ -166,23 +219,45 @@ def shadow_tolerant_distance(frame: np.ndarray, background: np.ndarray) -> np.nd
     levels, so a shadow counts by its colour change, not by how much darker it is. Unlike
     normalised chroma nothing is divided by luma, so dark pixels' noise is not amplified.
     """
-    height, width = frame.shape[:2]
+    height, width = frame.shape[1:]
+    count = height * width
     f, b = frame.reshape(-1), background.reshape(-1)
-    out = np.empty(height * width, np.uint8)
-    for i in range(height * width):
-        dimming, distortion = _dimming(f, b, i)
-        out[i] = _saturate(distortion if _in_shadow_band(dimming) else _uv(f, b, i))
+    out = np.empty(count, np.uint8)
+    for i in range(count):
+        dimming, distortion = _dimming(f, b, i, count)
+        out[i] = _saturate(distortion if _in_shadow_band(dimming) else _uv(f, b, i, count))
     return out.reshape(height, width)
 
 
+# Multiresolution works on 8 pixels at once as a uint64 word (little-endian: byte i is
+# pixel i of the word), so a block's row is one word; bit-twiddling as the paper's tricks.
+_HIGH_BITS = np.uint64(0x8080808080808080)
+_LOW_SEVEN_BITS = np.uint64(0x7F7F7F7F7F7F7F7F)
+_EVEN_BYTES = np.uint64(0x00FF00FF00FF00FF)
+
+
 @njit(cache=True, nogil=True)
-def _packed_byte(distance: np.ndarray, y: int, b: int, thresholds: np.ndarray) -> int:
-    """Byte b of row y: bit i is distance[y, 8 b + i] > thresholds[y, 8 b + i]."""
-    byte = 0
-    for i in range(8):
-        if distance[y, 8 * b + i] > thresholds[y, 8 * b + i]:
-            byte |= 1 << i
-    return byte
+def _bytes_above(x: np.uint64, y: np.uint64) -> np.uint64:
+    """x > y byte by byte (unsigned), as each byte's high bit: the borrow out of y - x,
+    subtracted per byte (high bits apart) so that no borrow crosses into the next byte."""
+    difference = ((y | _HIGH_BITS) - (x & _LOW_SEVEN_BITS)) ^ ((y ^ ~x) & _HIGH_BITS)
+    return ((~y & x) | (~(y ^ x) & difference)) & _HIGH_BITS
+
+
+@njit(cache=True, nogil=True)
+def _gathered(flags: np.uint64) -> np.uint8:
+    """The 8 bytes' high bits as one byte, byte i's as bit i: the multiply moves each
+    flag to its place in the top byte, where no two products overlap."""
+    lows = (flags >> np.uint64(7)) & np.uint64(0x0101010101010101)
+    return np.uint8((lows * np.uint64(0x0102040810204080)) >> np.uint64(56))
+
+
+@njit(cache=True, nogil=True)
+def _byte_sum(word: np.uint64) -> np.int64:
+    """The sum of a word's 8 bytes: pairs into 16-bit lanes (at most 510 each), then one
+    multiply adds the four lanes into the top one (at most 2,040)."""
+    pairs = (word & _EVEN_BYTES) + ((word >> np.uint64(8)) & _EVEN_BYTES)
+    return np.int64((pairs * np.uint64(0x0001000100010001)) >> np.uint64(48))
 
 
 def threshold_packed(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
@@ -193,16 +268,16 @@ def threshold_packed(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def _coarse_foreground(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Per 8x8 block: is the block's mean distance above its mean threshold?"""
-    rows, cols = distance.shape[0] // BLOCK, distance.shape[1] // BLOCK
+def _coarse_foreground(distances: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Per 8x8 block of word planes (H, W / 8): is the block's mean distance above its
+    mean threshold?"""
+    rows, cols = distances.shape[0] // BLOCK, distances.shape[1]
     coarse = np.zeros((rows, cols), np.bool_)
     for by in range(rows):
         for bx in range(cols):
-            total = 0
+            total = np.int64(0)
             for y in range(by * BLOCK, by * BLOCK + BLOCK):
-                for x in range(bx * BLOCK, bx * BLOCK + BLOCK):
-                    total += np.int32(distance[y, x]) - np.int32(thresholds[y, x])
+                total += _byte_sum(distances[y, bx]) - _byte_sum(thresholds[y, bx])
             coarse[by, bx] = total > 0
     return coarse
 
@@ -214,13 +289,15 @@ def multiresolution_threshold_packed(distance: np.ndarray, thresholds: np.ndarra
     A block is all foreground when it and its 8 neighbours are coarse foreground, all
     background when none of them is, and thresholded pixel by pixel otherwise. Neighbours
     outside the frame count as background, so blocks on the frame's edge are never filled
-    blindly. This drops
-    speckle far from the figure and fills pinholes deep inside it.
-    Height and width must be multiples of 8.
+    blindly. This drops speckle far from the figure and fills pinholes deep inside it.
+    Both images must be C-contiguous, with height and width multiples of 8.
     """
-    coarse = _coarse_foreground(distance, thresholds)
-    rows, cols = coarse.shape
-    out = np.zeros((distance.shape[0], cols), np.uint8)
+    height, cols = distance.shape[0], distance.shape[1] // BLOCK
+    distances = distance.reshape(-1).view(np.uint64).reshape(height, cols)
+    limits = thresholds.reshape(-1).view(np.uint64).reshape(height, cols)
+    coarse = _coarse_foreground(distances, limits)
+    rows = coarse.shape[0]
+    out = np.zeros((height, cols), np.uint8)
     for by in range(rows):
         for bx in range(cols):
             hits = 0
@@ -231,7 +308,7 @@ def multiresolution_threshold_packed(distance: np.ndarray, thresholds: np.ndarra
                 if hits == 9:
                     out[y, bx] = 0xFF
                 elif hits > 0:
-                    out[y, bx] = _packed_byte(distance, y, bx, thresholds)
+                    out[y, bx] = _gathered(_bytes_above(distances[y, bx], limits[y, bx]))
     return out
 
 
@@ -244,37 +321,39 @@ def _drift_weight(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _drift(b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float) -> np.ndarray:
-    """The drift on flat planes of 1 (luma) or 3 (YUV) channels, into a new array."""
-    out = np.empty_like(b)
-    if b.size == m.size:
-        for i in range(m.size):
-            luma = np.float32(f[i])
-            out[i] = b[i] + _drift_weight(m[i], luma, b[i], rate, limit) * (luma - b[i])
-        return out
-    for i in range(m.size):
-        step = _drift_weight(m[i], np.float32(f[3 * i]), b[3 * i], rate, limit)
-        for c in (3 * i, 3 * i + 1, 3 * i + 2):  # a fixed count: LLVM unrolls and vectorises
-            out[c] = b[c] + step * (np.float32(f[c]) - b[c])
-    return out
+def _move(b: np.ndarray, f: np.ndarray, i: int, step: np.float32) -> None:
+    b[i] += step * (np.float32(f[i]) - b[i])
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _drift(b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: float) -> None:
+    """The drift on flat planes of 1 (luma) or 3 (YUV) planes, in place. One statement per
+    plane, not a loop over them, so LLVM vectorises (a loop was 2x slower)."""
+    count = m.size
+    if b.size == count:
+        for i in range(count):
+            _move(b, f, i, _drift_weight(m[i], np.float32(f[i]), b[i], rate, limit))
+        return
+    for i in range(count):
+        step = _drift_weight(m[i], np.float32(f[i]), b[i], rate, limit)
+        _move(b, f, i, step)
+        _move(b, f, count + i, step)
+        _move(b, f, 2 * count + i, step)
 
 
 def drift_background(
     background: np.ndarray, frame: np.ndarray, mask: np.ndarray, rate: float, luma_limit: float
-) -> np.ndarray:
-    """The running average of background pixels: those the mask calls background and
-    whose luma (plane 0) is within luma_limit of the background's. Returns a new array.
+) -> None:
+    """The running average of background pixels, in place: those the mask calls background
+    and whose luma (plane 0) is within luma_limit of the background's.
 
     The luma condition keeps shading-tolerant metrics from learning shadows into the
-    background; slow drift never moves a pixel that far in one frame. A loop per plane
-    count, writing a fresh array, lets LLVM vectorise (in place with a channel loop it was
-    5x slower).
+    background; slow drift never moves a pixel that far in one frame.
     """
-    flat = _drift(
+    _drift(
         background.reshape(-1),
         frame.reshape(-1),
         mask.reshape(-1),
         np.float32(rate),
         np.float32(luma_limit),
     )
-    return flat.reshape(background.shape)

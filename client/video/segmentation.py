@@ -116,7 +116,7 @@ _MEDIAN = {
 class BackgroundModel:
     """A captured empty scene in one metric's planes, and the noise measured on it.
 
-    planes: (H, W, C) float32, the per-pixel median of the views.
+    planes: (C, H, W) float32, the per-pixel median of the views.
     spread: (H, W) float32, each pixel's robust sigma of the metric's distance from the
     views to that median (1.4826 x the median distance); None from a single view.
     """
@@ -131,18 +131,19 @@ class BackgroundModel:
 
 
 def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
-    """A BGR (or, for luma, grey) uint8 frame as the planes the metric compares."""
+    """A BGR (or, for luma, grey) uint8 frame (H, W[, 3]) as the planes (C, H, W) the
+    metric compares."""
     if image.dtype != np.uint8:
         raise SegmentationError(f"frames must be uint8, got {image.dtype}")
     if image.ndim == 2:
         if metric is not ColourMetric.LUMA:
             raise SegmentationError(f"the {metric.value} metric needs colour frames, got grey")
-        return np.ascontiguousarray(image)[:, :, None]
+        return np.ascontiguousarray(image)[None]
     if image.ndim != 3 or image.shape[2] != 3:
         raise SegmentationError(f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}")
     if metric is ColourMetric.LUMA:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None]
-    return cv2.cvtColor(image, cv2.COLOR_BGR2YUV)
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[None]
+    return difference.yuv_planes(np.ascontiguousarray(image))
 
 
 def grouped_median(values: np.ndarray) -> np.ndarray:
@@ -183,7 +184,7 @@ class Segmenter:
 
     @property
     def background(self) -> np.ndarray | None:
-        """The current background planes (H, W, C) float32, drift included."""
+        """The current background planes (C, H, W) float32, drift included."""
         return self._background
 
     @property
@@ -206,7 +207,7 @@ class Segmenter:
 
     def use_background(self, model: BackgroundModel) -> None:
         """Adopt a captured model (built for this metric); drops drift."""
-        height, width = model.planes.shape[:2]
+        height, width = model.planes.shape[1:]
         word = 16 if self.config.median is MedianFilter.EXACT_16 else 8
         if width % word or (self.config.multiresolution and height % difference.BLOCK):
             raise SegmentationError(
@@ -222,7 +223,7 @@ class Segmenter:
         self._thresholds = self._threshold_map(model)
 
     def _threshold_map(self, model: BackgroundModel) -> np.ndarray:
-        thresholds = np.full(model.planes.shape[:2], self.config.threshold, np.uint8)
+        thresholds = np.full(model.planes.shape[1:], self.config.threshold, np.uint8)
         if self.config.per_pixel_noise and model.spread is not None:
             own = np.clip(np.ceil(self.config.noise_k * model.spread), 0, 255).astype(np.uint8)
             np.maximum(thresholds, own, out=thresholds)
@@ -234,9 +235,10 @@ class Segmenter:
             raise SegmentationError("no background yet: capture the empty scene first")
         planes = colour_planes(image, self.config.metric)
         if planes.shape != self._background.shape:
+            (height, width), (height_b, width_b) = image.shape[:2], self._background.shape[1:]
             raise SegmentationError(
-                f"frame shape {planes.shape} differs from the background's "
-                f"{self._background.shape}; recapture the background after resizing"
+                f"frame size {width}x{height} differs from the background's {width_b}x{height_b};"
+                " recapture the background after resizing"
             )
         if self.config.shadow_tolerance > 0:
             distance = difference.uv_shadowless_distance(
@@ -252,7 +254,7 @@ class Segmenter:
             packed = _MEDIAN[self.config.median](packed)
         mask = median.unpack_mask(packed)
         if self.config.drift_rate > 0:
-            self._background = difference.drift_background(
+            difference.drift_background(
                 self._background, planes, mask, self.config.drift_rate, self.config.threshold
             )
         return mask

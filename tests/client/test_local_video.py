@@ -30,7 +30,7 @@ def test_capture_takes_the_configured_number_of_frames_and_their_median() -> Non
     assert video.segmented and video.mask is not None and payloads
     luma = [cv2.cvtColor(scene.frame(i).bgr, cv2.COLOR_BGR2GRAY) for i in range(views)]
     expected = np.median(np.stack(luma), axis=0).astype(np.float32)
-    assert np.array_equal(video.segmenter.background[..., 0], expected)
+    assert np.array_equal(video.segmenter.background[0], expected)
     # The threshold came from those same frames' noise, by the config's rule.
     sigma = background_model([scene.frame(i).bgr for i in range(views)], ColourMetric.LUMA)
     assert video.segmenter.config.threshold == SegmenterConfig().threshold_for(sigma.scene_sigma)
@@ -42,7 +42,7 @@ def test_one_view_capture_is_the_next_frame() -> None:
     video.capture_background()
     video.next_payloads()
     luma = cv2.cvtColor(scene.frame(0).bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    assert np.array_equal(video.segmenter.background[..., 0], luma)
+    assert np.array_equal(video.segmenter.background[0], luma)
     assert not video.mask.any()  # the frame it captured is its own background
     assert video.segmenter.config.threshold == SegmenterConfig().threshold
 

@@ -248,10 +248,10 @@ def test_drift_follows_a_slowly_brightening_background_and_capture_clears_it() -
             segmenter.segment(frame)
     assert drifting.segment(frames[-1]).mean() < 0.01
     assert frozen.segment(frames[-1]).mean() > 0.99
-    lag = np.abs(drifting.background[..., 0] - scene_luma(frames[-1]))
+    lag = np.abs(drifting.background[0] - scene_luma(frames[-1]))
     assert lag.max() <= 0.2 * 0.95 / 0.05 + 1.5
     drifting.capture_background(frames[0])
-    assert np.array_equal(drifting.background[..., 0], scene_luma(frames[0]))
+    assert np.array_equal(drifting.background[0], scene_luma(frames[0]))
 
 
 def scene_luma(bgr: np.ndarray) -> np.ndarray:
@@ -267,7 +267,7 @@ def test_drift_leaves_background_under_the_figure_alone() -> None:
     segmenter.capture_background(background)
     for _ in range(10):
         segmenter.segment(frame)
-    assert np.all(segmenter.background[4:12, 4:12, 0] == 100)
+    assert np.all(segmenter.background[0, 4:12, 4:12] == 100)
 
 
 def test_drift_does_not_learn_shadows_the_metric_tolerates() -> None:
@@ -283,11 +283,12 @@ def test_drift_does_not_learn_shadows_the_metric_tolerates() -> None:
     for _ in range(10):
         assert not segmenter.segment(shadowed).any()
     luma = cv2.cvtColor(background, cv2.COLOR_BGR2YUV)[..., 0]
-    assert np.array_equal(segmenter.background[..., 0], luma.astype(np.float32))
+    assert np.array_equal(segmenter.background[0], luma.astype(np.float32))
 
 
 def yuv(bgr: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV)
+    """OpenCV's YUV, as the kernels' planes (3, H, W)."""
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV).transpose(2, 0, 1))
 
 
 colours = st.tuples(st.integers(40, 255), st.integers(40, 255), st.integers(40, 255))
@@ -325,11 +326,11 @@ def shadow_reference(frame: np.ndarray, background: np.ndarray, tolerance: float
     """The shadow test in float64, by its definition: the dimming factor a = f.b / |b|^2
     of (Y, U - 128, V - 128), then the distance |f - a b| left. Returns (is shadow, how
     close the pixel lies to a boundary of the test, in the test's own units)."""
-    offset = np.array([0.0, 128.0, 128.0])
+    offset = np.array([0.0, 128.0, 128.0])[:, None, None]
     f = frame.astype(np.float64) - offset
     b = background.astype(np.float64) - offset
-    a = np.sum(f * b, axis=-1) / np.maximum(np.sum(b * b, axis=-1), 1e-9)
-    distortion = np.linalg.norm(f - a[..., None] * b, axis=-1)
+    a = np.sum(f * b, axis=0) / np.maximum(np.sum(b * b, axis=0), 1e-9)
+    distortion = np.linalg.norm(f - a * b, axis=0)
     shadow = (a >= 0.5) & (a < 1.0) & (distortion <= tolerance)
     margin = np.minimum.reduce(
         [abs(a - 0.5) * 100, abs(a - 1.0) * 100, abs(distortion - tolerance)]
@@ -409,7 +410,7 @@ def test_many_views_give_their_median_and_a_threshold_from_their_noise() -> None
     segmenter.capture_background_views(empty_views(scene, count))
     sigma = difference_sigma(noise) / math.sqrt(2)  # one image's luma noise, rounding included
     # The median of n normal draws has standard error sqrt(pi / 2) sigma / sqrt(n).
-    error = segmenter.background[..., 0] - scene_luma(scene.clean_frame(-1))
+    error = segmenter.background[0] - scene_luma(scene.clean_frame(-1))
     assert np.sqrt(np.mean(error**2)) <= 1.2 * math.sqrt(math.pi / 2 / count) * sigma
     # The threshold is k times the views' own spread about that median.
     assert abs(segmenter.config.threshold - 3 * sigma) <= 0.1 * 3 * sigma + 1
