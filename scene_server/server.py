@@ -143,8 +143,7 @@ class SceneServer:
             directory = self.config.worlds_dir
             if world_id in self.worlds or any(directory.glob(f"{world_id}.*")):
                 raise EditRejected(409, f"world {world_id!r} exists; edit it or pick another id")
-            if self.store.last_seq(world_id):
-                raise EditRejected(409, f"world id {world_id!r} has a journal; pick another id")
+            self._refuse_leftovers(world_id)
             with tempfile.TemporaryDirectory(prefix="cuvr-upload-") as folder:
                 try:
                     staged = await stage_in_child(data, Path(folder), world_id)
@@ -164,6 +163,23 @@ class SceneServer:
             self._free_unused(hosted.id, world)  # an earlier world's of this id, file gone
         log("world uploaded", world=world_id, path=str(hosted.source), bytes=len(data))
         return hosted
+
+    def _refuse_leftovers(self, world_id: str) -> None:
+        """EditRejected (409) if an earlier world of this id left its journal or a snapshot,
+        which a new world would be loaded from: they are the operator's to archive."""
+        edits, snapshot = self.store.last_seq(world_id), self.store.snapshot(world_id)
+        if not edits and snapshot is None:
+            return
+        left = [f"its edit journal (to version {edits}) in {self.store.path}"] if edits else []
+        if snapshot is not None:
+            left.append(f"its snapshot {snapshot[1]}")
+        raise EditRejected(
+            409,
+            f"world id {world_id!r} was used by a world now gone, which left {' and '.join(left)}; "
+            "pick another id, or the operator stops the server and runs 'cuvr-scene-server "
+            f"--release-groups {world_id}' (with its --config, or --worlds and --state), which "
+            "archives them",
+        )
 
     def _plan_or_refuse(self, world_id: str, world: World, undone: str) -> list[Allocation]:
         """The allocations `world` would need as `world_id`, or EditRejected (409) if the range

@@ -144,23 +144,56 @@ class StateStore:
         """Delete exactly these rows (a row since replaced stays), all or none, and note each
         group no row holds any more as freed `at` (now by default), in the same transaction:
         a crash never leaves a group deleted but not known to be freed."""
-        at = time.time() if at is None else at
         with self._transaction():
-            for a in allocations:
-                deleted = self._db.execute(
-                    "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
-                    (a.world, a.key, a.group, a.port),
-                ).rowcount
-                if deleted:
-                    self._db.execute(
-                        "INSERT OR REPLACE INTO freed (grp, at) SELECT ?, ? "
-                        "WHERE NOT EXISTS (SELECT 1 FROM allocations WHERE grp=?)",
-                        (a.group, at, a.group),
-                    )
+            self._free(allocations, time.time() if at is None else at)
+
+    def _free(self, allocations: Sequence[Allocation], at: float) -> None:
+        for a in allocations:
+            deleted = self._db.execute(
+                "DELETE FROM allocations WHERE world=? AND key=? AND grp=? AND port=?",
+                (a.world, a.key, a.group, a.port),
+            ).rowcount
+            if deleted:
+                self._db.execute(
+                    "INSERT OR REPLACE INTO freed (grp, at) SELECT ?, ? "
+                    "WHERE NOT EXISTS (SELECT 1 FROM allocations WHERE grp=?)",
+                    (a.group, at, a.group),
+                )
 
     def freed(self) -> dict[str, float]:
         """The groups freed and not allocated since, with when they were freed (Unix time)."""
         return {str(g): float(at) for g, at in self._db.execute("SELECT grp, at FROM freed")}
+
+    # -- a world gone for good --
+
+    def copy_world(self, world: str, archive: Path) -> int:
+        """Copy `world`'s journal, snapshot row and allocations into `archive`, a new state
+        file of their own, committed before returning; returns how many edits it holds."""
+        if archive.exists():
+            raise FileExistsError(f"{archive} exists already")
+        copy = sqlite3.connect(archive, isolation_level=None)
+        try:
+            copy.execute("PRAGMA synchronous=FULL")
+            copy.executescript(SCHEMA)
+            copy.execute("BEGIN IMMEDIATE")
+            for table in ("edits", "snapshots", "allocations"):
+                rows = self._db.execute(f"SELECT * FROM {table} WHERE world=?", (world,))
+                for row in rows:
+                    marks = ",".join("?" * len(row))
+                    copy.execute(f"INSERT INTO {table} VALUES ({marks})", row)
+            copy.execute("COMMIT")
+            (count,) = copy.execute("SELECT COUNT(*) FROM edits").fetchone()
+        finally:
+            copy.close()
+        return int(count)
+
+    def forget_world(self, world: str, allocations: Sequence[Allocation], at: float) -> None:
+        """Free `allocations` (as `free_allocations`) and delete `world`'s journal and
+        snapshot row, all or none: its id is then as good as never used."""
+        with self._transaction():
+            self._free(allocations, at)
+            self._db.execute("DELETE FROM edits WHERE world=?", (world,))
+            self._db.execute("DELETE FROM snapshots WHERE world=?", (world,))
 
     # -- snapshots --
 

@@ -12,7 +12,8 @@ down gracefully: streams are closed, running snapshots finish, the database is c
     cuvr-scene-server --config server.toml --release-groups WORLD
 
 list the multicast groups the state file holds per world (and those in quarantine), or release
-those of a world whose file is gone for good, instead of serving (see scene_server.groups).
+those of a world whose file is gone for good (archiving its journal and snapshots), instead
+of serving (see scene_server.groups).
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     operator.add_argument(
         "--release-groups",
         metavar="WORLD",
-        help="release the groups of WORLD, whose file is gone, and exit",
+        help="release the groups of WORLD, whose file is gone, archive its journal, and exit",
     )
     return parser
 
@@ -228,10 +229,15 @@ def groups_command(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     except sqlite3.Error as error:
         return state_error(config, error)
-    for allocation in released:
+    world = args.release_groups
+    for allocation in released.allocations:
         print(f"released {allocation.group}:{allocation.port} {allocation.key}")
-    print(f"released {len(released)} groups of world {args.release_groups!r}; they are in "
+    print(f"released {len(released.allocations)} groups of world {world!r}; they are in "
           f"quarantine for {config.mcast_quarantine:g} s")  # fmt: skip
+    if released.archive is not None:
+        files = len(released.snapshots)
+        print(f"archived its journal ({released.edits} edits) and {files} snapshot files "
+              f"into {released.archive}; a new world may use the id {world!r}")  # fmt: skip
     return EXIT_OK
 
 

@@ -4,17 +4,23 @@ a served world's refused in one line, and a running server or a locked file neve
 
 from __future__ import annotations
 
+import re
 import signal
 import sqlite3
 import subprocess
+import sys
 from pathlib import Path
 
 import aiohttp
 
+from protocol import scene
+from scene_server.library import single_usdc
 from scene_server.store import StateStore
 from tests.scene_server.conftest import closets, gallery_world
 from tests.scene_server.test_hostile_start import assert_one_line, start
-from tests.scene_server.test_server_process import _post, run
+from tests.scene_server.test_server_operations import OWNER, _put
+from tests.scene_server.test_server_process import _post, manifest_and_journal, run
+from tools.demo import free_port
 from worlds.usd_store import save_world
 
 RANGE = "239.255.253.0/28"  # 14 groups: the gallery's seven and a twin's; this file's only
@@ -147,3 +153,85 @@ def test_a_release_beside_a_running_server_or_a_lock_corrupts_nothing(
     assert check.execute("PRAGMA integrity_check").fetchone() == ("ok",)
     check.close()
     assert _held(state) == {"gallery": before["gallery"]}
+
+
+def _rows(state: Path, world: str) -> dict[str, list[tuple]]:
+    db = sqlite3.connect(state)
+    try:
+        return {
+            table: db.execute(f"SELECT * FROM {table} WHERE world=?", (world,)).fetchall()
+            for table in ("edits", "snapshots", "allocations")
+        }
+    finally:
+        db.close()
+
+
+def test_a_released_worlds_journal_is_archived_and_its_id_can_be_uploaded_again(
+    gallery_dir, tmp_path, server_process
+):
+    state, port = tmp_path / "state.sqlite", free_port()
+    config = tmp_path / "server.toml"
+    config.write_text(
+        f'worlds_dir = "{gallery_dir}"\nstate_path = "{state}"\nlisten = "127.0.0.1:{port}"\n'
+        f'network = "{RANGE}"\nmcast_quarantine = 0.0\ncompact_every = 2\n'
+        f'tokens = [{{ token = "{OWNER}", role = "owner" }}]\n'
+    )
+    serve = [sys.executable, "-m", "tools.server_cli", "--config", str(config)]
+    save_world(gallery_world("twin"), gallery_dir / "twin.usda")
+    server = server_process.command(serve, port)
+
+    async def edit_twin():
+        async with aiohttp.ClientSession() as session:
+            for k in range(3):  # a snapshot after the second
+                ops = [scene.SetHeights(0, 0.0, 3.0 + k / 10)]
+                assert (await _post(session, server.url, "twin", ops, token=OWNER))[0] == 200
+
+    run(edit_twin())
+    server.kill(signal.SIGTERM)
+    for part in gallery_dir.glob("twin.*"):
+        part.unlink()
+    history = _rows(state, "twin")
+    snapshots = sorted((tmp_path / "state-snapshots").glob("twin-*"))
+    assert len(history["edits"]) == 3 and len(history["snapshots"]) == 1 and snapshots
+    contents = {path.name: path.read_bytes() for path in snapshots}
+    upload = single_usdc(gallery_world("twin").with_changes(name="a new twin"))
+
+    async def put_twin(url: str):
+        async with aiohttp.ClientSession() as session:
+            return await _put(session, url, "twin", upload)
+
+    # Refused while the old world's journal is there, naming it and the command to run.
+    server = server_process.command(serve, port)
+    status, body = run(put_twin(server.url))
+    server.kill(signal.SIGTERM)
+    assert status == 409, body
+    for words in ("to version 3", str(state), "twin-2.usdc", "--release-groups twin"):
+        assert words in body["error"], body
+    assert _rows(state, "twin") == history
+
+    # An archive that cannot be written (here a file where its folder goes) changes nothing.
+    (tmp_path / "state-archive").write_text("in the way")
+    blocked = start("--config", config, "--release-groups", "twin")
+    assert_one_line(blocked, "could not archive world 'twin'", "nothing was released or deleted")
+    assert _rows(state, "twin") == history and all(path.exists() for path in snapshots)
+    (tmp_path / "state-archive").unlink()
+
+    released = start("--config", config, "--release-groups", "twin")
+    assert released.returncode == 0, released.stderr
+    (named,) = re.findall(r"archived its journal \(3 edits\) and 2 snapshot files into (\S+);",
+                          released.stdout)  # fmt: skip
+    archive = Path(named)
+    assert archive.parent == tmp_path / "state-archive" and archive.name.startswith("twin-")
+    assert _rows(archive / "journal.sqlite", "twin") == history  # every row, byte for byte
+    assert {p.name: p.read_bytes() for p in archive.glob("twin-*")} == contents
+    assert not any(path.exists() for path in snapshots)
+    assert _rows(state, "twin") == {"edits": [], "snapshots": [], "allocations": []}
+
+    server = server_process.command(serve, port)
+    status, created = run(put_twin(server.url))
+    assert status == 201 and created["world"] == "twin" and created["version"] == 0, created
+    manifest, journal = manifest_and_journal(server.url, "twin")
+    server.kill(signal.SIGTERM)
+    assert journal == [] and manifest.version == 0
+    again = start("--config", config, "--release-groups", "twin")
+    assert_one_line(again, "'twin' is served")
