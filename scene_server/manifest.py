@@ -11,29 +11,45 @@ from __future__ import annotations
 
 import asyncio
 import gzip
+from dataclasses import dataclass
 
 import numpy as np
 
 from protocol import scene
 from scene_server.allocation import Allocator
-from scene_server.hosting import HostedWorld
+from scene_server.hosting import HostedWorld, WorldState
 from worlds.chunks import Chunk
-from worlds.model import NO_INDEX, ThingKind, WallFlag, World
+from worlds.model import NO_INDEX, Channel, ThingKind, WallFlag, World
 
 
-def manifest(hosted: HostedWorld, allocator: Allocator, server_key: str) -> scene.Manifest:
-    state = hosted.state
+@dataclass(frozen=True)
+class ChannelsInForce:
+    """The allocations one version of a world has, by room, and its update group's: read from
+    the allocator on the event loop, which changes it, so the manifest can be built off it."""
+
+    rooms: tuple[Channel, ...]
+    update: Channel
+
+
+def channels_in_force(world_id: str, world: World, allocator: Allocator) -> ChannelsInForce:
+    rooms = tuple(allocator.room_channel(world_id, world, r) for r in range(len(world.rooms)))
+    return ChannelsInForce(rooms, allocator.update_channel(world_id))
+
+
+def manifest(
+    world_id: str, state: WorldState, channels: ChannelsInForce, server_key: str
+) -> scene.Manifest:
+    """The manifest of `state`: a pure function of its arguments, so any thread may build it."""
     world, packed = state.world, state.packed
-    update = allocator.update_channel(hosted.id)
     index = {chunk_id: i for i, chunk_id in enumerate(packed.chunks)}
     return scene.Manifest(
-        world=hosted.id,
+        world=world_id,
         version=state.version,
-        rooms=tuple(_room(hosted, allocator, room, index) for room in range(len(world.rooms))),
-        spawns=_spawns(hosted),
+        rooms=tuple(_room(state, channels.rooms[r], r, index) for r in range(len(world.rooms))),
+        spawns=_spawns(state),
         chunks=tuple(chunk_ref(world, c) for c in packed.chunks.values()),
         server_key=server_key,
-        update_group=scene.ChannelRef(update.group, update.port),
+        update_group=scene.ChannelRef(channels.update.group, channels.update.port),
         links=federation_links(world),
         textures=tuple(
             scene.TextureEntry(texture.name, tuple(index[c] for c in levels))
@@ -46,19 +62,26 @@ async def encoded_manifest(
     hosted: HostedWorld, allocator: Allocator, server_key: str, coding: str
 ) -> bytes:
     """The manifest's bytes in `coding` ("identity" or "gzip"), made once per version: a
-    thousand clients joining must not each cost the server a big world's encode and gzip.
+    thousand clients joining must not each cost the server a big world's build, encode and
+    gzip.
 
-    The message is built here, on the event loop, because it reads the allocator and the
-    world state that the loop changes; encoding and gzip (28 ms for MAP12) run in a
-    thread, shared by every request that comes meanwhile and shielded from their going away.
+    Only the channels in force are read here, on the event loop, because the loop changes
+    the allocator; building the message (35 ms for MAP12), encoding and gzip run in a thread,
+    shared by every request that comes meanwhile and shielded from their going away.
     """
-    cache = hosted.state.manifests
+    state = hosted.state
+    cache = state.manifests
     if "identity" not in cache:
-        message = manifest(hosted, allocator, server_key)
-        cache["identity"] = asyncio.ensure_future(asyncio.to_thread(scene.encode_manifest, message))
+        channels = channels_in_force(hosted.id, state.world, allocator)
+        build = asyncio.to_thread(_encoded, hosted.id, state, channels, server_key)
+        cache["identity"] = asyncio.ensure_future(build)
     if coding == "gzip" and "gzip" not in cache:
         cache["gzip"] = asyncio.ensure_future(_gzipped(cache["identity"]))
     return await asyncio.shield(cache[coding])
+
+
+def _encoded(world_id: str, state: WorldState, channels: ChannelsInForce, key: str) -> bytes:
+    return scene.encode_manifest(manifest(world_id, state, channels, key))
 
 
 async def _gzipped(identity: asyncio.Future[bytes]) -> bytes:
@@ -77,13 +100,9 @@ def chunk_ref(world: World, chunk: Chunk) -> scene.ChunkRef:
     return scene.ChunkRef(chunk.id, chunk.size, kind, name, max(chunk.level, 0))
 
 
-def _room(
-    hosted: HostedWorld, allocator: Allocator, room: int, index: dict[str, int]
-) -> scene.RoomEntry:
-    state = hosted.state
+def _room(state: WorldState, channel: Channel, room: int, index: dict[str, int]) -> scene.RoomEntry:
     world, compiled, packed = state.world, state.compiled, state.packed
     neighbours, _ = compiled.neighbours(room)
-    channel = allocator.room_channel(hosted.id, world, room)
     chunks = dict.fromkeys(index[c] for c in (packed.rooms[room], *packed.exhibits[room]))
     bounds = compiled.room_bounds[room]
     bbox = tuple(float(v) for v in bounds) if np.isfinite(bounds).all() else (0.0,) * 4
@@ -97,8 +116,8 @@ def _room(
     )
 
 
-def _spawns(hosted: HostedWorld) -> tuple[scene.SpawnPoint, ...]:
-    world, compiled = hosted.state.world, hosted.state.compiled
+def _spawns(state: WorldState) -> tuple[scene.SpawnPoint, ...]:
+    world, compiled = state.world, state.compiled
     spawns = []
     for thing in world.things[world.things["kind"] == ThingKind.SPAWN]:
         x, y = float(thing["x"]), float(thing["y"])
