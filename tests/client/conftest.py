@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -22,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from client.session import Session
+from tests.processes import Client, stop
 from tools.demo import free_port, wait_for_server
 from worlds.builder import RoomSpec, WallOverride, build_world, cylinder, spawn
 from worlds.model import WallFlag, World
@@ -80,16 +79,6 @@ def step_sessions(
     return False
 
 
-def stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     worlds = {name: two_rooms(name, block) for block, name in enumerate(WORLDS)}
@@ -140,22 +129,6 @@ def linked(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, S
         stop(far_server.process)
 
 
-@dataclass
-class Client:
-    process: subprocess.Popen
-    events: Path
-    log: Path
-
-    def finish(self, timeout: float = 60) -> str:
-        self.process.wait(timeout=timeout)
-        output = self.log.read_text()
-        assert self.process.returncode == 0, output[-2000:]
-        return output
-
-    def read_events(self) -> list[dict]:
-        return [json.loads(line) for line in self.events.read_text().splitlines()]
-
-
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator:
     """Start `cuvr-client --headless` with a script; stopped at the end of the test."""
@@ -173,7 +146,7 @@ def client(tmp_path: Path) -> Iterator:
             process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
                                        start_new_session=True)  # fmt: skip
         started.append(process)
-        return Client(process, events, log)
+        return Client(name, process, events, log)
 
     yield start
     for process in started:

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tests.processes import Client, stop
 from worlds.builder import RoomSpec, build_world, spawn
 from worlds.model import World
 from worlds.usd_store import save_world
@@ -42,43 +42,6 @@ def row_world() -> World:
     ]  # fmt: skip
     things = [spawn(2, 3, 0.0), spawn(12, 3, 0.0), spawn(25, 3, 0.0), spawn(35, 3, 3.14159)]
     return build_world(rooms, things, name=WORLD)
-
-
-def stop(process: subprocess.Popen, sig: int = signal.SIGTERM) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, sig)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-
-
-@dataclass
-class Client:
-    name: str
-    process: subprocess.Popen
-    events: Path
-    log: Path
-
-    def finish(self, timeout: float = 90) -> str:
-        self.process.wait(timeout=timeout)
-        output = self.log.read_text()
-        assert self.process.returncode == 0, f"{self.name}: {output[-2000:]}"
-        return output
-
-    def read_events(self) -> list[dict]:
-        if not self.events.exists():
-            return []
-        lines = self.events.read_text().splitlines()
-        return [json.loads(line) for line in lines if line.endswith("}")]
-
-    def kinds(self, kind: str) -> list[dict]:
-        return [e for e in self.read_events() if e["kind"] == kind]
-
-    def last_stats(self) -> dict:
-        stats = self.kinds("stats")
-        return stats[-1]["stats"] if stats else {}
 
 
 @dataclass
