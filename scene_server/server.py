@@ -272,10 +272,20 @@ class SceneServer:
         task.add_done_callback(self._compactions.discard)
 
     async def _compact(self, hosted: HostedWorld, state: WorldState) -> None:
-        """Write a USD snapshot; later restarts load it and replay only the edits after it."""
+        """Write a USD snapshot; later restarts load it and replay only the edits after it.
+        A snapshot that fails loses nothing (the journal holds every edit): it is logged, and
+        the next one, `compact_every` edits on, tries again."""
         directory = self.config.snapshot_dir
-        path = await asyncio.to_thread(save_snapshot, state.world, directory, hosted.id)
-        self.store.save_snapshot(hosted.id, state.version, path)
+        try:
+            path = await asyncio.to_thread(save_snapshot, state.world, directory, hosted.id)
+            self.store.save_snapshot(hosted.id, state.version, path)
+        except (OSError, WorldError, sqlite3.Error) as error:
+            log("snapshot failed", logging.ERROR, world=hosted.id, version=state.version,
+                folder=str(directory), error=str(error),
+                action="nothing is lost: the journal holds every edit, and the next snapshot "
+                "is tried after compact_every more; until then restarts replay more of the "
+                "journal. Free space, or make the folder writable")  # fmt: skip
+            return
         log("snapshot written", world=hosted.id, version=state.version, path=str(path))
 
     async def drain(self) -> None:
