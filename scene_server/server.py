@@ -155,10 +155,12 @@ class SceneServer:
                 # From the plan to its commit nothing awaits, so no edit takes its groups.
                 world = hosted.state.world
                 fresh = self._plan_or_refuse(hosted.id, world, f"{world_id!r} not added")
+                # Saved before the file moves in: a failed save leaves no file to refuse a
+                # retry as "exists", and a failed move leaves allocations a retry reuses.
+                self._keep_allocations(fresh)
                 for part in staged.parent.iterdir():
                     shutil.move(part, directory / part.name)
             hosted.source = directory / staged.name
-            self._keep_allocations(fresh)
             self.host(hosted)
             self._free_unused(hosted.id, world)  # an earlier world's of this id, file gone
         log("world uploaded", world=world_id, path=str(hosted.source), bytes=len(data))

@@ -21,9 +21,11 @@ from protocol import scene
 from protocol.edit_batch import decode_batch, encode_batch
 from scene_server.allocation import UPDATES_KEY, channel_key, channel_keys
 from scene_server.edits import apply_operations
+from scene_server.library import single_usdc
 from scene_server.server import SIGNING_KEY_SETTING
 from scene_server.store import Allocation, JournalEntry, StateStore
-from tests.scene_server.conftest import ServerProcess, closets
+from tests.scene_server.conftest import ServerProcess, closets, gallery_world
+from tests.scene_server.test_server_operations import OWNER, _put
 from tests.scene_server.test_server_process import (
     _manifest,
     _mcast_range,
@@ -318,3 +320,33 @@ def test_an_edit_whose_new_group_cannot_be_saved_is_not_journaled(
     server.kill(signal.SIGTERM)
     assert journal == [tuple(moved)]
     assert_allocated_exactly(_rows(state, "gallery"), manifest)
+
+
+def test_an_upload_whose_groups_cannot_be_saved_leaves_nothing_to_refuse_a_retry(
+    gallery_dir, server_process, tmp_path
+):
+    """The uploaded world's allocations are saved before its file moves into the worlds
+    directory: a failed save is a 500 with no file left behind, so the retry is accepted
+    (not refused as 'exists' for a world that was never hosted)."""
+    state = tmp_path / "state.sqlite"
+    server = server_process(gallery_dir, *_mcast_range(), "--token", f"{OWNER}:owner", state=state)
+    db = sqlite3.connect(state, isolation_level=None)
+    db.execute(
+        "CREATE TRIGGER disk_full BEFORE INSERT ON allocations "
+        "BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END"
+    )
+    upload = single_usdc(gallery_world("copy"))
+
+    async def put():
+        async with aiohttp.ClientSession() as session:
+            return await _put(session, server.url, "copy", upload)
+
+    status, _ = run(put())
+    assert status == 500 and sorted(p.name for p in gallery_dir.glob("copy.*")) == []
+    db.execute("DROP TRIGGER disk_full")
+    db.close()
+    status, created = run(put())
+    server.kill(signal.SIGTERM)
+    assert status == 201 and created["world"] == "copy", created
+    assert (gallery_dir / "copy.usdc").is_file()
+    assert_allocated_exactly(_rows(state, "copy"), scene.decode_manifest(json.dumps(created)))
