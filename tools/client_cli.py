@@ -36,6 +36,7 @@ from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
 from client.video.segmentation import PRESETS, SegmentationError, Segmenter
 from client.warmup import SLOW_S, warm_up
+from tools.arguments import joined_dash_values
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
 
@@ -251,7 +252,8 @@ def _interrupt(signum: int, frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(joined_dash_values(parser, sys.argv[1:] if argv is None else argv))
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         session = Session(_config(args), _video(args), _voice(args))

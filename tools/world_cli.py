@@ -13,6 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
+from tools.arguments import joined_dash_values
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
 from worlds.usd_store import check_format
@@ -67,40 +68,6 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(f"tools.world_commands.{name}").register(subparsers)
     return parser
-
-
-def joined_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
-    """`argv` with a long option's value that starts with "-" joined to it: `--size -5x10`
-    becomes `--size=-5x10` and `--at -3,4,90` `--at=-3,4,90`. argparse takes such a value
-    for an unknown option and prints only its usage, where the value's own check says what
-    is wrong (or, for a point west of the origin, nothing is). Our own options, and what
-    follows `--`, are left as they are."""
-    known, valued = _option_strings(parser)
-    joined: list[str] = []
-    for token in argv:
-        follows_value_option = joined and joined[-1] in valued and "--" not in joined
-        if follows_value_option and token.startswith("-") and token not in known:
-            joined[-1] = f"{joined[-1]}={token}"
-        else:
-            joined.append(token)
-    return joined
-
-
-def _option_strings(parser: argparse.ArgumentParser) -> tuple[set[str], set[str]]:
-    """Every option string of `parser` and its subcommands, and the long ones taking one
-    value. argparse offers no public walk of a parser's actions."""
-    known: set[str] = set()
-    valued: set[str] = set()
-    for action in parser._actions:
-        known.update(action.option_strings)
-        if action.nargs is None:  # store and append: exactly one value
-            valued.update(s for s in action.option_strings if s.startswith("--"))
-        if isinstance(action, argparse._SubParsersAction):
-            for subparser in action.choices.values():
-                sub_known, sub_valued = _option_strings(subparser)
-                known |= sub_known
-                valued |= sub_valued
-    return known, valued
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -215,6 +215,12 @@ def test_client_refuses_a_duration_that_would_never_end(duration):
     assert_one_line(result, "cuvr-client: ", "--duration")
 
 
+@pytest.mark.parametrize("spelling", [("--size", "-5x10"), ("--size=-5x10",)])
+def test_the_client_refuses_a_negative_size_however_it_is_spelt(spelling):
+    result = run("cuvr-client", *CLIENT, *spelling)
+    assert_one_line(result, "cuvr-client: ", "--size '-5x10'", "out of range")
+
+
 def test_client_checks_its_output_places_before_joining(tmp_path):
     (tmp_path / "plain").write_text("")
     (tmp_path / "events").mkdir()
