@@ -35,7 +35,10 @@ to beat. Ours, configured for one view, captures one (the median on vtest) and s
 threshold from a second by the noise rule; configured for many, it captures every view.
 Never from ground truth. Scores are CDnet-style, pooled over all scored frames of a
 sequence: precision, recall, F-measure and PWC (percentage of wrong classifications);
-subtractors' shadow label (127) counts as background.
+subtractors' shadow label (127) counts as background. Frame rates are each method's best of
+three passes, timed in rounds that pass every method once (in rotated order), so load from
+other jobs on the shared cores falls on all of them alike; speed ratios are ours-selected's
+rate over the best peer row's.
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ NOISE_FLOORS = (4, 8, 12, 16, 20, 24, 32)
 SHADOW_TOLERANCES = (0.0, 2.0, 3.0, 4.0)  # levels of colour change; the UV metric only
 TRAIN_FRAMES = 150  # per training synthetic sequence: half the test length, for time
 MANY_VIEWS = PRIMING_VIEWS  # capture_views of many-view configurations
+TIMING_ROUNDS = 3  # timed passes per method, one per round
 
 
 @dataclass(frozen=True)
@@ -364,40 +368,47 @@ def select_default(training: list[Sequence]) -> SegmenterConfig:
     return results[0][2]
 
 
-def timed_fps(sequence: Sequence, method: OursMethod | PeerMethod, passes: int) -> float:
-    """Frames per second over the sequence: the best of `passes`, re-primed each time."""
-    best = math.inf
-    for _ in range(passes):
-        method.prime(sequence)
-        start = time.perf_counter()
-        for frame in sequence.frames:
-            method.apply(frame)
-        best = min(best, time.perf_counter() - start)
-    return len(sequence.frames) / best
-
-
-def run_method(sequence: Sequence, name: str, method: OursMethod | PeerMethod) -> Row:
-    if isinstance(method, OursMethod):
-        method.prime(sequence)
-        method.apply(sequence.frames[0])  # compile our kernels outside the timing
+def timed_pass(sequence: Sequence, method: OursMethod | PeerMethod) -> float:
+    """Seconds for one pass over the sequence's frames, re-primed first (untimed)."""
     method.prime(sequence)
     start = time.perf_counter()
-    masks = [method.apply(frame) for frame in sequence.frames]
-    fps = len(masks) / (time.perf_counter() - start)
-    # Every method, ours and peers alike: the best of three passes, for a steadier figure.
-    fps = max(fps, timed_fps(sequence, method, 2))
-    scores = pooled_scores(masks, sequence.truth)
-    return Row(sequence.name, name, isinstance(method, PeerMethod), scores, fps)
+    for frame in sequence.frames:
+        method.apply(frame)
+    return time.perf_counter() - start
+
+
+def interleaved_fps(
+    sequence: Sequence, methods: dict[str, OursMethod | PeerMethod]
+) -> dict[str, float]:
+    """Each method's frames per second: the best of TIMING_ROUNDS passes, taken in rounds
+    that time every method once, in an order rotated each round. A burst of other jobs'
+    load on the shared cores then falls on every method alike, not on whichever one was
+    being timed in that stretch."""
+    best = dict.fromkeys(methods, math.inf)
+    names = list(methods)
+    for round_ in range(TIMING_ROUNDS):
+        shift = round_ % len(names)
+        for name in names[shift:] + names[:shift]:
+            best[name] = min(best[name], timed_pass(sequence, methods[name]))
+    return {name: len(sequence.frames) / seconds for name, seconds in best.items()}
 
 
 def run_sequence(sequence: Sequence, ours: dict[str, SegmenterConfig]) -> list[Row]:
+    """Every method scored on one pass (which also compiles our kernels), then timed."""
     models: dict[ColourMetric, BackgroundModel] = {}
-    rows = [run_method(sequence, name, OursMethod(config, models)) for name, config in ours.items()]
-    rows += [
-        run_method(sequence, name, PeerMethod(factory, frozen))
-        for name, (factory, frozen) in PEERS.items()
+    methods: dict[str, OursMethod | PeerMethod] = {
+        name: OursMethod(config, models) for name, config in ours.items()
+    }
+    methods |= {name: PeerMethod(factory, frozen) for name, (factory, frozen) in PEERS.items()}
+    scores = {
+        name: pooled_scores(segment_all(sequence, method), sequence.truth)
+        for name, method in methods.items()
+    }
+    fps = interleaved_fps(sequence, methods)
+    return [
+        Row(sequence.name, name, isinstance(method, PeerMethod), scores[name], fps[name])
+        for name, method in methods.items()
     ]
-    return rows
 
 
 def print_rows(rows: list[Row]) -> None:
