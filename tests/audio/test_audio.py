@@ -16,6 +16,7 @@ from client.audio.mixer import Sources, SpatialMixer
 from client.audio.reverb import Reverb, RoomAcoustics
 from client.audio.spatial import Directivity, Distance, Listener, Pan, SpatialModel
 from protocol import mulaw, rtp
+from tests.audio.clicks import assert_no_clicks
 from worlds.builder import RoomSpec, WallOverride, build_world
 from worlds.compiled import compile_world
 from worlds.model import WallFlag
@@ -186,10 +187,7 @@ def test_jitter_buffer_survives_loss_and_reordering_without_clicks():
             buffer.push(seq * FRAME, samples, when)
         output.append(buffer.pop(clock))
         clock += 0.02
-    signal = np.concatenate(output)
-    natural = 0.5 * 2 * np.pi * 440 / RATE  # the sine's steepest sample-to-sample step
-    # Concealment joins frames continuously; a hard cut to silence would step by up to 0.5.
-    assert np.max(np.abs(np.diff(signal))) < 2 * natural
+    assert_no_clicks(np.concatenate(output), 0.5, 440)
     stats = buffer.stats()
     lost = 500 - len(arrivals)
     assert stats.concealed >= lost - stats.late
