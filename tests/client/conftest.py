@@ -29,7 +29,8 @@ from worlds.usd_store import save_world
 REPO = Path(__file__).resolve().parents[2]
 MCAST_RANGE = "239.255.224.0/20"
 EDITOR = "client-test-editor"
-WORLDS = ("hop", "view", "voice", "chat", "edit", "ui", "poseless", "behind", "lurker", "budget")
+WORLDS = ("hop", "view", "voice", "chat", "edit", "ui", "poseless", "behind", "lurker", "budget",
+          "lossy")  # fmt: skip
 
 
 def two_rooms(name: str, block: int) -> World:

@@ -6,6 +6,7 @@ screen column a pose implies, the paper's pan law gives which ear a voice belong
 
 from __future__ import annotations
 
+import itertools
 import math
 import select
 import shutil
@@ -20,6 +21,8 @@ import numpy as np
 import pytest
 
 from client.audio.devices import read_wav
+from client.audio.jitter import JitterBuffer
+from client.participants import Participant
 from client.render.sprites import SpriteKind, default_bitmap
 from client.session import Session, SessionConfig
 from protocol import rtp
@@ -27,11 +30,15 @@ from protocol.chat import is_chat
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.scene import SetHeights
+from tests.audio.clicks import assert_no_clicks
 from tests.client.conftest import step_sessions
+from tests.relay import LossyRelay
 from tools.demo import free_port
 
 pytestmark = pytest.mark.slow
 ALSA_VOICE = "/usr/share/sounds/alsa/Front_Center.wav"
+SINE_HZ = 440  # what the ffmpeg participant says
+FRAME_SAMPLES = 160  # 20 ms, the jitter buffer's frame
 WIDTH, HEIGHT = 640, 480
 REPO = Path(__file__).resolve().parents[2]
 
@@ -266,19 +273,27 @@ def test_a_client_behind_the_world_version_catches_up_when_a_pose_says_so(server
         bob.close(time.monotonic())
 
 
-def _ffmpeg_into(group: str, port: int, seconds: int) -> subprocess.Popen:
-    """Stock ffmpeg as a participant: MJPEG on the video port, PCMU on the audio port. Bound to
-    127.0.0.1, its multicast leaves by loopback (Linux routes a bound source's multicast so)."""
-    where = "?localaddr=127.0.0.1&ttl=1"
-    command = ["ffmpeg", "-loglevel", "error", "-re",
-               "-t", str(seconds), "-f", "lavfi", "-i", "testsrc=size=160x120:rate=10",
-               "-t", str(seconds), "-f", "lavfi", "-i", "sine=frequency=440:sample_rate=8000",
-               "-map", "0:v", "-c:v", "mjpeg", "-huffman", "default", "-pix_fmt", "yuvj420p",
-               "-f", "rtp", f"rtp://{group}:{port + 2}{where}",
-               "-map", "1:a", "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1",
-               "-f", "rtp", f"rtp://{group}:{port}{where}"]  # fmt: skip
+def _ffmpeg(seconds: int, audio: str, video: str | None = None,
+            packet_samples: int = 1024) -> subprocess.Popen:  # fmt: skip
+    """Stock ffmpeg as a participant: lavfi's sine as PCMU over RTP to the `audio` URL, in
+    packets of `packet_samples` (ffmpeg's own default is 1,024), and, given a `video` URL,
+    testsrc as MJPEG over RTP to it."""
+    sine = f"sine=frequency={SINE_HZ}:sample_rate=8000:samples_per_frame={packet_samples}"
+    command = ["ffmpeg", "-loglevel", "error", "-re", "-t", str(seconds), "-f", "lavfi", "-i", sine]
+    if video is not None:
+        command += ["-t", str(seconds), "-f", "lavfi", "-i", "testsrc=size=160x120:rate=10",
+                    "-map", "1:v", "-c:v", "mjpeg", "-huffman", "default", "-pix_fmt", "yuvj420p",
+                    "-f", "rtp", video]  # fmt: skip
+    command += ["-map", "0:a", "-c:a", "pcm_mulaw", "-ar", "8000", "-ac", "1", "-f", "rtp", audio]
     return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+
+
+def _ffmpeg_into(group: str, port: int, seconds: int) -> subprocess.Popen:
+    """ffmpeg sending MJPEG on the room's video port, PCMU on its audio port. Bound to
+    127.0.0.1, its multicast leaves by loopback (Linux routes a bound source's multicast so)."""
+    where = "?localaddr=127.0.0.1&ttl=1"
+    return _ffmpeg(seconds, f"rtp://{group}:{port}{where}", f"rtp://{group}:{port + 2}{where}")
 
 
 @pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
@@ -320,6 +335,91 @@ def test_an_ffmpeg_sender_rides_the_cylinder(server) -> None:
         sender.terminate()
         sender.wait(timeout=10)
         bob.close(time.monotonic())
+
+
+LOSSY_SECONDS = 8
+
+
+def _sequences(datagrams: list[bytes]) -> list[int]:
+    return [rtp.decode_rtp(d).sequence for d in datagrams]
+
+
+def _calm_target_delay(voice: Participant) -> float:
+    """The playout delay the same buffer settles on when the same packets come evenly."""
+    calm = JitterBuffer(voice.jitter.config)
+    for n in range(50):
+        calm.push(n * FRAME_SAMPLES, np.zeros(FRAME_SAMPLES, np.float32), n * FRAME_SAMPLES / 8000)
+    return calm.stats().target_delay
+
+
+def _voices(session: Session) -> list[Participant]:
+    return [p for p in session.table.participants.values() if p.heard_audio >= 0]
+
+
+def _played_out(session: Session) -> bool:
+    """Someone was heard, and everything they sent has been played."""
+    voices = _voices(session)
+    return bool(voices) and all(p.jitter.stats().depth_frames == 0 for p in voices)
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="needs ffmpeg")
+def test_an_ffmpeg_voice_through_a_lossy_reordering_relay_plays_without_clicks(server) -> None:
+    """ffmpeg's 20 ms PCMU packets reach bob's room through a relay that drops 30% and holds
+    each kept packet 0-80 ms, so they arrive reordered. bob's jitter buffer must stretch its
+    delay over the reordering and conceal only what the relay dropped, and what bob plays
+    must have no step sharper than concealment allows."""
+    east = server.manifest("lossy")["rooms"][1]["channel"]
+    played: list[np.ndarray] = []
+    bob = _in_process(server.url, "lossy")
+    bob.audio_sink = played.append
+    try:
+        bob.teleport(29.5, 3.0, math.pi)  # before the cylinder the ffmpeg voice rides
+
+        def in_east() -> bool:
+            return any(e.kind == "joined-group" and e.room == 1 for e in bob.events)
+
+        assert _run_until(bob, in_east, 20), "bob never joined east's group"
+        with LossyRelay(east["group"], east["port"], loss=0.3, max_delay=0.08, seed=5) as relay:
+            url = f"rtp://127.0.0.1:{relay.port}?localaddr=127.0.0.1&rtcpport=9"  # RTCP: discard
+            sender = _ffmpeg(LOSSY_SECONDS, url, packet_samples=FRAME_SAMPLES)
+
+            def sent_and_played() -> bool:
+                return sender.poll() is not None and relay.idle and _played_out(bob)
+
+            try:
+                finished = _run_until(bob, sent_and_played, LOSSY_SECONDS + 10)
+            finally:
+                sender.terminate()
+                sender.wait(timeout=10)
+        assert sender.returncode == 0, (
+            f"ffmpeg failed: {sender.stderr.read().decode(errors='replace')}"
+        )
+        voices = _voices(bob)
+        assert finished and len(voices) == 1, (
+            f"ffmpeg's voice did not play out within {LOSSY_SECONDS + 10} s: the relay took "
+            f"{len(relay.received)} packets and forwarded {len(relay.forwarded)}; bob hears "
+            f"{[p.jitter.stats() for p in voices]}"
+        )
+        stats = voices[0].jitter.stats()
+        calm = _calm_target_delay(voices[0])
+        unvalidated = bob.table.unvalidated
+    finally:
+        bob.close(time.monotonic())
+    order = _sequences(relay.forwarded)
+    assert sum(a > b for a, b in itertools.pairwise(order)) > 0, "the relay reordered nothing"
+    # Every forwarded packet reached the buffer, but those a new source sends on probation
+    # (all but the one held until it is believed).
+    assert stats.received + stats.late + stats.duplicates == len(order) - (unvalidated - 1)
+    # One 20 ms packet is one frame, and each frame is either received (played, or skipped
+    # to cut latency) or concealed: had no packet when due, so a packet the buffer let come
+    # too late (reordered past its delay) counts as a loss too. What the relay dropped in the
+    # first and last few frames may fall outside playout.
+    frames = stats.received + stats.concealed
+    dropped = len(relay.dropped) / len(relay.received)
+    assert stats.concealed / frames == pytest.approx(dropped, abs=0.03), stats
+    assert stats.target_delay > calm, "the playout delay did not stretch over the jitter"
+    left = np.concatenate(played)[:, 0]  # the voice is straight ahead: both ears alike
+    assert_no_clicks(left, float(np.max(np.abs(left))), SINE_HZ)
 
 
 def test_walking_through_a_federation_link_hops_to_the_other_server(linked, client) -> None:
