@@ -37,6 +37,7 @@ from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, 
 from client.video.segmentation import PRESETS, SegmentationError, Segmenter
 from client.warmup import SLOW_S, warm_up
 from tools.arguments import joined_dash_values
+from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
 
@@ -251,17 +252,22 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends the run as Ctrl-C does: recordings are closed
 
 
+def _run(args: argparse.Namespace) -> None:
+    session = Session(_config(args), _video(args), _voice(args))
+    _warm_up()
+    if args.headless:
+        _run_headless(args, session)
+    else:
+        _run_window(args, session)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(joined_dash_values(parser, sys.argv[1:] if argv is None else argv))
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        session = Session(_config(args), _video(args), _voice(args))
-        _warm_up()
-        if args.headless:
-            _run_headless(args, session)
-        else:
-            _run_window(args, session)
+        with interrupts_unwrapped():
+            _run(args)
     except KeyboardInterrupt:
         return EXIT_OK
     except (ScriptError, ValueError, WorldError) as error:

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from tools.arguments import joined_dash_values
+from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
 from worlds.usd_store import check_format
@@ -82,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     try:
-        return int(args.run(args))
+        with interrupts_unwrapped():
+            return int(args.run(args))
     except WorldError as error:
         print(f"cuvr-world {args.command}: {error}", file=sys.stderr)
         return EXIT_USAGE
