@@ -9,6 +9,7 @@ draws the 3D view. Frames are drawn by the caller as often as it likes; audio ru
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import random
 import time
@@ -40,11 +41,13 @@ from client.participants import (
 )
 from client.render.renderer import Camera, Renderer
 from client.render.sprites import Sprite, cylinder_sprites, exhibit_sprites
-from protocol import chat, mulaw, pose
+from protocol import chat, mulaw, pose, scene
 from protocol.errors import ProtocolError
 from worlds.chunks import thing_rooms
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.model import NO_INDEX, Channel, ThingKind, World
+
+log = logging.getLogger(__name__)
 
 BLOCK_S = mulaw.PACKET_MS / 1000
 PLANE_WIDTH = 1.2  # metres: a head-and-shoulders video plane
@@ -199,6 +202,9 @@ class Session:
             self._follow_world(now_fn(), force=True)
             if self.assembled and start_room in self.assembled.rooms_present:
                 break
+            if self.assembled and self.link.room_malformed(start_room):
+                start_room = self._arrive_instead_of(start_room, manifest)
+                break
             if self.compiled is None and self.link.rooms_all_malformed():
                 raise SceneError(
                     f"{self.address.server}: every room of the world {self.address.world!r} "
@@ -216,6 +222,23 @@ class Session:
             self.x, self.y = _standing_point(self.compiled, start_room, (self.x, self.y))
             self.room = self.compiled.room_at(self.x, self.y)
         self.z = movement.eye_z(self.compiled, self.room)
+
+    def _arrive_instead_of(self, broken: int, manifest: scene.Manifest) -> int:
+        """Room `broken`'s geometry came malformed and will not come whole: stand in a room
+        that did come instead, at its first spawn point, else just off one of its walls."""
+        present = self.assembled.rooms_present
+        spawn = next((s for s in manifest.spawns if s.room in present), None)
+        room = spawn.room if spawn else min(present)
+        if spawn:
+            self.x, self.y, self.yaw = spawn.x, spawn.y, spawn.yaw
+        else:
+            centre = _bbox_centre(manifest.rooms[room].bbox)
+            self.x, self.y = _standing_point(self.compiled, room, centre)
+        log.warning(
+            "cuvr-client: world %r: the spawn room %r came malformed; arriving in %r instead",
+            self.address.world, manifest.rooms[broken].name, manifest.rooms[room].name,
+        )  # fmt: skip
+        return room
 
     def hop(self, url: str, now: float, now_fn: Callable[[], float]) -> None:
         """Walked through a LINK wall: leave everything here, arrive in the other world."""

@@ -166,8 +166,15 @@ class SceneLink:
         manifest = self.shared.manifest
         if manifest is None or not manifest.rooms:
             return False
-        refs = [manifest.room_geometry(room) for room in range(len(manifest.rooms))]
-        return all(ref is not None and ref.id in self._malformed_seen for ref in refs)
+        return all(self.room_malformed(room) for room in range(len(manifest.rooms)))
+
+    def room_malformed(self, room: int) -> bool:
+        """Room `room`'s geometry chunk is here and assembly left it out."""
+        manifest = self.shared.manifest
+        if manifest is None or not 0 <= room < len(manifest.rooms):
+            return False
+        ref = manifest.room_geometry(room)
+        return ref is not None and ref.id in self._malformed_seen
 
     def _malformed_once(self, problem: Malformed) -> None:
         """Count and log a chunk left out once, not at every rebuild while chunks arrive."""

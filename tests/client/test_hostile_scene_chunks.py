@@ -101,10 +101,13 @@ def test_a_world_whose_room_chunks_are_all_malformed_reports_every_one() -> None
     assert {p.chunk for p in assembled.malformed} == rooms
 
 
-def _all_rooms_hostile(name: str, block: int) -> tuple[scene.Manifest, dict[str, bytes]]:
-    """Two rooms served with each room chunk's first wall pointing at a vertex not there."""
+def _rooms_hostile(
+    name: str, block: int, rooms: slice = slice(None)
+) -> tuple[scene.Manifest, dict[str, bytes]]:
+    """Two rooms served (the spawn in the first), with the room chunks of `rooms` each
+    having its first wall point at a vertex not there."""
     manifest, held, packed = _served(two_rooms(name, block))
-    for chunk in packed.rooms:
+    for chunk in packed.rooms[rooms]:
         hostile = _with_column(held[chunk], "walls", "v0", 0, 10**6)
         manifest, held = _replaced(manifest, held, chunk, hostile)
     spawn = scene.SpawnPoint(3.0, 3.0, 0.0, 0.0, 0)
@@ -117,7 +120,7 @@ def _all_rooms_hostile(name: str, block: int) -> tuple[scene.Manifest, dict[str,
 
 
 def test_a_session_counts_and_logs_malformed_rooms_as_they_come_with_no_sound_room(caplog):
-    manifest, held = _all_rooms_hostile("all-malformed", 25)
+    manifest, held = _rooms_hostile("all-malformed", 25)
     caplog.set_level(logging.WARNING, logger=net.__name__)
     with _scene_server(manifest, held) as url:
         session = Session(SessionConfig(url, manifest.world, "ada", 64, 48))
@@ -136,7 +139,7 @@ def test_a_session_counts_and_logs_malformed_rooms_as_they_come_with_no_sound_ro
 
 
 def test_the_client_says_in_one_line_that_the_worlds_rooms_were_all_malformed() -> None:
-    manifest, held = _all_rooms_hostile("all-malformed-cli", 26)
+    manifest, held = _rooms_hostile("all-malformed-cli", 26)
     with _scene_server(manifest, held) as url:
         command = [sys.executable, "-m", "tools.client_cli", "--server", url, "--world",
                    manifest.world, "--name", "ada", "--headless", "--no-video",
@@ -149,3 +152,24 @@ def test_the_client_says_in_one_line_that_the_worlds_rooms_were_all_malformed() 
     assert "every room of the world 'all-malformed-cli' came malformed" in lines[-1]
     left_out = [line for line in lines if line.endswith("; left out")]
     assert len(left_out) == len(manifest.rooms), done.stderr
+
+
+def test_a_malformed_spawn_room_is_arrived_beside_at_once(caplog):
+    """The spawn room's chunk will not come whole, so the client does not wait the world's
+    whole allowance for it: it arrives in the room that did come."""
+    manifest, held = _rooms_hostile("spawn-malformed", 27, slice(0, 1))
+    caplog.set_level(logging.WARNING, logger=net.__name__)
+    with _scene_server(manifest, held) as url:
+        session = Session(SessionConfig(url, manifest.world, "ada", 64, 48))
+        started = time.monotonic()
+        try:
+            session.connect(time.monotonic)
+            waited = time.monotonic() - started
+            assert session.assembled.rooms_present == frozenset({1})
+            assert session.room == 1 == session.compiled.room_at(session.x, session.y)
+        finally:
+            session.close(time.monotonic())
+    assert waited < 10, waited  # the world's allowance is 15 s
+    said = [r.getMessage() for r in caplog.records]
+    assert any("room chunk of room 0" in line and "left out" in line for line in said), said
+    assert "spawn room 'west' came malformed; arriving in 'east' instead" in said[-1], said
