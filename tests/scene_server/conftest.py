@@ -68,6 +68,12 @@ class Launcher:
         self.started: list[ServerProcess] = []
 
     def __call__(self, worlds: Path, *extra: str, state: Path | None = None) -> ServerProcess:
+        return self.command(*self.command_line(worlds, *extra, state=state))
+
+    def command_line(
+        self, worlds: Path, *extra: str, state: Path | None = None
+    ) -> tuple[list[str], int]:
+        """The server command for `worlds` on a free port, and that port."""
         port = free_port()
         command = [
             sys.executable, "-m", "tools.server_cli", "--worlds", str(worlds),
@@ -75,7 +81,7 @@ class Launcher:
             "--listen", f"127.0.0.1:{port}", "--mcast-if", "127.0.0.1",
             "--token", f"{EDITOR}:editor", "--token", f"{VISITOR}:visitor", *extra,
         ]  # fmt: skip
-        return self.command(command, port)
+        return command, port
 
     def command(self, command: list[str], port: int) -> ServerProcess:
         server = launch(command, port, self.folder / f"server-{len(self.started)}.log")

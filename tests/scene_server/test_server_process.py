@@ -8,9 +8,11 @@ import gzip
 import ipaddress
 import json
 import math
+import os
 import random
 import select
 import signal
+import subprocess
 import sys
 import time
 
@@ -643,6 +645,31 @@ def test_sigterm_shuts_down_gracefully(gallery_dir, server_process):
     assert server.kill(signal.SIGTERM) == 0
     events = [json.loads(line)["event"] for line in server.log.read_text().splitlines()]
     assert events[-1] == "stopped" and "listening" in events
+
+
+def _terminated_before_exec() -> None:
+    """In the child, before exec: a SIGTERM held pending, as if it came while the server
+    was still loading (exec keeps both the mask and the pending signal)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_a_sigterm_held_from_before_serving_stops_the_server_gracefully(
+    gallery_dir, server_process, tmp_path
+):
+    """A stop signal that comes before aiohttp's handlers are in place is held, then acted
+    on once they are: the worlds load, and the server stops as SIGTERM stops it, exit 0."""
+    command, _ = server_process.command_line(gallery_dir, *_mcast_range())
+    log = tmp_path / "held.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT,
+                                   preexec_fn=_terminated_before_exec)  # fmt: skip
+    try:
+        code = process.wait(timeout=60)
+    finally:
+        process.kill()
+    events = [json.loads(line)["event"] for line in log.read_text().splitlines()]
+    assert code == 0 and events[-1] == "stopped" and "world loaded" in events, log.read_text()
 
 
 def test_sap_announces_every_room_and_withdraws_on_shutdown(gallery_dir, server_process):
