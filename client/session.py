@@ -321,6 +321,9 @@ class Session:
         self.assembled = assembled
         self.world_digest = world_digest(assembled.world)
         self.compiled = compile_world(assembled.world, assembled.textures)
+        if self.room == NO_INDEX:  # stood (teleported) where no room had arrived yet
+            self.room = self.compiled.room_at(self.x, self.y)
+            self.z = movement.eye_z(self.compiled, self.room)
         self.mixer.set_world(self.compiled)
         self._exhibits = self._exhibit_sprites()
 

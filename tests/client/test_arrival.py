@@ -1,12 +1,15 @@
 """Arriving in a world a hostile server describes: a manifest with no rooms is one clear line
 and a non-zero exit (the real `cuvr-client --headless` against a loopback server), and a spawn
 outside every room puts the client inside its spawn room instead, also one that is only ever
-the back side of its walls."""
+the back side of its walls; a session put in a room whose geometry is still to come stands in
+it once it comes."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -19,7 +22,7 @@ from tests.client.test_hostile_room_geometry import _served
 from tests.client.test_texture_budget import _scene_server
 from tests.protocol.test_scene import VECTORS
 from worlds.builder import RoomSpec, build_world, spawn
-from worlds.model import World
+from worlds.model import NO_INDEX, World
 from worlds.validate import has_errors, validate
 
 UPDATE = scene.ChannelRef("239.255.254.30", 50010)
@@ -103,3 +106,32 @@ def test_a_spawn_outside_every_room_arrives_inside_its_room(world, x: float, y: 
         finally:
             session.close(time.monotonic())
     assert arrived[2] == room
+
+
+def test_a_session_teleported_ahead_of_its_rooms_geometry_stands_in_it_when_it_comes() -> None:
+    """The stream brings the east room after connect has returned (it waits for the spawn
+    room only): a session put in east before then is in no room yet, and must be in east,
+    and join its group, once east's geometry arrives."""
+    manifest, held, _ = _served(two_rooms("late", 31))
+    manifest = scene.Manifest(
+        manifest.world, 1, manifest.rooms, (scene.SpawnPoint(3.0, 3.0, 0.0, 0.0, 0),),
+        manifest.chunks, manifest.server_key, UPDATE, (), (),
+    )  # fmt: skip
+    east = manifest.room_geometry(1).id
+    release = threading.Event()
+    with _scene_server(manifest, held, {east: held.pop(east)}, release) as url:
+        session = Session(SessionConfig(url, manifest.world, "ada", 64, 48))
+        try:
+            session.connect(time.monotonic)
+            assert session.assembled.rooms_present == {0}
+            session.teleport(29.5, 3.0, math.pi)
+            assert session.room == NO_INDEX, "east has not arrived: (29.5, 3) is in no room"
+            release.set()
+            assert step_sessions([session], 10, lambda: 1 in session.rooms_in_reach), (
+                f"east arrived ({sorted(session.assembled.rooms_present)}) but the session "
+                f"stands in room {session.room} and reaches {sorted(session.rooms_in_reach)}"
+            )
+            assert session.room == 1
+        finally:
+            release.set()
+            session.close(time.monotonic())

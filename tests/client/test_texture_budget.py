@@ -84,9 +84,14 @@ def _manifest(world: World, extra: list[tuple[scene.ChunkRef, list[str]]]) -> tu
 
 
 @contextlib.contextmanager
-def _scene_server(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Iterator[str]:
-    """A loopback server answering the manifest, its chunks, and a stream sending them all."""
+def _scene_server(
+    manifest: scene.Manifest, chunks: dict[str, bytes], later: dict[str, bytes] | None = None,
+    release: threading.Event | None = None,
+) -> Iterator[str]:  # fmt: skip
+    """A loopback server answering the manifest, its chunks, and a stream sending them all;
+    the `later` chunks only once `release` is set (a stream that is slow to bring them)."""
     body = scene.encode_manifest(manifest)
+    later = later or {}
     refs = {ref.id: ref for ref in manifest.chunks}
 
     async def get_manifest(_: web.Request) -> web.Response:
@@ -94,14 +99,23 @@ def _scene_server(manifest: scene.Manifest, chunks: dict[str, bytes]) -> Iterato
 
     async def get_chunk(request: web.Request) -> web.Response:
         data = chunks.get(request.match_info["id"])
+        if data is None and release is not None and release.is_set():
+            data = later.get(request.match_info["id"])
         return web.Response(body=data) if data is not None else web.Response(status=404)
 
     async def stream(request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse()
         await ws.prepare(request)
         await ws.receive()  # the Hello
-        for chunk_id, data in chunks.items():
-            await ws.send_bytes(scene.encode_binary_frame(scene.Chunk(refs[chunk_id], data)))
+
+        async def send(held: dict[str, bytes]) -> None:
+            for chunk_id, data in held.items():
+                await ws.send_bytes(scene.encode_binary_frame(scene.Chunk(refs[chunk_id], data)))
+
+        await send(chunks)
+        if later:
+            await asyncio.to_thread(release.wait)
+            await send(later)
         async for _ in ws:  # poses, until the client goes
             pass
         return ws
