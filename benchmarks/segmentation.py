@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/segmentation.py [--frames 300] [--no-mediapipe]
 
 Held-out protocol. Our default configuration (metric, multiresolution, drift rate, one view
-or many, global or per-pixel noise threshold, and the noise rule's k and floor) is picked on
-TRAINING sequences by mean F, then scored with the peers on disjoint TEST sequences:
+or many, global or per-pixel noise threshold, the noise rule's k and floor, and the median's
+keep and fill counts) is picked on TRAINING sequences by mean F, then scored with the peers
+on disjoint TEST sequences:
 - train: synthetic sigma 4 and 12 (another patch, a mirrored street, other noise seeds), and
   vtest's first half (capture on its first quarter, scored on its second);
 - test: synthetic sigma 2, 8 and 16 (the sequences scored before), a new-seed sigma 8, and
@@ -80,9 +81,15 @@ DRIFT_RATE = 0.05
 # The training grid. Median kind is a speed choice (timed separately), not searched.
 METRICS = tuple(ColourMetric)
 DRIFT_RATES = (0.0, 0.02, DRIFT_RATE, 0.1)
-NOISE_KS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
-NOISE_FLOORS = (4, 8, 12, 16, 20, 24, 32)
+# k 0.5, 4, 6, 8 and floors 24, 32 were dropped (2026-12-18) to make room for the median's
+# counts: in the last full grid on the training sequences no configuration with them came
+# within 0.012 of the top mean F (benchmarks/RESULTS.md).
+NOISE_KS = (0.75, 1.0, 1.5, 2.0, 3.0)
+NOISE_FLOORS = (4, 8, 12, 16, 20)
 SHADOW_TOLERANCES = (0.0, 2.0, 3.0, 4.0)  # levels of colour change; the UV metric only
+# The exact median's (keep, fill) window counts: the median, and two pairs that spare the
+# thin parts of small figures (chosen on the training sequences, benchmarks/RESULTS.md).
+MEDIAN_COUNTS = ((5, 5), (4, 7), (3, 6))
 TRAIN_FRAMES = 150  # per training synthetic sequence: half the test length, for time
 MANY_VIEWS = PRIMING_VIEWS  # capture_views of many-view configurations
 TIMING_ROUNDS = 3  # timed passes per method, one per round
@@ -242,6 +249,34 @@ def vtest_sequence(
     )
 
 
+def carphone_patch(carphone: list[np.ndarray], frame: int) -> np.ndarray:
+    """The speaker of one carphone frame, as the synthetic sequences' moving object."""
+    return cv2.resize(carphone[frame][10:110, 40:115], (36, 48), interpolation=cv2.INTER_AREA)
+
+
+def training_sequences(
+    vtest_160: list[np.ndarray], truth: list[np.ndarray], carphone: list[np.ndarray]
+) -> list[Sequence]:
+    """The sequences the default is chosen on: synthetic sigma 4 and 12 (another patch, the
+    street mirrored left-right, other seeds), and vtest's first half (capture on its first
+    quarter, scored on its second). None of their frames is a test sequence's."""
+    street = temporal_median(vtest_160)
+    half, quarter = len(vtest_160) // 2, len(vtest_160) // 4
+    training = [
+        synthetic_sequence(
+            SyntheticSpec(
+                f"train-s{s:g}", s, 1000 + int(s), cv2.flip(street, 1), carphone_patch(carphone, 60)
+            ),
+            TRAIN_FRAMES,
+        )
+        for s in TRAIN_NOISE
+    ]
+    training.append(
+        vtest_sequence("train-vtest-q2", vtest_160, truth, slice(0, quarter), slice(quarter, half))
+    )
+    return training
+
+
 class OursMethod:
     """Our segmenter with one configuration; many-view models are cached per metric."""
 
@@ -294,6 +329,7 @@ VARIANTS = {
     "ours-shadow": SegmenterConfig(metric=ColourMetric.SHADOW_TOLERANT),
     "ours-uv-shadowless": SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=3.0),
     "ours-drift": SegmenterConfig(drift_rate=DRIFT_RATE),
+    "ours-keep4-fill7": SegmenterConfig(median_keep=4, median_fill=7),
     "ours-views": SegmenterConfig(capture_views=MANY_VIEWS),
     "ours-views-perpixel": SegmenterConfig(capture_views=MANY_VIEWS, per_pixel_noise=True),
 }
@@ -312,16 +348,17 @@ PEERS: dict[str, tuple[Callable[[], cv2.BackgroundSubtractor], bool]] = {
 
 def candidates() -> list[SegmenterConfig]:
     """The training grid: every metric (UV with and without shadow suppression),
-    multiresolution, drift and noise rule, with one view (a global threshold) or many (a
-    global or per-pixel threshold)."""
+    multiresolution, drift, noise rule and the median's counts, with one view (a global
+    threshold) or many (a global or per-pixel threshold)."""
     grid = []
-    for metric, multires, drift, k, floor in itertools.product(
-        METRICS, (False, True), DRIFT_RATES, NOISE_KS, NOISE_FLOORS
+    for metric, multires, drift, k, floor, (keep, fill) in itertools.product(
+        METRICS, (False, True), DRIFT_RATES, NOISE_KS, NOISE_FLOORS, MEDIAN_COUNTS
     ):
         for tolerance in SHADOW_TOLERANCES if metric is ColourMetric.UV else (0.0,):
             base = SegmenterConfig(
                 metric=metric, multiresolution=multires, drift_rate=drift, noise_k=k,
-                noise_floor=floor, shadow_tolerance=tolerance,
+                noise_floor=floor, shadow_tolerance=tolerance, median_keep=keep,
+                median_fill=fill,
             )  # fmt: skip
             grid.append(base)
             grid.append(replace(base, capture_views=MANY_VIEWS))
@@ -333,8 +370,14 @@ def describe(config: SegmenterConfig) -> str:
     views = "1 view" if config.capture_views == 1 else "many views"
     noise = "per-pixel" if config.per_pixel_noise else "global"
     shadows = f", shadows within {config.shadow_tolerance:g}" if config.shadow_tolerance else ""
+    counts = (config.median_keep, config.median_fill)
+    keep_fill = (
+        ""
+        if counts == (PAPER.median_keep, PAPER.median_fill)
+        else f" (keep {counts[0]}, fill {counts[1]})"
+    )
     return (
-        f"{config.metric.value}{shadows}, {config.median.value} median,"
+        f"{config.metric.value}{shadows}, {config.median.value} median{keep_fill},"
         f" multires {'on' if config.multiresolution else 'off'}, drift {config.drift_rate:g},"
         f" {views}, {noise} threshold, k {config.noise_k:g}, floor {config.noise_floor}"
     )
@@ -563,21 +606,8 @@ def main() -> None:
     truth = vtest_truth(read_all(VTEST, FrameSize.LARGE))
     carphone = read_all(carphone_path(), FrameSize.SMALL)
     street = temporal_median(vtest_160)
-
-    def patch(frame: int) -> np.ndarray:
-        return cv2.resize(carphone[frame][10:110, 40:115], (36, 48), interpolation=cv2.INTER_AREA)
-
     half, quarter = len(vtest_160) // 2, len(vtest_160) // 4
-    training = [
-        synthetic_sequence(
-            SyntheticSpec(f"train-s{s:g}", s, 1000 + int(s), cv2.flip(street, 1), patch(60)),
-            TRAIN_FRAMES,
-        )
-        for s in TRAIN_NOISE
-    ]
-    training.append(
-        vtest_sequence("train-vtest-q2", vtest_160, truth, slice(0, quarter), slice(quarter, half))
-    )
+    training = training_sequences(vtest_160, truth, carphone)
     # The median's table width is a speed choice, not searched: 16-pixel tables give the
     # masks of 8-pixel ones (tests/video/test_median.py), faster.
     chosen = replace(select_default(training), median=MedianFilter.EXACT_16)
@@ -587,13 +617,18 @@ def main() -> None:
 
     tests = [
         synthetic_sequence(
-            SyntheticSpec(f"synthetic-s{s:g}", s, int(s * 100), street, patch(0)), args.frames
+            SyntheticSpec(
+                f"synthetic-s{s:g}", s, int(s * 100), street, carphone_patch(carphone, 0)
+            ),
+            args.frames,
         )
         for s in TEST_NOISE
     ]
     tests.append(
         synthetic_sequence(
-            SyntheticSpec("synthetic-s8-seed2", 8.0, 2, cv2.flip(street, 0), patch(90)),
+            SyntheticSpec(
+                "synthetic-s8-seed2", 8.0, 2, cv2.flip(street, 0), carphone_patch(carphone, 90)
+            ),
             args.frames,
         )
     )

@@ -11,6 +11,10 @@ of three rows gives the window counts (at most 9, so fields never carry), and ad
 each field sets its top bit exactly when the count reaches 5. The 16-pixel table halves the
 lookups but is 2 MB, which the paper already warns costs cache.
 
+The exact filter also takes two counts instead of the median's one (an option, the median by
+default): a foreground pixel stays when its window holds at least `keep` ones, a background
+pixel turns foreground when it holds at least `fill`. keep = fill = 5 is the median.
+
 Borders replicate the edge pixels: a window reaching past the image reads the nearest edge
 pixel instead.
 """
@@ -39,6 +43,14 @@ def require_packable_width(width: int, pixels: int = 8) -> None:
         raise ValueError(f"mask width {width} is not a multiple of {pixels}; pad or crop the frame")
 
 
+def require_window_counts(keep: int, fill: int) -> None:
+    if not LEAST_COUNT <= keep <= MEDIAN_COUNT <= fill <= MOST_COUNT:
+        raise ValueError(
+            f"median window counts keep={keep}, fill={fill}: need {LEAST_COUNT} <= keep <="
+            f" {MEDIAN_COUNT} <= fill <= {MOST_COUNT}"
+        )
+
+
 @functools.cache
 def row_count_table(pixels: int) -> np.ndarray:
     """Entry w (a window of `pixels` + 2 bits, bit 0 = left neighbour) -> the `pixels`
@@ -61,16 +73,28 @@ def _row_window(row: np.ndarray, b: int, bits: int) -> np.uint64:
     return left | (current << one) | (right << np.uint64(bits + 1))
 
 
-@njit(cache=True, nogil=True)
-def _majority_word(counts: np.uint64) -> np.uint64:
-    """Up to sixteen 4-bit counts -> a word whose bit k says count k >= 5.
+# The window counts the exact filter can take: a one's count gets fill - keep extra and
+# every count 8 - fill, so a field reaches its top bit at `fill`, without underflow and
+# without a carry into the next field (at most 9 + (fill - keep) + (8 - fill) = 17 - keep).
+LEAST_COUNT, MOST_COUNT = 2, 8
+MEDIAN_COUNT = 5
 
-    Adding 3 sets a field's top bit exactly when it reaches 5 (counts are at most 9, so no
-    field carries); the shifts then gather the top bits together.
-    """
-    bits = ((counts + np.uint64(0x3333333333333333)) & np.uint64(0x8888888888888888)) >> np.uint64(
-        3
-    )
+
+@functools.cache
+def spread_table() -> np.ndarray:
+    """Byte -> its 8 bits as 4-bit fields (bit k to bit 4 k), as the counts are laid out."""
+    table = np.zeros(256, np.uint64)
+    for k in range(8):
+        table |= ((np.arange(256, dtype=np.uint64) >> np.uint64(k)) & np.uint64(1)) << np.uint64(
+            4 * k
+        )
+    return table
+
+
+@njit(cache=True, nogil=True)
+def _top_bits_word(fields: np.uint64) -> np.uint64:
+    """Up to sixteen 4-bit fields -> a word whose bit k is field k's top bit."""
+    bits = (fields & np.uint64(0x8888888888888888)) >> np.uint64(3)
     bits = (bits | (bits >> np.uint64(3))) & np.uint64(0x0303030303030303)
     bits = (bits | (bits >> np.uint64(6))) & np.uint64(0x000F000F000F000F)
     bits = (bits | (bits >> np.uint64(12))) & np.uint64(0x000000FF000000FF)
@@ -78,9 +102,22 @@ def _majority_word(counts: np.uint64) -> np.uint64:
 
 
 @njit(cache=True, nogil=True)
-def _median_words(words: np.ndarray, table: np.ndarray, bits: int) -> np.ndarray:
+def _spread(word: np.uint64, spread: np.ndarray) -> np.uint64:
+    """A word's (up to 16) pixels as 4-bit fields, 0 or 1 each."""
+    low = spread[word & np.uint64(0xFF)]
+    return low | (spread[word >> np.uint64(8)] << np.uint64(32))
+
+
+@njit(cache=True, nogil=True)
+def _median_words(
+    words: np.ndarray, table: np.ndarray, bits: int, keep: int, fill: int, spread: np.ndarray
+) -> np.ndarray:
+    """Each pixel from its window count: a one stays at >= keep ones, a zero turns at >= fill.
+    A one's count gets fill - keep added, so one test at `fill` decides both."""
     height, count = words.shape
     out = np.empty_like(words)
+    ones = np.uint64(0x1111111111111111)
+    offsets, bonus = np.uint64(8 - fill) * ones, np.uint64(fill - keep)
     for y in range(height):
         above = words[max(y - 1, 0)]
         below = words[min(y + 1, height - 1)]
@@ -89,21 +126,34 @@ def _median_words(words: np.ndarray, table: np.ndarray, bits: int) -> np.ndarray
                 table[_row_window(above, b, bits)]
                 + table[_row_window(words[y], b, bits)]
                 + table[_row_window(below, b, bits)]
+                + offsets
             )
-            out[y, b] = _majority_word(counts)
+            if keep != fill:
+                counts += bonus * _spread(np.uint64(words[y, b]), spread)
+            out[y, b] = _top_bits_word(counts)
     return out
 
 
-def median3x3_packed(packed: np.ndarray, pixels_per_lookup: int = 8) -> np.ndarray:
+def median3x3_packed(
+    packed: np.ndarray,
+    pixels_per_lookup: int = 8,
+    keep: int = MEDIAN_COUNT,
+    fill: int = MEDIAN_COUNT,
+) -> np.ndarray:
     """Exact binary 3x3 median of a packed mask, counting with a lookup table over 8 or 16
-    pixels at a time (16 needs a width that is a multiple of 16, as both frame sizes are)."""
+    pixels at a time (16 needs a width that is a multiple of 16, as both frame sizes are).
+
+    With keep < 5 or fill > 5 (LEAST_COUNT <= keep <= 5 <= fill <= MOST_COUNT) a foreground
+    pixel needs only `keep` ones in its window to stay and a background one `fill` to turn.
+    """
+    require_window_counts(keep, fill)
     if pixels_per_lookup == 8:
-        return _median_words(packed, row_count_table(8), 8)
+        return _median_words(packed, row_count_table(8), 8, keep, fill, spread_table())
     if pixels_per_lookup != 16:
         raise ValueError(f"lookup tables cover 8 or 16 pixels, not {pixels_per_lookup}")
     require_packable_width(8 * packed.shape[1], 16)
     words = np.ascontiguousarray(packed).view("<u2")  # little-endian keeps pixel order
-    return _median_words(words, row_count_table(16), 16).view(np.uint8)
+    return _median_words(words, row_count_table(16), 16, keep, fill, spread_table()).view(np.uint8)
 
 
 @njit(cache=True, nogil=True)

@@ -10,7 +10,6 @@ suppression on the UV metric, and drift.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
@@ -19,6 +18,7 @@ import cv2
 import numpy as np
 
 from client.video import difference, median
+from client.video.median import MEDIAN_COUNT
 
 
 class SegmentationError(RuntimeError):
@@ -39,6 +39,9 @@ class MedianFilter(Enum):
     NONE = "none"
 
 
+_EXACT = {MedianFilter.EXACT: 8, MedianFilter.EXACT_16: 16}  # pixels per lookup
+
+
 @dataclass(frozen=True)
 class SegmenterConfig:
     """threshold: distance (in 8-bit luma levels) above which a pixel is foreground.
@@ -50,6 +53,11 @@ class SegmenterConfig:
     measured sigma, so flickering or noisy spots need a larger change than quiet ones.
     shadow_tolerance: with the UV metric, a pixel that is the background dimmed (a shadow,
     to within this many levels of colour change) is background; 0 for none.
+    median_keep, median_fill: with an exact median, the ones of its 3x3 window a foreground
+    pixel needs to stay (2..5) and a background pixel needs to turn foreground (5..8); 5 and
+    5 are the median. The median wears 1-2 pixel wide heads, feet and limbs off small figures;
+    a lower keep spares them (lone pixels and pairs still go), a higher fill stops the figure
+    growing into the corners of the background around it.
     The defaults are the paper's algorithm: one view, luma, exact median, one threshold.
     """
 
@@ -63,6 +71,8 @@ class SegmenterConfig:
     noise_floor: int = 8
     per_pixel_noise: bool = False
     shadow_tolerance: float = 0.0
+    median_keep: int = MEDIAN_COUNT
+    median_fill: int = MEDIAN_COUNT
 
     def __post_init__(self) -> None:
         if not 0 <= self.threshold <= 255:
@@ -75,6 +85,14 @@ class SegmenterConfig:
             raise ValueError(f"shadow_tolerance {self.shadow_tolerance} is outside 0..255")
         if self.shadow_tolerance > 0 and self.metric is not ColourMetric.UV:
             raise ValueError(f"shadow_tolerance works with the uv metric, not {self.metric.value}")
+        median.require_window_counts(self.median_keep, self.median_fill)
+        if self.median not in _EXACT and (self.median_keep, self.median_fill) != (
+            MEDIAN_COUNT,
+            MEDIAN_COUNT,
+        ):
+            raise ValueError(
+                f"median_keep and median_fill work with an exact median, not {self.median.value}"
+            )
         if self.noise_k <= 0 or not 0 <= self.noise_floor <= 255:
             raise ValueError(
                 f"noise rule k={self.noise_k}, floor={self.noise_floor}: k must be > 0 and the"
@@ -104,11 +122,6 @@ _DISTANCE = {
     ColourMetric.UV: difference.uv_distance,
     ColourMetric.NORMALISED_CHROMA: difference.normalised_chroma_distance,
     ColourMetric.SHADOW_TOLERANT: difference.shadow_tolerant_distance,
-}
-_MEDIAN = {
-    MedianFilter.EXACT: median.median3x3_packed,
-    MedianFilter.EXACT_16: functools.partial(median.median3x3_packed, pixels_per_lookup=16),
-    MedianFilter.SEPARABLE: median.separable_median_packed,
 }
 
 
@@ -250,8 +263,12 @@ class Segmenter:
             packed = difference.multiresolution_threshold_packed(distance, self._thresholds)
         else:
             packed = difference.threshold_packed(distance, self._thresholds)
-        if self.config.median is not MedianFilter.NONE:
-            packed = _MEDIAN[self.config.median](packed)
+        if self.config.median is MedianFilter.SEPARABLE:
+            packed = median.separable_median_packed(packed)
+        elif self.config.median is not MedianFilter.NONE:
+            packed = median.median3x3_packed(
+                packed, _EXACT[self.config.median], self.config.median_keep, self.config.median_fill
+            )
         mask = median.unpack_mask(packed)
         if self.config.drift_rate > 0:
             difference.drift_background(

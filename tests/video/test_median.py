@@ -12,6 +12,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from client.video.median import (
+    LEAST_COUNT,
+    MEDIAN_COUNT,
+    MOST_COUNT,
     median3x3_packed,
     pack_mask,
     separable_median_packed,
@@ -28,6 +31,12 @@ def window_counts(mask: np.ndarray) -> np.ndarray:
 
 def reference_median(mask: np.ndarray) -> np.ndarray:
     return (window_counts(mask) >= 5).astype(np.uint8)
+
+
+def reference_keep_fill(mask: np.ndarray, keep: int, fill: int) -> np.ndarray:
+    """A one stays with >= keep ones in its window, a zero turns with >= fill."""
+    counts = window_counts(mask)
+    return np.where(mask == 1, counts >= keep, counts >= fill).astype(np.uint8)
 
 
 def separable(mask: np.ndarray) -> np.ndarray:
@@ -57,6 +66,66 @@ def test_lut_median_equals_direct_count(mask: np.ndarray) -> None:
 @given(masks_of_width(16))
 def test_16_pixel_lut_median_equals_direct_count(mask: np.ndarray) -> None:
     assert np.array_equal(lut_median(mask, 16), reference_median(mask))
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    masks_of_width(16),
+    st.integers(LEAST_COUNT, MEDIAN_COUNT),
+    st.integers(MEDIAN_COUNT, MOST_COUNT),
+    st.sampled_from([8, 16]),
+)
+def test_keep_and_fill_counts_equal_direct_count(
+    mask: np.ndarray, keep: int, fill: int, pixels: int
+) -> None:
+    packed = pack_mask(mask)
+    result = unpack_mask(median3x3_packed(packed, pixels, keep, fill))
+    assert np.array_equal(result, reference_keep_fill(mask, keep, fill))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.integers(1, 24),
+    st.integers(1, 6),
+    st.floats(0.0, 1.0),
+    st.integers(0, 2**32 - 1),
+    st.integers(LEAST_COUNT, MEDIAN_COUNT),
+    st.integers(MEDIAN_COUNT, MOST_COUNT),
+)
+def test_keep_and_fill_on_dense_and_sparse_masks(
+    rows: int, row_bytes: int, p: float, seed: int, keep: int, fill: int
+) -> None:
+    # Dense masks reach the largest counts (9 ones plus the keep bonus), where a field
+    # could carry into its neighbour.
+    mask = (np.random.default_rng(seed).random((rows, 16 * row_bytes)) < p).astype(np.uint8)
+    expected = reference_keep_fill(mask, keep, fill)
+    for pixels in (8, 16):
+        assert np.array_equal(
+            unpack_mask(median3x3_packed(pack_mask(mask), pixels, keep, fill)), expected
+        )
+
+
+def test_a_lower_keep_spares_a_thin_line_and_still_drops_lone_pixels() -> None:
+    mask = np.zeros((8, 16), np.uint8)
+    mask[1:7, 3] = 1  # a 1-pixel wide limb: 2 or 3 ones in each window along it
+    mask[4, 12] = 1  # speckle
+    assert not lut_median(mask).any()
+    kept = unpack_mask(median3x3_packed(pack_mask(mask), 16, keep=3))
+    assert np.array_equal(kept[:, 3], np.r_[0, 0, 1, 1, 1, 1, 0, 0])  # the ends have 2
+    assert kept[:, 4:].sum() == 0 and kept[:, :3].sum() == 0
+
+
+def test_a_higher_fill_leaves_a_concave_corner_open() -> None:
+    mask = np.ones((8, 16), np.uint8)
+    mask[:4, :8] = 0  # an L: the inner corner pixel (3, 7) sees 5 ones
+    assert lut_median(mask)[3, 7] == 1
+    assert unpack_mask(median3x3_packed(pack_mask(mask), 16, fill=6))[3, 7] == 0
+
+
+@pytest.mark.parametrize("keep, fill", [(1, 5), (6, 6), (5, 4), (5, 9), (3, 2)])
+def test_window_counts_out_of_range_are_refused(keep: int, fill: int) -> None:
+    with pytest.raises(ValueError, match=f"keep={keep}, fill={fill}"):
+        median3x3_packed(pack_mask(np.zeros((4, 16), np.uint8)), 16, keep, fill)
 
 
 def test_16_pixel_tables_need_widths_in_sixteens() -> None:

@@ -258,6 +258,26 @@ def scene_luma(bgr: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
 
 
+def test_median_keep_spares_a_thin_limb_the_median_wears_off() -> None:
+    background = np.full((16, 16), 100, np.uint8)
+    frame = background.copy()
+    frame[4:12, 4:8] = 200  # a body
+    frame[2:14, 10] = 200  # a limb one pixel wide, as a far figure's are at 160x120
+    frame[14, 2] = 200  # speckle
+    masks = {}
+    for keep in (5, 3):
+        segmenter = Segmenter(SegmenterConfig(median_keep=keep))
+        segmenter.capture_background(background)
+        masks[keep] = segmenter.segment(frame)
+    truth = (frame == 200).astype(np.uint8)
+    assert not masks[5][:, 9:].any()
+    assert np.array_equal(masks[3][3:13, 10], truth[3:13, 10])  # its two end pixels see 2
+    assert masks[3][14, 2] == 0
+    # The median rounds the body's corners off (4 ones in their windows); keep 3 leaves them.
+    assert np.array_equal(masks[3][:, 3:9], truth[:, 3:9])
+    assert masks[5][:, 3:9].sum() == truth[:, 3:9].sum() - 4
+
+
 def test_drift_leaves_background_under_the_figure_alone() -> None:
     background = np.full((16, 16), 100, np.uint8)
     frame = background.copy()
@@ -521,6 +541,10 @@ def test_misuse_gets_clear_errors() -> None:
         SegmenterConfig(shadow_tolerance=3.0)
     with pytest.raises(ValueError, match=r"shadow_tolerance -1\.0 is outside"):
         SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=-1.0)
+    with pytest.raises(ValueError, match="keep=1, fill=5: need 2 <= keep"):
+        SegmenterConfig(median_keep=1)
+    with pytest.raises(ValueError, match="work with an exact median, not separable"):
+        SegmenterConfig(median=MedianFilter.SEPARABLE, median_fill=7)
     with pytest.raises(SegmentationError, match="12x8 does not fit"):
         segmenter.capture_background(np.zeros((8, 12, 3), np.uint8))
     with pytest.raises(SegmentationError, match="16 pixels at a time"):
