@@ -18,12 +18,15 @@ import time
 import pytest
 from trial import EDITOR, WORLD, agent_result, frames_between, wait_for
 
+from tests.processes import stop
+
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 EDITS = 60
 KILL_AFTER_ACKS = 15
 DOWN_S = 4.0
-STAY_S = 45.0
+STAY_S = 240.0  # outlasts the trial on a loaded machine: the clients are stopped once converged
+CONVERGE_S = 60.0
 
 
 def _acks(path) -> list[dict]:
@@ -54,11 +57,15 @@ def test_server_crash_during_an_edit_burst(trial):
     trial.start_server()
     burst = agent_result(editor)
     edits_done = time.monotonic()
+    journal = trial.agent(client_hosts[0], "journal", trial.url, WORLD)
+    served = trial.agent(client_hosts[0], "digest", trial.url, WORLD)
+    wait_for(lambda: all(c.last_stats().get("version") == served["version"] for c in clients),
+             CONVERGE_S)  # fmt: skip
     for client in clients:
+        stop(client.process)  # SIGTERM ends a headless client cleanly (exit 0)
         client.finish()
 
     # No acknowledged edit is lost: each is in the journal, as sent.
-    journal = trial.agent(client_hosts[0], "journal", trial.url, WORLD)
     by_seq = {e["seq"]: e["ceilings"] for e in journal["entries"]}
     acknowledged = _acks(acks)
     assert len(acknowledged) == EDITS == burst["acked"]
@@ -68,7 +75,6 @@ def test_server_crash_during_an_edit_burst(trial):
     unacknowledged = journal["version"] - len(acknowledged)  # journaled, the answer lost
 
     # Every client converges to the server's version and world.
-    served = trial.agent(client_hosts[0], "digest", trial.url, WORLD)
     assert served["version"] == journal["version"]
     print()
     for client in clients:
