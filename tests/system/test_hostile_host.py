@@ -16,12 +16,14 @@ import pytest
 from trial import EDITOR, WORLD, agent_result, ssrc_names, wait_for
 
 from client.outgoing import VIDEO_FPS
+from tests.processes import stop
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 ATTACK_S = 6.0
 RATE = 10_000
-STAY_S = 26.0
+STAY_S = 240.0  # outlasts the trial on a loaded machine: the clients are stopped after it
+SETTLE_S = 30.0
 DROPPED = ("malformed", "spoofed", "unvalidated", "updates_rejected")
 
 
@@ -43,9 +45,18 @@ def test_hostile_host_is_survived(trial):
                 str(trial.folder / "acks.jsonl"))  # fmt: skip
     sent = agent_result(attack)
     ended = time.monotonic()
-    anne.finish()
-    bert.finish()
     served = trial.agent(anne_host, "digest", trial.url, WORLD)
+
+    def settled(client) -> bool:
+        """Reported a second past the attack, on the served version."""
+        last = client.kinds("stats")[-1:]
+        return any(e["time"] > ended + 1 and e["stats"]["version"] == served["version"]
+                   for e in last)  # fmt: skip
+
+    wait_for(lambda: settled(anne) and settled(bert), SETTLE_S)
+    for client in (anne, bert):
+        stop(client.process)  # SIGTERM ends a headless client cleanly (exit 0)
+        client.finish()
     print()
     print(f"hostile host sent {sent['sent']} in {sent['seconds']} s")
     for client in (anne, bert):
