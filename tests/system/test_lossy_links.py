@@ -19,6 +19,7 @@ from trial import EDITOR, WORLD, agent_result, ssrc_names, wait_for
 
 from client.outgoing import VIDEO_FPS
 from protocol.cuseeme import CuSeeMeEncoder
+from tests.processes import stop
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
@@ -30,12 +31,14 @@ LOSS_S = 15.0  # from when she is heard: past her last chat line
 EDITS = 12
 REFRESH_S = CuSeeMeEncoder().refresh_frames / VIDEO_FPS  # the encoder clients send with
 SLACK_S = 5 / VIDEO_FPS  # the frames in flight, the step that logs it, a busy machine
+STAY_S = 240.0  # outlasts the trial on a loaded machine: the clients are stopped after it
+MEET_S = 60.0  # anne's start on a loaded machine; that she chats only under loss is asserted
+SETTLE_S = 60.0
 
 
 def test_lossy_links(trial):
     _, anne_host, bert_host, cora_host = trial.lab.hosts
-    stay = CHAT_AT_S + LOSS_S + REFRESH_S + 15
-    listeners = {name: trial.start_client(host, name, [{"wait": stay}], "--no-audio", room="A")
+    listeners = {name: trial.start_client(host, name, [{"wait": STAY_S}], "--no-audio", room="A")
                  for name, host in (("bert", bert_host), ("cora", cora_host))}  # fmt: skip
     hosts = {"bert": bert_host, "cora": cora_host}
     up = wait_for(lambda: all(c.kinds("stats") for c in listeners.values()), 60)
@@ -43,11 +46,11 @@ def test_lossy_links(trial):
     chat = [{"wait": CHAT_AT_S}]
     for line in LINES:
         chat += [{"say": line}, {"wait": 0.3}]
-    anne = trial.start_client(anne_host, "anne", [*chat, {"wait": stay - CHAT_AT_S}],
-                              "--wav", ALSA_VOICE, room="A")  # fmt: skip
+    anne = trial.start_client(anne_host, "anne", [*chat, {"wait": STAY_S}], "--wav", ALSA_VOICE,
+                              room="A")  # fmt: skip
     met = wait_for(lambda: all("anne" in ssrc_names(c).values() for c in listeners.values()),
-                   CHAT_AT_S)  # fmt: skip
-    assert met, f"the listeners did not hear anne within {CHAT_AT_S} s of her start"
+                   MEET_S)  # fmt: skip
+    assert met, f"the listeners did not hear anne within {MEET_S} s of her launch"
     for name, host in hosts.items():
         host.drop_incoming(LOSSES[name], everything=True)
     lossy_from = time.monotonic()
@@ -58,10 +61,23 @@ def test_lossy_links(trial):
     for host in hosts.values():
         host.drop_incoming(0)
     lossless_from = time.monotonic()
-    anne.finish()
-    for client in listeners.values():
-        client.finish()
     served = trial.agent(anne_host, "digest", trial.url, WORLD)
+
+    def settled(client) -> bool:
+        """Every line heard, and reported past the refresh period after the loss on the
+        served version."""
+        heard = {e["text"] for e in client.kinds("chat")}
+        last = client.kinds("stats")[-1:]
+        return set(LINES) <= heard and any(
+            e["time"] > lossless_from + REFRESH_S + SLACK_S
+            and e["stats"]["version"] == served["version"]
+            for e in last
+        )
+
+    wait_for(lambda: all(map(settled, listeners.values())), SETTLE_S)
+    for client in (*listeners.values(), anne):
+        stop(client.process)  # SIGTERM ends a headless client cleanly (exit 0)
+        client.finish()
 
     sent = anne.kinds("chat-sent")
     assert [e["text"] for e in sent] == LINES
