@@ -29,8 +29,12 @@ from worlds.usd_store import save_world
 REPO = Path(__file__).resolve().parents[2]
 MCAST_RANGE = "239.255.224.0/20"
 EDITOR = "client-test-editor"
+# One world per test, each with groups of its own (its block of MCAST_RANGE): the modules'
+# servers (one per module and xdist worker) all host these worlds at the same groups, so two
+# tests sharing a world at once would hear each other. `linked` takes the next two blocks.
 WORLDS = ("hop", "view", "voice", "chat", "edit", "ui", "poseless", "behind", "lurker", "budget",
-          "lossy")  # fmt: skip
+          "lossy", "warmup")  # fmt: skip
+SPARE_BLOCK = len(WORLDS) + 2  # the first block neither WORLDS nor `linked` uses
 
 
 def two_rooms(name: str, block: int) -> World:
@@ -116,9 +120,10 @@ def linked(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, S
     link = f"http://127.0.0.1:{far_port}/worlds/far"
     near = build_world([RoomSpec("hall", [(0, 0), (10, 0), (10, 6), (0, 6)])], [spawn(5, 3, 0.0)],
                        [WallOverride((10, 3), WallFlag.LINK, link=link)], name="near",
-                       base_group="239.255.236.0")  # fmt: skip
+                       base_group=f"239.255.{224 + len(WORLDS)}.0")  # fmt: skip
     far = build_world([RoomSpec("lobby", [(10, 0), (20, 0), (20, 6), (10, 6)])],
-                      [spawn(15, 3, math.pi)], name="far", base_group="239.255.237.0")  # fmt: skip
+                      [spawn(15, 3, math.pi)], name="far",
+                      base_group=f"239.255.{225 + len(WORLDS)}.0")  # fmt: skip
     far_server = start_server(tmp_path_factory.mktemp("far"), {"far": far}, far_port)
     try:
         near_server = start_server(tmp_path_factory.mktemp("near"), {"near": near})

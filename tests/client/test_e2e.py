@@ -25,7 +25,7 @@ from client.audio.jitter import JitterBuffer
 from client.participants import Participant
 from client.render.sprites import SpriteKind, default_bitmap
 from client.session import Session, SessionConfig
-from protocol import rtp
+from protocol import pose, rtp
 from protocol.chat import is_chat
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
@@ -64,12 +64,14 @@ def test_walking_into_the_next_room_hops_groups(server, client) -> None:
     steps = [{"wait": 1}, {"goto": [18, 3]}, {"wait": 2}]
     ada = client(server.url, "hop", "ada", steps, "--synthetic", "1", "--no-audio",
                  "--radius", "4")  # fmt: skip
-    heard: list[float] = []
+    # The room each pose on west's group says it was sent from: read from the packet, not
+    # from when this loop got round to it (a loaded machine can hold a packet here for long).
+    sent_from: list[int] = []
     while ada.process.poll() is None:
         if select.select([watch], [], [], 0.1)[0]:
             data = watch.recv(65536)
-            if not is_chat(data) and rtp.decode_rtp(data).payload_type == 97:
-                heard.append(time.monotonic())
+            if not is_chat(data) and (packet := rtp.decode_rtp(data)).payload_type == 97:
+                sent_from.append(pose.decode_pose(packet.payload).room_id)
     ada.finish()
     watch.close()
     events = ada.read_events()
@@ -80,9 +82,8 @@ def test_walking_into_the_next_room_hops_groups(server, client) -> None:
     left = {e["room"]: e["time"] for e in _kinds(events, "left-group")}
     assert joined[0] < joined[1] < crossed, "east's group is joined before the doorway"
     assert crossed < left[0], "west's group is left after crossing, not before"
-    # Monotonic clocks are system-wide, so the client's event times compare with ours.
-    assert any(t < crossed for t in heard), "ada's poses were on west's group while there"
-    assert not [t for t in heard if t > crossed + 0.5], "ada still sends to west's group"
+    assert 0 in sent_from, "ada's poses were on west's group while there"
+    assert 1 not in sent_from, "ada still sends to west's group from east"
 
 
 def _standing_at(session: Session, place: tuple[float, float]) -> bool:

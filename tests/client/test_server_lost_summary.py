@@ -7,10 +7,9 @@ import os
 import signal
 import time
 
-from tests.client.conftest import start_server, two_rooms
+from tests.client.conftest import SPARE_BLOCK, start_server, two_rooms
 
-# A block of the client tests' range that no module-wide world uses (WORLDS take 0..9).
-BLOCK = 10
+BLOCK = SPARE_BLOCK  # and the next: a block no other client test's world uses
 
 
 def test_the_summary_says_the_server_was_lost_and_not_back(tmp_path, client) -> None:

@@ -31,7 +31,7 @@ def test_warmup_module_compiles_and_reports(tmp_path):
 def test_a_cold_kernel_cache_costs_the_walk_none_of_its_time(server, client, tmp_path):
     mix = tmp_path / "mix.wav"
     cold = ("env", f"NUMBA_CACHE_DIR={tmp_path / 'cold'}")
-    walker = client(server.url, "hop", "cold", [{"wait": SCRIPT_S}], "--no-video", "--no-audio",
+    walker = client(server.url, "warmup", "cold", [{"wait": SCRIPT_S}], "--no-video", "--no-audio",
                     "--audio-out", str(mix), prefix=cold)  # fmt: skip
     output = walker.finish(timeout=300)
     assert "compiled the renderer and mixer" in output
