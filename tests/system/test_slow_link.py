@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from trial import REPO, Trial, frames_between, stop, wait_for
+from trial import PORT, REPO, Trial, frames_between, stop, wait_for
 
 from client.headless import FRAME_FPS
 
@@ -32,7 +32,7 @@ RATE_BYTES = RATE_BITS / 8
 BITE = 0.9  # a limited transfer takes at least this share of bytes/rate (tbf's burst is small)
 WELL_BEFORE = 0.5  # the spawn room is in within this share of the whole world's floor
 MANIFEST_SHARE = 0.25  # at most this share of the world's bytes: everything waits for it
-STAY_S = 60.0  # the clients' scripts outlast the test; they are stopped at its end
+STAY_S = 240.0  # the clients' scripts outlast the test on a loaded machine; stopped at its end
 DETAILED_COLOURS = 8  # a view with more distinct colours than this is not flat
 
 
@@ -57,6 +57,13 @@ def _download(trial: Trial, host, path: str, *options: str) -> tuple[int, float]
     measured = ("-o", "/dev/null", "-w", "%{size_download} %{time_total}", f"{trial.url}{path}")
     size, seconds = trial.run(host, "curl", "-sf", *options, *measured).split()
     return int(size), float(seconds)
+
+
+def _connected(trial: Trial, host) -> bool:
+    """The scene server holds an established TCP connection from `host`."""
+    lines = trial.run(trial.server_host, "ss", "-Htn", "state", "established", "sport", "=",
+                      f":{PORT}").splitlines()  # fmt: skip
+    return any(line.split()[-1].rsplit(":", 1)[0] == host.address for line in lines)
 
 
 def _first_detailed_frame_s(video: Path) -> float | None:
@@ -105,9 +112,13 @@ def test_progressive_streaming_over_a_slow_link(slow_trial):
     )
 
     video = trial.folder / "slow.mp4"
-    launched = time.monotonic()
+    started = time.monotonic()
     slow = trial.start_client(slow_host, "slow", [{"wait": STAY_S}], "--no-audio",
                               "--record", str(video), room="A", video=False)  # fmt: skip
+    # The link's clock starts when the client reaches the server, not at its launch: how long
+    # a loaded machine takes to start a client process is not the link's doing.
+    assert wait_for(lambda: _connected(trial, slow_host), 60), slow.log.read_text()[-2000:]
+    reached = time.monotonic()
     # Nothing streams before the manifest is in: it crosses the link too.
     floor = (manifest_bytes + world_bytes) / RATE_BYTES
     rooms_floor = (manifest_bytes + room_bytes) / RATE_BYTES
@@ -119,7 +130,7 @@ def test_progressive_streaming_over_a_slow_link(slow_trial):
     first = min(e["time"] for e in events)
     everything = next(e["time"] for e in slow.kinds("stats")
                       if e["stats"]["digest"] == served["digest"])  # fmt: skip
-    spawn_s, all_rooms_s = first - launched, everything - launched
+    spawn_s, all_rooms_s = first - reached, everything - reached
     joined = [e for e in slow.kinds("joined-group") if e["time"] == first]
     assert joined, "the slow client joined no room group when its spawn room arrived"
     assert spawn_s < WELL_BEFORE * floor, (
@@ -130,19 +141,20 @@ def test_progressive_streaming_over_a_slow_link(slow_trial):
     assert detailed is not None, "the slow client never drew more than a flat view"
     assert spawn_s + detailed < all_rooms_s, "the view had no detail until the world was whole"
 
-    seen = [e["time"] - launched for e in slow.kinds("first-frame")]
+    seen = [e["time"] - reached for e in slow.kinds("first-frame")]
     assert len(seen) == len(people) and max(seen) < all_rooms_s, (
         f"the slow client saw {len(seen)} of {len(people)} people before its world was whole"
     )
-    decoded = {c.name: frames_between(c.kinds("stats"), launched, everything) for c in people}
+    decoded = {c.name: frames_between(c.kinds("stats"), reached, everything) for c in people}
     assert all(decoded.values()), f"video stopped while the world streamed: {decoded}"
     print(
         f"\nMAP12 over {RATE_BITS / 1e6:g} Mbit/s: world.usdc {usdc_bytes} B in {limited_s:.2f} s "
         f"(floor {usdc_floor:.2f} s, {unlimited_s:.3f} s unlimited); stream {world_bytes} B "
         f"(rooms {room_bytes} B), manifest {manifest_bytes} B: floor {floor:.2f} s "
         f"(rooms {rooms_floor:.2f} s); "
-        f"spawn room drawn {spawn_s:.2f} s after launch, with detail {spawn_s + detailed:.2f} s, "
+        f"the client reached the server {reached - started:.2f} s after its launch; "
+        f"spawn room drawn {spawn_s:.2f} s after that, with detail {spawn_s + detailed:.2f} s, "
         f"all {len(manifest['rooms'])} rooms "
-        f"{all_rooms_s:.2f} s; it saw both people's video {max(seen):.2f} s after launch; "
+        f"{all_rooms_s:.2f} s; it saw both people's video {max(seen):.2f} s after reaching it; "
         f"video decoded by them meanwhile: {decoded}"
     )
