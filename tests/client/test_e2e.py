@@ -190,9 +190,18 @@ def test_video_is_decoded_within_the_radius_and_the_budget_only(server, client) 
         assert step_sessions(sessions, 40, lambda: all(map(placed, sessions))), "not arrived"
         # While they walked the ranking changed; standing, it holds.
         before = [_frames_decoded(session) for session in sessions]
+
+        def decoded() -> list[dict[str, int]]:
+            return [{name: count - was[name] for name, count in _frames_decoded(session).items()}
+                    for session, was in zip(sessions, before, strict=True)]  # fmt: skip
+
+        def enough() -> bool:
+            bob, bea = decoded()
+            return min(bob["ada"], bea["ada"], bea["cleo"]) >= 5
+
         step_sessions(sessions, 2.0)  # 20 frames sent by each
-        bob, bea = ({name: count - was[name] for name, count in _frames_decoded(session).items()}
-                    for session, was in zip(sessions, before, strict=True))  # fmt: skip
+        step_sessions(sessions, 20, enough)  # on, if a loaded machine held the senders up
+        bob, bea = decoded()
         assert bob["ada"] >= 5 and bob["cleo"] == bob["dan"] == 0, bob  # the best-ranked only
         assert bea["ada"] >= 5 and bea["cleo"] >= 5 and bea["dan"] == 0, bea  # pruned: dan
     finally:
