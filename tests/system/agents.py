@@ -3,7 +3,8 @@
 Each prints one JSON document on stdout (or JSON lines to a file, flushed as it goes, so a
 kill leaves what was done on disk):
 
-    watch SECONDS PORT...             what this host's sockets receive, per group
+    watch SECONDS PORT...             what this host's sockets receive, per group (until
+                                      SIGTERM, if that comes first)
     healthy URL                       wait until a scene server answers /healthz
     edit-burst URL WORLD TOKEN N OUT  post N edits one after another, retrying while the server
                                       is down; each acknowledgement is a line of OUT
@@ -19,6 +20,7 @@ import json
 import os
 import random
 import select
+import signal
 import socket
 import struct
 import sys
@@ -32,6 +34,7 @@ from protocol import pose, rtp, scene
 from protocol.edit_batch import encode_batch
 
 IP_PKTINFO = 8
+SO_TIMESTAMPNS = 35  # Linux: each datagram's arrival time (CLOCK_REALTIME) as ancillary data
 WATCH_PORT_SPAN = 6  # audio, video, pose and their RTCP
 RATE_LIMITED_S = 0.05  # the server refills its request bucket at 200 a second
 
@@ -53,7 +56,10 @@ def _get(url: str, timeout: float = 5.0) -> bytes:
 def watch(seconds: float, ports: list[int]) -> dict:
     """Sockets bound to the room ports that join nothing and leave IP_MULTICAST_ALL at its
     default (1): they receive whatever group this *host* is a member of, which is the host's
-    membership as the network sees it."""
+    membership as the network sees it. Each datagram is timed by the kernel as it arrived, on
+    the monotonic clock, however late a loaded machine lets this loop read it."""
+    stopped: list[int] = []
+    signal.signal(signal.SIGTERM, lambda signum, _: stopped.append(signum))
     socks = []
     for port in ports:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -61,6 +67,7 @@ def watch(seconds: float, ports: list[int]) -> dict:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         sock.setsockopt(socket.IPPROTO_IP, IP_PKTINFO, 1)
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.bind(("0.0.0.0", port))
         sock.setblocking(False)
         socks.append(sock)
@@ -68,15 +75,18 @@ def watch(seconds: float, ports: list[int]) -> dict:
     heard: dict[str, list[float]] = {}
     senders: dict[str, set[str]] = {}
     end = time.monotonic() + seconds
-    while (left := end - time.monotonic()) > 0:
+    while not stopped and (left := end - time.monotonic()) > 0:
         for sock in select.select(socks, [], [], min(left, 0.1))[0]:
-            while True:  # drain it, so the time read is the time of arrival
+            while True:
                 try:
-                    _, ancillary, _, sender = sock.recvmsg(65536, 64)
+                    _, ancillary, _, sender = sock.recvmsg(65536, 128)
                 except BlockingIOError:
                     break
-                group = next(socket.inet_ntoa(d[8:12]) for _, k, d in ancillary if k == IP_PKTINFO)
-                heard.setdefault(group, []).append(round(time.monotonic(), 3))
+                data = {kind: d for _, kind, d in ancillary}
+                group = socket.inet_ntoa(data[IP_PKTINFO][8:12])
+                seconds, nanoseconds = struct.unpack("qq", data[SO_TIMESTAMPNS])
+                arrived = seconds + nanoseconds / 1e9 - (time.time() - time.monotonic())
+                heard.setdefault(group, []).append(round(arrived, 3))
                 senders.setdefault(group, set()).add(sender[0])
     return {"heard": heard, "senders": {g: sorted(s) for g, s in senders.items()}}
 

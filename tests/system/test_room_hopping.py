@@ -15,10 +15,13 @@ from __future__ import annotations
 import pytest
 from trial import agent_result, ssrc_names, wait_for
 
+from tests.processes import stop
+
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 RADIUS = "6"
-STAND_S = 40.0
+STAND_S = 240.0  # outlasts cora's walk on a loaded machine: anne, bert and the watchers are
+# stopped once she is done
 SLACK_S = 0.25  # event times are logged once per step; a step is ~10 ms, scheduling adds more
 JOIN_LAG_TARGET_S = 0.3
 
@@ -76,8 +79,7 @@ def test_room_hopping_across_hosts(trial):
     channels = trial.room_channels()
     groups = {name: group for name, (group, _) in channels.items()}
     ports = sorted({port + k for _, port in channels.values() for k in range(6)})
-    watch_s = str(STAND_S + 4)
-    watchers = {h.namespace: trial.start_agent(h, "watch", watch_s, *map(str, ports))
+    watchers = {h.namespace: trial.start_agent(h, "watch", str(STAND_S), *map(str, ports))
                 for h in (anne_host, bert_host, cora_host)}  # fmt: skip
     for process in watchers.values():
         assert "ready" in process.stdout.readline()
@@ -89,8 +91,11 @@ def test_room_hopping_across_hosts(trial):
     walk = [{"wait": 4}, {"goto": [38, 3]}, {"wait": 1}, {"goto": [25, 3]}, {"wait": 1}]
     cora = trial.start_client(cora_host, "cora", walk, *extra, room="A")
     cora.finish()
-    anne.finish()
-    bert.finish()
+    for client in (anne, bert):
+        stop(client.process)  # SIGTERM ends a headless client cleanly (exit 0)
+        client.finish()
+    for process in watchers.values():
+        process.terminate()  # a watcher stops on SIGTERM and reports what it heard
     watched = {name: agent_result(p) for name, p in watchers.items()}
     heard = {name: w["heard"] for name, w in watched.items()}
     clients = {anne_host.namespace: anne, bert_host.namespace: bert, cora_host.namespace: cora}
