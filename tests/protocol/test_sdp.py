@@ -137,6 +137,9 @@ def sent_samples(packets: int) -> np.ndarray:
     return mulaw.decode(mulaw.encode(np.concatenate(sent)))
 
 
+SENDER_S = 30  # longer than ffmpeg's probing and recording on a loaded machine; killed after
+
+
 @pytest.fixture
 def namespace():
     """A network namespace whose loopback routes 239.255/16, so ffmpeg's join lands on lo."""
@@ -162,7 +165,8 @@ def test_ffmpeg_receives_room_audio_from_our_sdp(namespace: str, tmp_path: Path)
     (tmp_path / "room.sdp").write_bytes(sdp.room_sdp(room))
     in_ns = ["ip", "netns", "exec", namespace]
     sender = subprocess.Popen(
-        [*in_ns, sys.executable, "-c", SENDER, room.group, str(room.port), "8"], cwd=REPO
+        [*in_ns, sys.executable, "-c", SENDER, room.group, str(room.port), str(SENDER_S)],
+        cwd=REPO,
     )
     try:
         ffmpeg = subprocess.run(
@@ -181,6 +185,8 @@ def test_ffmpeg_receives_room_audio_from_our_sdp(namespace: str, tmp_path: Path)
     # ffmpeg starts on whichever packet it hears first; from there it must decode every sample
     # exactly as sent (no packet is lost on loopback, and G.711 decoding is a fixed table).
     n = mulaw.SAMPLES_PER_PACKET
-    sent = sent_samples(8 * 50)
-    first = next(k for k in range(8 * 50) if np.array_equal(sent[k * n : (k + 1) * n], samples[:n]))
+    sent = sent_samples(SENDER_S * 50)
+    first = next(
+        k for k in range(SENDER_S * 50) if np.array_equal(sent[k * n : (k + 1) * n], samples[:n])
+    )
     np.testing.assert_array_equal(samples, sent[first * n : first * n + len(samples)])
