@@ -229,6 +229,27 @@ def shadow_tolerant_distance(frame: np.ndarray, background: np.ndarray) -> np.nd
     return out.reshape(height, width)
 
 
+# The metrics as codes, for the compiled pipeline (client.video.segmentation maps its enum).
+LUMA, UV, NORMALISED_CHROMA, SHADOW_TOLERANT = range(4)
+
+
+@njit(cache=True, nogil=True)
+def distance(
+    frame: np.ndarray, background: np.ndarray, metric: int, tolerance: float
+) -> np.ndarray:
+    """The distance image of metric `metric` (one of the codes above); with UV and a
+    tolerance above 0, shadows suppressed (uv_shadowless_distance)."""
+    if metric == UV:
+        if tolerance > 0:
+            return uv_shadowless_distance(frame, background, tolerance)
+        return uv_distance(frame, background)
+    if metric == NORMALISED_CHROMA:
+        return normalised_chroma_distance(frame, background)
+    if metric == SHADOW_TOLERANT:
+        return shadow_tolerant_distance(frame, background)
+    return luma_distance(frame, background)
+
+
 # Multiresolution works on 8 pixels at once as a uint64 word (little-endian: byte i is
 # pixel i of the word), so a block's row is one word; bit-twiddling as the paper's tricks.
 _HIGH_BITS = np.uint64(0x8080808080808080)
@@ -260,11 +281,29 @@ def _byte_sum(word: np.uint64) -> np.int64:
     return np.int64((pairs * np.uint64(0x0001000100010001)) >> np.uint64(48))
 
 
+@njit(cache=True, nogil=True)
+def _words(image: np.ndarray) -> np.ndarray:
+    """A C-contiguous uint8 image (H, W) as its rows of 8-pixel words (H, W / 8)."""
+    return image.reshape(-1).view(np.uint64).reshape(image.shape[0], image.shape[1] // BLOCK)
+
+
+@njit(cache=True, nogil=True)
+def _packed_above(distances: np.uint64, limits: np.uint64) -> np.uint8:
+    """8 pixels' distance > threshold, packed to a byte (bit i is pixel i)."""
+    return _gathered(_bytes_above(distances, limits))
+
+
+@njit(cache=True, nogil=True)
 def threshold_packed(distance: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """distance > thresholds, packed 8 pixels to a byte (bit i of byte b is pixel 8 b + i).
-
-    numpy's packbits does it 6x faster than a per-bit loop."""
-    return np.packbits(distance > thresholds, axis=1, bitorder="little")
+    Both images C-contiguous, widths a multiple of 8; a word at a time, as multiresolution
+    refines its boundary blocks."""
+    distances, limits = _words(distance), _words(thresholds)
+    out = np.empty(distances.shape, np.uint8)
+    for y in range(out.shape[0]):
+        for bx in range(out.shape[1]):
+            out[y, bx] = _packed_above(distances[y, bx], limits[y, bx])
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -292,9 +331,8 @@ def multiresolution_threshold_packed(distance: np.ndarray, thresholds: np.ndarra
     blindly. This drops speckle far from the figure and fills pinholes deep inside it.
     Both images must be C-contiguous, with height and width multiples of 8.
     """
-    height, cols = distance.shape[0], distance.shape[1] // BLOCK
-    distances = distance.reshape(-1).view(np.uint64).reshape(height, cols)
-    limits = thresholds.reshape(-1).view(np.uint64).reshape(height, cols)
+    distances, limits = _words(distance), _words(thresholds)
+    height, cols = distances.shape
     coarse = _coarse_foreground(distances, limits)
     rows = coarse.shape[0]
     out = np.zeros((height, cols), np.uint8)
@@ -308,7 +346,7 @@ def multiresolution_threshold_packed(distance: np.ndarray, thresholds: np.ndarra
                 if hits == 9:
                     out[y, bx] = 0xFF
                 elif hits > 0:
-                    out[y, bx] = _gathered(_bytes_above(distances[y, bx], limits[y, bx]))
+                    out[y, bx] = _packed_above(distances[y, bx], limits[y, bx])
     return out
 
 
@@ -341,11 +379,12 @@ def _drift(b: np.ndarray, f: np.ndarray, m: np.ndarray, rate: float, limit: floa
         _move(b, f, 2 * count + i, step)
 
 
+@njit(cache=True, nogil=True)
 def drift_background(
     background: np.ndarray, frame: np.ndarray, mask: np.ndarray, rate: float, luma_limit: float
 ) -> None:
     """The running average of background pixels, in place: those the mask calls background
-    and whose luma (plane 0) is within luma_limit of the background's.
+    and whose luma (plane 0) is within luma_limit of the background's. All C-contiguous.
 
     The luma condition keeps shading-tolerant metrics from learning shadows into the
     background; slow drift never moves a pixel that far in one frame.

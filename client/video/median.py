@@ -33,9 +33,25 @@ def pack_mask(mask: np.ndarray) -> np.ndarray:
     return np.packbits(mask.astype(bool), axis=1, bitorder="little")
 
 
+@njit(cache=True, nogil=True)
+def _pixel_bytes(byte: np.uint8) -> np.uint64:
+    """A packed byte's 8 pixels as the bytes of a word, 0 or 1 each (bit k to byte k): the
+    nibbles, pairs and bits moved apart in three shifts."""
+    word = np.uint64(byte)
+    word = (word | (word << np.uint64(28))) & np.uint64(0x0000000F0000000F)
+    word = (word | (word << np.uint64(14))) & np.uint64(0x0003000300030003)
+    return (word | (word << np.uint64(7))) & np.uint64(0x0101010101010101)
+
+
+@njit(cache=True, nogil=True)
 def unpack_mask(packed: np.ndarray) -> np.ndarray:
-    """Packed rows (H, W // 8) -> 0/1 mask (H, W) uint8."""
-    return np.unpackbits(packed, axis=1, bitorder="little")
+    """C-contiguous packed rows (H, W // 8) -> 0/1 mask (H, W) uint8: np.unpackbits's
+    result, without a call back into numpy from the compiled pipeline."""
+    flat = packed.reshape(-1)
+    out = np.empty(flat.size, np.uint64)
+    for i in range(flat.size):
+        out[i] = _pixel_bytes(flat[i])
+    return out.view(np.uint8).reshape(packed.shape[0], 8 * packed.shape[1])
 
 
 def require_packable_width(width: int, pixels: int = 8) -> None:
@@ -134,6 +150,19 @@ def _median_words(
     return out
 
 
+@njit(cache=True, nogil=True)
+def _exact_median(
+    packed: np.ndarray, table: np.ndarray, pixels: int, keep: int, fill: int, spread: np.ndarray
+) -> np.ndarray:
+    """The exact filter on a C-contiguous packed mask, with `table` = row_count_table(pixels)."""
+    if pixels == 8:
+        return _median_words(packed, table, 8, keep, fill, spread)
+    height, row_bytes = packed.shape
+    words = packed.reshape(-1).view(np.uint16).reshape(height, row_bytes // 2)  # little-endian
+    out = _median_words(words, table, 16, keep, fill, spread)
+    return out.reshape(-1).view(np.uint8).reshape(height, row_bytes)
+
+
 def median3x3_packed(
     packed: np.ndarray,
     pixels_per_lookup: int = 8,
@@ -147,13 +176,17 @@ def median3x3_packed(
     pixel needs only `keep` ones in its window to stay and a background one `fill` to turn.
     """
     require_window_counts(keep, fill)
-    if pixels_per_lookup == 8:
-        return _median_words(packed, row_count_table(8), 8, keep, fill, spread_table())
-    if pixels_per_lookup != 16:
+    if pixels_per_lookup not in (8, 16):
         raise ValueError(f"lookup tables cover 8 or 16 pixels, not {pixels_per_lookup}")
-    require_packable_width(8 * packed.shape[1], 16)
-    words = np.ascontiguousarray(packed).view("<u2")  # little-endian keeps pixel order
-    return _median_words(words, row_count_table(16), 16, keep, fill, spread_table()).view(np.uint8)
+    require_packable_width(8 * packed.shape[1], pixels_per_lookup)
+    return _exact_median(
+        np.ascontiguousarray(packed),
+        row_count_table(pixels_per_lookup),
+        pixels_per_lookup,
+        keep,
+        fill,
+        spread_table(),
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -185,3 +218,20 @@ def separable_median_packed(packed: np.ndarray) -> np.ndarray:
         for b in range(row_bytes):
             out[y, b] = _majority3(above[b], across[y, b], below[b])
     return out
+
+
+# The filters as codes for the compiled pipeline: an exact one is its table's pixel count.
+UNFILTERED, SEPARABLE = 0, 1
+
+
+@njit(cache=True, nogil=True)
+def filtered(
+    packed: np.ndarray, kind: int, keep: int, fill: int, table: np.ndarray, spread: np.ndarray
+) -> np.ndarray:
+    """A C-contiguous packed mask through filter `kind`: UNFILTERED, SEPARABLE, or 8 or 16
+    for the exact one over `table` = row_count_table(kind), window counts checked already."""
+    if kind == UNFILTERED:
+        return packed
+    if kind == SEPARABLE:
+        return separable_median_packed(packed)
+    return _exact_median(packed, table, kind, keep, fill, spread)

@@ -16,6 +16,7 @@ from enum import Enum
 
 import cv2
 import numpy as np
+from numba import njit
 
 from client.video import difference, median
 from client.video.median import MEDIAN_COUNT
@@ -39,7 +40,14 @@ class MedianFilter(Enum):
     NONE = "none"
 
 
-_EXACT = {MedianFilter.EXACT: 8, MedianFilter.EXACT_16: 16}  # pixels per lookup
+_EXACT = (MedianFilter.EXACT, MedianFilter.EXACT_16)
+# The filters as the compiled pipeline's codes (an exact one's is its table's pixels).
+_MEDIAN_KIND = {
+    MedianFilter.EXACT: 8,
+    MedianFilter.EXACT_16: 16,
+    MedianFilter.SEPARABLE: median.SEPARABLE,
+    MedianFilter.NONE: median.UNFILTERED,
+}
 
 
 @dataclass(frozen=True)
@@ -117,11 +125,11 @@ PRESETS = {
     ),
 }  # fmt: skip
 
-_DISTANCE = {
-    ColourMetric.LUMA: difference.luma_distance,
-    ColourMetric.UV: difference.uv_distance,
-    ColourMetric.NORMALISED_CHROMA: difference.normalised_chroma_distance,
-    ColourMetric.SHADOW_TOLERANT: difference.shadow_tolerant_distance,
+_METRIC_CODE = {
+    ColourMetric.LUMA: difference.LUMA,
+    ColourMetric.UV: difference.UV,
+    ColourMetric.NORMALISED_CHROMA: difference.NORMALISED_CHROMA,
+    ColourMetric.SHADOW_TOLERANT: difference.SHADOW_TOLERANT,
 }
 
 
@@ -143,9 +151,9 @@ class BackgroundModel:
         return None if self.spread is None else float(np.median(self.spread))
 
 
-def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
-    """A BGR (or, for luma, grey) uint8 frame (H, W[, 3]) as the planes (C, H, W) the
-    metric compares."""
+def _checked_frame(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
+    """A BGR (or, for luma, grey) uint8 frame (H, W[, 3]) checked, as the compiled pipeline
+    takes it: for luma its grey plane (1, H, W), else the BGR image, C-contiguous."""
     if image.dtype != np.uint8:
         raise SegmentationError(f"frames must be uint8, got {image.dtype}")
     if image.ndim == 2:
@@ -156,7 +164,71 @@ def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
         raise SegmentationError(f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}")
     if metric is ColourMetric.LUMA:
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[None]
-    return difference.yuv_planes(np.ascontiguousarray(image))
+    return np.ascontiguousarray(image)
+
+
+@njit(cache=True, nogil=True)
+def _planes(frame: np.ndarray, metric: int) -> np.ndarray:
+    """A checked frame (see _checked_frame) as the planes (C, H, W) the metric compares."""
+    return frame if metric == difference.LUMA else difference.yuv_planes(frame)
+
+
+def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
+    """A BGR (or, for luma, grey) uint8 frame (H, W[, 3]) as the planes (C, H, W) the
+    metric compares."""
+    return _planes(_checked_frame(image, metric), _METRIC_CODE[metric])
+
+
+# The whole per-frame pipeline in one compiled call: calls between compiled functions cost
+# nothing and their arrays are never boxed, where each stage called from Python cost about
+# 1 us. numba's on-disk cache keys this function on this file's source only, not on the
+# kernels it calls (difference.py, median.py): after editing those, delete
+# client/video/__pycache__/segmentation.*.nb[ic], or segment() keeps running the old
+# kernels (tests/video/test_pipeline.py then fails).
+@njit(cache=True, nogil=True)
+def _segment_frame(
+    frame: np.ndarray,
+    background: np.ndarray,
+    thresholds: np.ndarray,
+    metric: int,
+    tolerance: float,
+    multiresolution: bool,
+    median_kind: int,
+    keep: int,
+    fill: int,
+    table: np.ndarray,
+    spread: np.ndarray,
+    drift_rate: float,
+    drift_limit: float,
+) -> np.ndarray:
+    """Mask (H, W) uint8 of a checked frame (see _checked_frame), drifting the background."""
+    planes = _planes(frame, metric)
+    distance = difference.distance(planes, background, metric, tolerance)
+    if multiresolution:
+        packed = difference.multiresolution_threshold_packed(distance, thresholds)
+    else:
+        packed = difference.threshold_packed(distance, thresholds)
+    mask = median.unpack_mask(median.filtered(packed, median_kind, keep, fill, table, spread))
+    if drift_rate > 0:
+        difference.drift_background(background, planes, mask, drift_rate, drift_limit)
+    return mask
+
+
+def _kernel_settings(config: SegmenterConfig) -> tuple:
+    """_segment_frame's arguments after the arrays, for a config (typed as it compiles)."""
+    kind = _MEDIAN_KIND[config.median]
+    return (
+        _METRIC_CODE[config.metric],
+        float(config.shadow_tolerance),
+        bool(config.multiresolution),
+        kind,
+        int(config.median_keep),
+        int(config.median_fill),
+        median.row_count_table(16 if kind == 16 else 8),  # the 8-pixel one unused unless exact
+        median.spread_table(),
+        float(config.drift_rate),
+        float(config.threshold),
+    )
 
 
 def grouped_median(values: np.ndarray) -> np.ndarray:
@@ -182,7 +254,8 @@ def background_model(views: Sequence[np.ndarray], metric: ColourMetric) -> Backg
     if len(stack) == 1:
         return BackgroundModel(stack[0].astype(np.float32), None)
     planes = np.median(stack, axis=0).astype(np.float32)
-    distances = np.stack([_DISTANCE[metric](view, planes) for view in stack])
+    code = _METRIC_CODE[metric]
+    distances = np.stack([difference.distance(view, planes, code, 0.0) for view in stack])
     return BackgroundModel(planes, np.float32(1.4826) * grouped_median(distances))
 
 
@@ -190,10 +263,20 @@ class Segmenter:
     """Holds the captured background; the UI drives it frame by frame."""
 
     def __init__(self, config: SegmenterConfig = SegmenterConfig()) -> None:
-        self.config = config
+        self._configure(config)
         self._model: BackgroundModel | None = None
         self._background: np.ndarray | None = None
         self._thresholds: np.ndarray | None = None
+
+    @property
+    def config(self) -> SegmenterConfig:
+        """Changed only through set_threshold and a capture, which keep the kernel's
+        settings in step with it."""
+        return self._config
+
+    def _configure(self, config: SegmenterConfig) -> None:
+        self._config = config
+        self._settings = _kernel_settings(config)
 
     @property
     def background(self) -> np.ndarray | None:
@@ -206,7 +289,7 @@ class Segmenter:
         return self._thresholds
 
     def set_threshold(self, threshold: int) -> None:
-        self.config = replace(self.config, threshold=int(threshold))
+        self._configure(replace(self.config, threshold=int(threshold)))
         if self._model is not None:
             self._thresholds = self._threshold_map(self._model)
 
@@ -220,7 +303,14 @@ class Segmenter:
 
     def use_background(self, model: BackgroundModel) -> None:
         """Adopt a captured model (built for this metric); drops drift."""
-        height, width = model.planes.shape[1:]
+        count, height, width = model.planes.shape
+        needed = 1 if self.config.metric is ColourMetric.LUMA else 3
+        if count != needed:  # the compiled pipeline would read past the planes
+            raise SegmentationError(
+                f"a background of {count} plane(s) does not serve the"
+                f" {self.config.metric.value} metric, which compares {needed}; capture it with"
+                " this segmenter"
+            )
         word = 16 if self.config.median is MedianFilter.EXACT_16 else 8
         if width % word or (self.config.multiresolution and height % difference.BLOCK):
             raise SegmentationError(
@@ -228,8 +318,8 @@ class Segmenter:
                 " at a time and multiresolution on 8x8 blocks; use a CU-SeeMe frame size"
             )
         if model.scene_sigma is not None:
-            self.config = replace(
-                self.config, threshold=self.config.threshold_for(model.scene_sigma)
+            self._configure(
+                replace(self.config, threshold=self.config.threshold_for(model.scene_sigma))
             )
         self._model = model
         self._background = model.planes.copy()
@@ -246,35 +336,14 @@ class Segmenter:
         """Foreground mask (H, W) uint8, 1 = foreground, for a frame like the background."""
         if self._background is None or self._thresholds is None:
             raise SegmentationError("no background yet: capture the empty scene first")
-        planes = colour_planes(image, self.config.metric)
-        if planes.shape != self._background.shape:
+        frame = _checked_frame(image, self._config.metric)
+        if image.shape[:2] != self._background.shape[1:]:
             (height, width), (height_b, width_b) = image.shape[:2], self._background.shape[1:]
             raise SegmentationError(
                 f"frame size {width}x{height} differs from the background's {width_b}x{height_b};"
                 " recapture the background after resizing"
             )
-        if self.config.shadow_tolerance > 0:
-            distance = difference.uv_shadowless_distance(
-                planes, self._background, self.config.shadow_tolerance
-            )
-        else:
-            distance = _DISTANCE[self.config.metric](planes, self._background)
-        if self.config.multiresolution:
-            packed = difference.multiresolution_threshold_packed(distance, self._thresholds)
-        else:
-            packed = difference.threshold_packed(distance, self._thresholds)
-        if self.config.median is MedianFilter.SEPARABLE:
-            packed = median.separable_median_packed(packed)
-        elif self.config.median is not MedianFilter.NONE:
-            packed = median.median3x3_packed(
-                packed, _EXACT[self.config.median], self.config.median_keep, self.config.median_fill
-            )
-        mask = median.unpack_mask(packed)
-        if self.config.drift_rate > 0:
-            difference.drift_background(
-                self._background, planes, mask, self.config.drift_rate, self.config.threshold
-            )
-        return mask
+        return _segment_frame(frame, self._background, self._thresholds, *self._settings)
 
 
 def threshold_from_noise(

@@ -22,6 +22,7 @@ from client.video.segmentation import (
     SegmentationError,
     Segmenter,
     SegmenterConfig,
+    background_model,
     grouped_median,
     threshold_from_noise,
 )
@@ -527,6 +528,8 @@ def test_misuse_gets_clear_errors() -> None:
         segmenter.segment(np.zeros((16, 8, 3), np.uint8))
     with pytest.raises(SegmentationError, match="uint8"):
         segmenter.segment(np.zeros((8, 8, 3), np.float32))
+    with pytest.raises(SegmentationError, match=r"1 plane\(s\) does not serve the uv metric"):
+        segmenter.use_background(background_model([np.zeros((8, 8), np.uint8)], ColourMetric.LUMA))
     with pytest.raises(SegmentationError, match="no views"):
         segmenter.capture_background_views([])
     with pytest.raises(SegmentationError, match="differ in size"):
