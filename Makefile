@@ -32,8 +32,17 @@ node-tools: system-packages
 
 # numba compiles the client's kernels on first use (about a minute here) and caches them:
 # doing it once at set-up keeps that minute out of the demo's tour and the tests' clocks.
-kernels: $(VENV)/.installed
+# numba stamps a cached kernel with its own file only, but ours compile in kernels from other
+# modules (segmentation composes difference's and median's, the renderer calls worlds'), so
+# once any kernel source changes every cache goes: none may run code from the old source.
+KERNEL_SOURCES := $(shell grep -rl --include='*.py' '@njit' client worlds protocol)
+
+$(VENV)/.kernels: $(VENV)/.installed $(KERNEL_SOURCES)
+	find client worlds protocol -path '*/__pycache__/*.nb[ic]' -delete
 	$(PY) -m client.warmup
+	touch $@
+
+kernels: $(VENV)/.kernels
 
 demo: system-packages kernels
 	$(PY) -m tools.demo

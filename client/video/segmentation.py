@@ -182,9 +182,9 @@ def colour_planes(image: np.ndarray, metric: ColourMetric) -> np.ndarray:
 # The whole per-frame pipeline in one compiled call: calls between compiled functions cost
 # nothing and their arrays are never boxed, where each stage called from Python cost about
 # 1 us. numba's on-disk cache keys this function on this file's source only, not on the
-# kernels it calls (difference.py, median.py): after editing those, delete
-# client/video/__pycache__/segmentation.*.nb[ic], or segment() keeps running the old
-# kernels (tests/video/test_pipeline.py then fails).
+# kernels it calls (difference.py, median.py): `make kernels` (which `make test` and `make
+# demo` run) drops every cache once any kernel source changed; without make, delete
+# client/video/__pycache__/segmentation.*.nb[ic] (tests/video/test_pipeline.py fails else).
 @njit(cache=True, nogil=True)
 def _segment_frame(
     frame: np.ndarray,
