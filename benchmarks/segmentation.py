@@ -93,6 +93,10 @@ MEDIAN_COUNTS = ((5, 5), (4, 7), (3, 6))
 TRAIN_FRAMES = 150  # per training synthetic sequence: half the test length, for time
 MANY_VIEWS = PRIMING_VIEWS  # capture_views of many-view configurations
 TIMING_ROUNDS = 3  # timed passes per method, one per round
+# GSOC samples at random, so vtest's pseudo ground truth, built anew each run, moves training
+# F by up to about 0.001: within that of the top, the client's preset stays the choice, so
+# the choice does not flip between runs on the truth's noise alone.
+SELECTION_TIE_F = 0.001
 
 
 @dataclass(frozen=True)
@@ -408,6 +412,18 @@ def select_default(training: list[Sequence]) -> SegmenterConfig:
         print(f"  mean F {mean_f:.3f} ({figures})  {describe(config)}")
     paper = next(result for result in results if result[2] == PAPER)
     print(f"  paper's algorithm: mean F {paper[0]:.3f}")
+    return _tie_kept_preset(results)
+
+
+def _tie_kept_preset(results: list[tuple[float, list[float], SegmenterConfig]]) -> SegmenterConfig:
+    """The top configuration, unless the client's tuned preset is within SELECTION_TIE_F."""
+    top = results[0][0]
+    for mean_f, _, config in results:
+        if top - mean_f > SELECTION_TIE_F:
+            break
+        if replace(config, median=MedianFilter.EXACT_16) == PRESETS["tuned"]:
+            print(f"  the tuned preset is within {SELECTION_TIE_F} of the top: it stays")
+            return config
     return results[0][2]
 
 
