@@ -27,7 +27,7 @@ from client.video.segmentation import (
 
 STALE = (
     "if client/video/difference.py or median.py changed since segmentation.py, numba's"
-    " cache may hold an old compiled pipeline: delete client/video/__pycache__/*.nb[ic]"
+    " cache may hold an old compiled pipeline: run `make kernels`, which drops it"
 )
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
 VIEWS, FIRST, STEP, FRAMES = 30, 60, 4, 24  # people walk through frames 60..152
