@@ -2,9 +2,10 @@
 
     .venv/bin/python benchmarks/segmentation.py [--frames 300] [--no-mediapipe]
 
-Held-out protocol. Our default configuration (metric, multiresolution, drift rate, one view
-or many, global or per-pixel noise threshold, the noise rule's k and floor, and the median's
-keep and fill counts) is picked on TRAINING sequences by mean F, then scored with the peers
+Held-out protocol. Our default configuration (metric, shadow suppression's tolerance and
+darkest shadow, multiresolution, drift rate, one view or many, global or per-pixel noise
+threshold, the noise rule's k and floor, and the median's keep and fill counts) is picked on
+TRAINING sequences by mean F (the grid spread over every core), then scored with the peers
 on disjoint TEST sequences:
 - train: synthetic sigma 4 and 12 (another patch, a mirrored street, other noise seeds), and
   vtest's first half (capture on its first quarter, scored on its second);
@@ -47,9 +48,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -60,6 +63,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from client.video.capture import FrameSize, OpenCVSource, luma_from_bgr
+from client.video.difference import SHADOW_MIN_RATIO
 from client.video.median import median3x3_packed, pack_mask, separable_median_packed
 from client.video.segmentation import (
     PRESETS,
@@ -86,7 +90,12 @@ DRIFT_RATES = (0.0, 0.02, DRIFT_RATE, 0.1)
 # within 0.012 of the top mean F (benchmarks/RESULTS.md).
 NOISE_KS = (0.75, 1.0, 1.5, 2.0, 3.0)
 NOISE_FLOORS = (4, 8, 12, 16, 20)
-SHADOW_TOLERANCES = (0.0, 2.0, 3.0, 4.0)  # levels of colour change; the UV metric only
+# Shadow suppression (the UV metric only): tolerance in levels of colour change, crossed with
+# the darkest shadow as a luma ratio. Tolerance 2 was dropped (2026-12-18): at the preset's
+# other settings it came >= 0.018 below the top mean F on the training sequences.
+SHADOW_TOLERANCES = (3.0, 4.0, 6.0, 8.0)
+DARKEST_SHADOWS = (0.5, 0.6, 0.7, 0.8)
+UV_SHADOWS = ((0.0, SHADOW_MIN_RATIO), *itertools.product(SHADOW_TOLERANCES, DARKEST_SHADOWS))
 # The exact median's (keep, fill) window counts: the median, and two pairs that spare the
 # thin parts of small figures (chosen on the training sequences, benchmarks/RESULTS.md).
 MEDIAN_COUNTS = ((5, 5), (4, 7), (3, 6))
@@ -358,11 +367,11 @@ def candidates() -> list[SegmenterConfig]:
     for metric, multires, drift, k, floor, (keep, fill) in itertools.product(
         METRICS, (False, True), DRIFT_RATES, NOISE_KS, NOISE_FLOORS, MEDIAN_COUNTS
     ):
-        for tolerance in SHADOW_TOLERANCES if metric is ColourMetric.UV else (0.0,):
+        for tolerance, darkest in UV_SHADOWS if metric is ColourMetric.UV else UV_SHADOWS[:1]:
             base = SegmenterConfig(
                 metric=metric, multiresolution=multires, drift_rate=drift, noise_k=k,
-                noise_floor=floor, shadow_tolerance=tolerance, median_keep=keep,
-                median_fill=fill,
+                noise_floor=floor, shadow_tolerance=tolerance, darkest_shadow=darkest,
+                median_keep=keep, median_fill=fill,
             )  # fmt: skip
             grid.append(base)
             grid.append(replace(base, capture_views=MANY_VIEWS))
@@ -373,7 +382,11 @@ def candidates() -> list[SegmenterConfig]:
 def describe(config: SegmenterConfig) -> str:
     views = "1 view" if config.capture_views == 1 else "many views"
     noise = "per-pixel" if config.per_pixel_noise else "global"
-    shadows = f", shadows within {config.shadow_tolerance:g}" if config.shadow_tolerance else ""
+    shadows = (
+        f", shadows within {config.shadow_tolerance:g} down to {config.darkest_shadow:g}"
+        if config.shadow_tolerance
+        else ""
+    )
     counts = (config.median_keep, config.median_fill)
     keep_fill = (
         ""
@@ -392,19 +405,35 @@ def segment_all(sequence: Sequence, method: OursMethod | PeerMethod) -> list[np.
     return [method.apply(frame) for frame in sequence.frames]
 
 
+# A grid worker's training sequences and their many-view models, set once per process.
+_worker_training: list[tuple[Sequence, dict[ColourMetric, BackgroundModel]]] = []
+
+
+def _start_grid_worker(training: list[Sequence]) -> None:
+    _worker_training[:] = [(sequence, {}) for sequence in training]
+
+
+def _training_f(config: SegmenterConfig) -> list[float]:
+    return [
+        pooled_scores(segment_all(sequence, OursMethod(config, models)), sequence.truth).f_measure
+        for sequence, models in _worker_training
+    ]
+
+
 def select_default(training: list[Sequence]) -> SegmenterConfig:
-    """The grid's configuration with the highest mean F over the training sequences."""
-    models: list[dict[ColourMetric, BackgroundModel]] = [{} for _ in training]
+    """The grid's configuration with the highest mean F over the training sequences, the
+    grid spread over every core (F takes no timing, so load does not matter to it)."""
     results, grid, start = [], candidates(), time.perf_counter()
-    for done, config in enumerate(grid):
-        if done % 1000 == 0:  # progress, on stderr: the whole grid takes many minutes
-            elapsed = time.perf_counter() - start
-            print(f"  training: {done}/{len(grid)} in {elapsed:.0f} s", file=sys.stderr)
-        f_values = [
-            pooled_scores(segment_all(seq, OursMethod(config, cache)), seq.truth).f_measure
-            for seq, cache in zip(training, models, strict=True)
-        ]
-        results.append((float(np.mean(f_values)), f_values, config))
+    with ProcessPoolExecutor(
+        os.cpu_count(), initializer=_start_grid_worker, initargs=(training,)
+    ) as pool:
+        for done, (config, f_values) in enumerate(
+            zip(grid, pool.map(_training_f, grid, chunksize=50), strict=True)
+        ):
+            if done % 2000 == 0:  # progress, on stderr: the whole grid takes many minutes
+                elapsed = time.perf_counter() - start
+                print(f"  training: {done}/{len(grid)} in {elapsed:.0f} s", file=sys.stderr)
+            results.append((float(np.mean(f_values)), f_values, config))
     results.sort(key=lambda result: -result[0])  # stable: ties keep the grid's order
     print(f"training: {len(results)} configurations on {', '.join(s.name for s in training)}")
     for mean_f, f_values, config in results[:5]:

@@ -19,7 +19,8 @@ from numba import njit
 NORMALISED_CHROMA_SCALE = 128.0
 # Luma floor for normalised chroma: below it U/Y amplifies sensor noise without bound.
 NORMALISED_CHROMA_MIN_LUMA = 16.0
-# Darkest a shadow may make the background, as a luma ratio (MOG2's default shadow tau).
+# Darkest a shadow may make the background, as a luma ratio (MOG2's default shadow tau):
+# the shading-tolerant metrics' band, and the UV metric's shadow suppression's default.
 SHADOW_MIN_RATIO = 0.5
 # The codec's square size; the coarse level of multiresolution differencing works on it.
 BLOCK = 8
@@ -148,36 +149,40 @@ def uv_distance(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _is_shadow(f: np.ndarray, b: np.ndarray, i: int, count: int, tolerance: np.float32) -> bool:
-    """Is pixel i the background dimmed by a factor in [SHADOW_MIN_RATIO, 1), to within
-    `tolerance` levels of colour distortion? Multiplied out (no division, no root): with
-    p = f.b and n = |b|^2 the factor is p / n and the distortion^2 is |f|^2 - p^2 / n."""
+def _is_shadow(
+    f: np.ndarray, b: np.ndarray, i: int, count: int, tolerance: np.float32, darkest: np.float32
+) -> bool:
+    """Is pixel i the background dimmed by a factor in [darkest, 1), to within `tolerance`
+    levels of colour distortion? Multiplied out (no division, no root): with p = f.b and
+    n = |b|^2 the factor is p / n and the distortion^2 is |f|^2 - p^2 / n."""
     fy, fu, fv, by, bu, bv = _centred(f, b, i, count)
     p = fy * by + fu * bu + fv * bv
     n = by * by + bu * bu + bv * bv
     distortion_n = (fy * fy + fu * fu + fv * fv) * n - p * p
-    in_band = (p >= np.float32(SHADOW_MIN_RATIO) * n) & (p < n)
+    in_band = (p >= darkest * n) & (p < n)
     return in_band & (distortion_n <= tolerance * tolerance * n)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def uv_shadowless_distance(
-    frame: np.ndarray, background: np.ndarray, tolerance: float
+    frame: np.ndarray, background: np.ndarray, tolerance: float, darkest: float
 ) -> np.ndarray:
     """UV distance, but 0 where the frame is the background dimmed by a factor in
-    [SHADOW_MIN_RATIO, 1) to within `tolerance` levels of colour distortion: a shadow.
+    [darkest, 1) to within `tolerance` levels of colour distortion: a shadow.
 
-    It is the kind of shadow test OpenCV's MOG2 makes. A figure darker than the background
-    is still seen where its colour differs by more than the tolerance; where it does not
-    (dark grey clothes on grey pavement) it is lost, so the tolerance stays a few levels.
+    It is the kind of shadow test OpenCV's MOG2 makes (its tau is `darkest`). A figure
+    darker than the background is still seen where its colour differs by more than the
+    tolerance; where it does not (dark grey clothes on grey pavement) it is lost, so the
+    tolerance stays a few levels, and `darkest` above the deepest shadows the scene has
+    keeps dark figures that are not that dim a copy of the ground.
     """
     height, width = frame.shape[1:]
     count = height * width
     f, b = frame.reshape(-1), background.reshape(-1)
     out = np.empty(count, np.uint8)
-    limit = np.float32(tolerance)
+    limit, low = np.float32(tolerance), np.float32(darkest)
     for i in range(count):
-        lit = np.float32(~_is_shadow(f, b, i, count, limit))
+        lit = np.float32(~_is_shadow(f, b, i, count, limit, low))
         out[i] = _saturate(_uv(f, b, i, count) * lit)
     return out.reshape(height, width)
 
@@ -235,13 +240,13 @@ LUMA, UV, NORMALISED_CHROMA, SHADOW_TOLERANT = range(4)
 
 @njit(cache=True, nogil=True)
 def distance(
-    frame: np.ndarray, background: np.ndarray, metric: int, tolerance: float
+    frame: np.ndarray, background: np.ndarray, metric: int, tolerance: float, darkest: float
 ) -> np.ndarray:
     """The distance image of metric `metric` (one of the codes above); with UV and a
-    tolerance above 0, shadows suppressed (uv_shadowless_distance)."""
+    tolerance above 0, shadows down to `darkest` suppressed (uv_shadowless_distance)."""
     if metric == UV:
         if tolerance > 0:
-            return uv_shadowless_distance(frame, background, tolerance)
+            return uv_shadowless_distance(frame, background, tolerance, darkest)
         return uv_distance(frame, background)
     if metric == NORMALISED_CHROMA:
         return normalised_chroma_distance(frame, background)

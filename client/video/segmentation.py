@@ -61,6 +61,9 @@ class SegmenterConfig:
     measured sigma, so flickering or noisy spots need a larger change than quiet ones.
     shadow_tolerance: with the UV metric, a pixel that is the background dimmed (a shadow,
     to within this many levels of colour change) is background; 0 for none.
+    darkest_shadow: the deepest such dimming, as a luma ratio (MOG2's tau; 0.5 is its
+    default). Soft outdoor shadows dim the ground far less than that, while a dark figure
+    on light ground can be a close dim copy of it: a higher bound keeps such figures.
     median_keep, median_fill: with an exact median, the ones of its 3x3 window a foreground
     pixel needs to stay (2..5) and a background pixel needs to turn foreground (5..8); 5 and
     5 are the median. The median wears 1-2 pixel wide heads, feet and limbs off small figures;
@@ -79,6 +82,7 @@ class SegmenterConfig:
     noise_floor: int = 8
     per_pixel_noise: bool = False
     shadow_tolerance: float = 0.0
+    darkest_shadow: float = difference.SHADOW_MIN_RATIO
     median_keep: int = MEDIAN_COUNT
     median_fill: int = MEDIAN_COUNT
 
@@ -93,6 +97,10 @@ class SegmenterConfig:
             raise ValueError(f"shadow_tolerance {self.shadow_tolerance} is outside 0..255")
         if self.shadow_tolerance > 0 and self.metric is not ColourMetric.UV:
             raise ValueError(f"shadow_tolerance works with the uv metric, not {self.metric.value}")
+        if not 0.0 < self.darkest_shadow < 1.0:
+            raise ValueError(f"darkest_shadow {self.darkest_shadow} is outside (0, 1)")
+        if self.darkest_shadow != difference.SHADOW_MIN_RATIO and self.shadow_tolerance == 0:
+            raise ValueError("darkest_shadow works with shadow suppression (shadow_tolerance > 0)")
         median.require_window_counts(self.median_keep, self.median_fill)
         if self.median not in _EXACT and (self.median_keep, self.median_fill) != (
             MEDIAN_COUNT,
@@ -192,6 +200,7 @@ def _segment_frame(
     thresholds: np.ndarray,
     metric: int,
     tolerance: float,
+    darkest: float,
     multiresolution: bool,
     median_kind: int,
     keep: int,
@@ -203,7 +212,7 @@ def _segment_frame(
 ) -> np.ndarray:
     """Mask (H, W) uint8 of a checked frame (see _checked_frame), drifting the background."""
     planes = _planes(frame, metric)
-    distance = difference.distance(planes, background, metric, tolerance)
+    distance = difference.distance(planes, background, metric, tolerance, darkest)
     if multiresolution:
         packed = difference.multiresolution_threshold_packed(distance, thresholds)
     else:
@@ -220,6 +229,7 @@ def _kernel_settings(config: SegmenterConfig) -> tuple:
     return (
         _METRIC_CODE[config.metric],
         float(config.shadow_tolerance),
+        float(config.darkest_shadow),
         bool(config.multiresolution),
         kind,
         int(config.median_keep),
@@ -255,7 +265,12 @@ def background_model(views: Sequence[np.ndarray], metric: ColourMetric) -> Backg
         return BackgroundModel(stack[0].astype(np.float32), None)
     planes = np.median(stack, axis=0).astype(np.float32)
     code = _METRIC_CODE[metric]
-    distances = np.stack([difference.distance(view, planes, code, 0.0) for view in stack])
+    distances = np.stack(
+        [
+            difference.distance(view, planes, code, 0.0, difference.SHADOW_MIN_RATIO)
+            for view in stack
+        ]
+    )
     return BackgroundModel(planes, np.float32(1.4826) * grouped_median(distances))
 
 

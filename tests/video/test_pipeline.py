@@ -38,14 +38,17 @@ DISTANCE = {
     ColourMetric.NORMALISED_CHROMA: difference.normalised_chroma_distance,
     ColourMetric.SHADOW_TOLERANT: difference.shadow_tolerant_distance,
 }
-# (metric, shadow tolerance, grey frames): luma also takes grey frames as they come.
+# (metric, shadow tolerance, darkest shadow, grey frames): luma also takes grey frames as
+# they come.
+PLAIN = difference.SHADOW_MIN_RATIO
 METRICS = [
-    (ColourMetric.LUMA, 0.0, False),
-    (ColourMetric.LUMA, 0.0, True),
-    (ColourMetric.UV, 0.0, False),
-    (ColourMetric.UV, 4.0, False),
-    (ColourMetric.NORMALISED_CHROMA, 0.0, False),
-    (ColourMetric.SHADOW_TOLERANT, 0.0, False),
+    (ColourMetric.LUMA, 0.0, PLAIN, False),
+    (ColourMetric.LUMA, 0.0, PLAIN, True),
+    (ColourMetric.UV, 0.0, PLAIN, False),
+    (ColourMetric.UV, 4.0, PLAIN, False),
+    (ColourMetric.UV, 6.0, 0.7, False),
+    (ColourMetric.NORMALISED_CHROMA, 0.0, PLAIN, False),
+    (ColourMetric.SHADOW_TOLERANT, 0.0, PLAIN, False),
 ]
 MEDIANS = [
     (kind, keep, fill)
@@ -55,21 +58,22 @@ MEDIANS = [
 CASES = [
     (
         SegmenterConfig(
-            metric=metric, shadow_tolerance=tolerance, multiresolution=multiresolution,
+            metric=metric, shadow_tolerance=tolerance, darkest_shadow=darkest,
+            multiresolution=multiresolution,
             median=kind, median_keep=keep, median_fill=fill, drift_rate=drift,
             capture_views=VIEWS, noise_k=1.0, noise_floor=12, per_pixel_noise=True,
         ),
         grey,
     )
-    for (metric, tolerance, grey), multiresolution, (kind, keep, fill), drift in itertools.product(
-        METRICS, (False, True), MEDIANS, (0.0, 0.05)
-    )
+    for (metric, tolerance, darkest, grey), multiresolution, (kind, keep, fill), drift
+    in itertools.product(METRICS, (False, True), MEDIANS, (0.0, 0.05))
 ]  # fmt: skip
 
 
 def describe(config: SegmenterConfig, grey: bool) -> str:
     return (
         f"{config.metric.value}{'-grey' if grey else ''}-tol{config.shadow_tolerance:g}"
+        f"-dark{config.darkest_shadow:g}"
         f"-{'multires' if config.multiresolution else 'pixels'}-{config.median.value}"
         f"{config.median_keep}{config.median_fill}-drift{config.drift_rate:g}"
     )
@@ -93,7 +97,7 @@ def models(frames: list[np.ndarray]) -> dict[tuple[ColourMetric, bool], Backgrou
     """A 30-view model per metric and frame kind, shared by the configurations."""
     return {
         (metric, grey): background_model([as_input(view, grey) for view in frames[:VIEWS]], metric)
-        for metric, _, grey in METRICS
+        for metric, _, _, grey in METRICS
     }
 
 
@@ -111,7 +115,9 @@ def staged(
     else:
         planes = difference.yuv_planes(image)
     if config.shadow_tolerance > 0:
-        distance = difference.uv_shadowless_distance(planes, background, config.shadow_tolerance)
+        distance = difference.uv_shadowless_distance(
+            planes, background, config.shadow_tolerance, config.darkest_shadow
+        )
     else:
         distance = DISTANCE[config.metric](planes, background)
     if config.multiresolution:

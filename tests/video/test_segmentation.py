@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from client.video.capture import FrameSize, SyntheticScene
 from client.video.difference import (
+    SHADOW_MIN_RATIO,
     shadow_tolerant_distance,
     uv_distance,
     uv_shadowless_distance,
@@ -343,7 +344,7 @@ def test_shadow_tolerant_distance_counts_any_brightening_in_full(
     assert distance.min() >= min(luma_step, 255) - 0.5
 
 
-def shadow_reference(frame: np.ndarray, background: np.ndarray, tolerance: float):
+def shadow_reference(frame: np.ndarray, background: np.ndarray, tolerance: float, darkest: float):
     """The shadow test in float64, by its definition: the dimming factor a = f.b / |b|^2
     of (Y, U - 128, V - 128), then the distance |f - a b| left. Returns (is shadow, how
     close the pixel lies to a boundary of the test, in the test's own units)."""
@@ -352,23 +353,35 @@ def shadow_reference(frame: np.ndarray, background: np.ndarray, tolerance: float
     b = background.astype(np.float64) - offset
     a = np.sum(f * b, axis=0) / np.maximum(np.sum(b * b, axis=0), 1e-9)
     distortion = np.linalg.norm(f - a * b, axis=0)
-    shadow = (a >= 0.5) & (a < 1.0) & (distortion <= tolerance)
+    shadow = (a >= darkest) & (a < 1.0) & (distortion <= tolerance)
     margin = np.minimum.reduce(
-        [abs(a - 0.5) * 100, abs(a - 1.0) * 100, abs(distortion - tolerance)]
+        [abs(a - darkest) * 100, abs(a - 1.0) * 100, abs(distortion - tolerance)]
     )
     return shadow, margin
 
 
-@settings(max_examples=300, deadline=None)
-@given(colours, colours, st.floats(0.5, 8.0))
+@settings(max_examples=400, deadline=None)
+@given(
+    colours, colours, st.one_of(st.none(), st.floats(0.2, 1.0)), st.floats(0.5, 8.0),
+    st.floats(0.05, 0.95),
+)  # fmt: skip
 def test_uv_shadowless_distance_is_zero_on_shadows_and_uv_elsewhere(
-    colour: tuple[int, int, int], other: tuple[int, int, int], tolerance: float
+    colour: tuple[int, int, int],
+    other: tuple[int, int, int],
+    dimming: float | None,
+    tolerance: float,
+    darkest: float,
 ) -> None:
+    # The frame is another colour, or the background dimmed (a shadow's candidate) give or
+    # take 4 levels a channel: random colours alone are almost never shadows.
+    if dimming is not None:
+        jitter = np.array(other) % 9 - 4
+        other = tuple(np.clip(np.rint(np.array(colour) * dimming) + jitter, 0, 255))
     background, frame = (yuv(np.full((1, 8, 3), c, np.uint8)) for c in (colour, other))
-    shadow, margin = shadow_reference(frame, background, tolerance)
+    shadow, margin = shadow_reference(frame, background, tolerance, darkest)
     if margin.min() < 0.05:
         return  # float32 and float64 may round a pixel on the boundary either way
-    distance = uv_shadowless_distance(frame, background.astype(np.float32), tolerance)
+    distance = uv_shadowless_distance(frame, background.astype(np.float32), tolerance, darkest)
     plain = uv_distance(frame, background.astype(np.float32))
     assert np.array_equal(distance, np.where(shadow, 0, plain))
 
@@ -381,7 +394,9 @@ def test_uv_shadowless_distance_ignores_a_dimmed_background(
     # The dimmed background is the frame up to rounding: at most 3 levels (see above).
     background = np.full((1, 8, 3), colour, np.uint8)
     frame = np.rint(background * factor).astype(np.uint8)
-    distance = uv_shadowless_distance(yuv(frame), yuv(background).astype(np.float32), 3.5)
+    distance = uv_shadowless_distance(
+        yuv(frame), yuv(background).astype(np.float32), 3.5, SHADOW_MIN_RATIO
+    )
     assert not distance.any()
 
 
@@ -403,6 +418,27 @@ def test_shadow_suppression_drops_a_cast_shadow_but_keeps_a_dark_figure() -> Non
     assert masks[0.0][8:24, 8:24].all()  # plain UV sees the shadow
     assert not masks[3.0][:, :32].any()  # suppression drops it
     assert masks[3.0][8:24, 40:56].all() and masks[3.0][:, 32:].sum() == 16 * 16
+
+
+def test_a_higher_darkest_shadow_keeps_a_figure_that_is_the_ground_dimmed_deeply() -> None:
+    # Grey pavement; a soft shadow (the pavement at 0.85) and a dark grey coat that is the
+    # pavement at 0.6, which colour alone cannot tell from a deep shadow.
+    background = np.full((32, 64, 3), 150, np.uint8)
+    frame = background.copy()
+    frame[8:24, 8:24] = round(150 * 0.85)
+    frame[8:24, 40:56] = round(150 * 0.6)
+    masks = {}
+    for darkest in (SHADOW_MIN_RATIO, 0.7):
+        config = SegmenterConfig(
+            metric=ColourMetric.UV, median=MedianFilter.NONE, shadow_tolerance=3.0,
+            darkest_shadow=darkest,
+        )  # fmt: skip
+        segmenter = Segmenter(config)
+        segmenter.capture_background(background)
+        masks[darkest] = segmenter.segment(frame)
+    assert not masks[SHADOW_MIN_RATIO].any()  # both read as shadows down to 0.5
+    assert not masks[0.7][:, :32].any()  # the soft shadow still goes
+    assert masks[0.7][8:24, 40:56].all() and masks[0.7].sum() == 16 * 16
 
 
 @settings(max_examples=200, deadline=None)
@@ -544,6 +580,10 @@ def test_misuse_gets_clear_errors() -> None:
         SegmenterConfig(shadow_tolerance=3.0)
     with pytest.raises(ValueError, match=r"shadow_tolerance -1\.0 is outside"):
         SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=-1.0)
+    with pytest.raises(ValueError, match=r"darkest_shadow 1\.0 is outside \(0, 1\)"):
+        SegmenterConfig(metric=ColourMetric.UV, shadow_tolerance=3.0, darkest_shadow=1.0)
+    with pytest.raises(ValueError, match=r"darkest_shadow works with shadow suppression"):
+        SegmenterConfig(metric=ColourMetric.UV, darkest_shadow=0.7)
     with pytest.raises(ValueError, match="keep=1, fill=5: need 2 <= keep"):
         SegmenterConfig(median_keep=1)
     with pytest.raises(ValueError, match="work with an exact median, not separable"):
