@@ -14,7 +14,7 @@ import pytest
 from numba import cloudpickle
 from numba.core import serialize
 
-from tools import world_cli
+from tools import client_cli, world_cli
 from tools.interrupts import interrupts_unwrapped
 
 
@@ -75,3 +75,15 @@ def test_cuvr_world_ends_as_its_own_interrupt_does(signal_in_unpickle, capsys, s
     args = argparse.Namespace(command="import-doom", run=lambda args: call())
     assert world_cli._run(args) == code
     assert capsys.readouterr().err == f"cuvr-world import-doom: {said}\n"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_cuvr_client_stops_quietly_as_its_own_interrupt_does(
+    signal_in_unpickle, monkeypatch, capsys, sig
+):
+    # The client's run, from the session onwards, is the kernel call the signal lands in.
+    call = signal_in_unpickle(sig)
+    monkeypatch.setattr(client_cli, "_run", lambda args: call())
+    argv = ["--server", "http://127.0.0.1:9", "--world", "w", "--name", "ada", "--headless"]
+    assert client_cli.main(argv) == client_cli.EXIT_OK
+    assert capsys.readouterr().err == ""
