@@ -4,11 +4,15 @@ A world is two files and a video grows frame by frame: written in place, a Ctrl-
 disk halfway leaves a file that looks like output but is not, and has already destroyed the one
 it replaced. Here the writer fills hidden files beside the targets (same folder, so the rename
 is atomic; same suffix, so USD, OpenCV and trimesh still pick the format from the name), and
-they are renamed over the targets only when the block ends without an exception.
+they are renamed over the targets only when the block ends without an exception. Files that
+name each other are renamed one after another, so until the last is in place the earlier
+ones' old versions stay beside them (`previous_path`): a crash between the renames loses
+neither version.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from collections.abc import Iterator
@@ -52,8 +56,7 @@ def staged(*targets: Path) -> Iterator[tuple[Path, ...]]:
     temps = tuple(t.with_name(f".{t.name}.{os.getpid()}.partial{t.suffix}") for t in targets)
     try:
         yield temps
-        for temp, target in zip(temps, targets, strict=True):
-            os.replace(temp, target)
+        _replace_in_order(temps, targets)
     finally:
         for temp in temps:
             temp.unlink(missing_ok=True)
@@ -72,10 +75,29 @@ def staged_together(*targets: Path) -> Iterator[tuple[Path, ...]]:
     try:
         temps = tuple(partial / t.name for t in targets)
         yield temps
-        for temp, target in zip(temps, targets, strict=True):
-            os.replace(temp, target)
+        _replace_in_order(temps, targets)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
+
+
+def previous_path(target: Path) -> Path:
+    """Where a multi-file write keeps `target`'s old version until the whole set is in place."""
+    return target.with_name(f".{target.name}.previous")
+
+
+def _replace_in_order(temps: tuple[Path, ...], targets: tuple[Path, ...]) -> None:
+    """Each temp renamed over its target in order, the earlier targets' old files kept (hard
+    links, so nothing is copied) until the last rename is done. A kept file left by a crash
+    stays as it is: it is the one that belongs with the files not yet replaced then."""
+    kept = [previous_path(target) for target in targets[:-1]]
+    for target, previous in zip(targets[:-1], kept, strict=True):
+        if target.is_file() and not previous.exists():
+            with contextlib.suppress(OSError):  # a file system without hard links: no copy
+                os.link(target, previous)
+    for temp, target in zip(temps, targets, strict=True):
+        os.replace(temp, target)
+    for previous in kept:
+        previous.unlink(missing_ok=True)
 
 
 def name_for_content(folder: Path, stem: str, suffix: str, data: bytes) -> Path:

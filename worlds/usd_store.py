@@ -12,6 +12,10 @@ A world saved as `plaza.usda` (or `.usdc`) is two layers side by side:
   table), and the derived `Geometry` meshes (walls, floor, ceiling) that usdview and Blender
   show.
 
+Both layers carry the same save mark in their layer data (`cuvr:save`), and a root and a
+rooms layer from different saves are refused together: until the root's rename follows the
+rooms layer's, the old rooms layer is kept beside them (`worlds.staged.previous_path`).
+
 Vertices are world-wide (in the always-loaded root layer) so walls keep their shared vertex
 indices; a room loaded alone still has every coordinate it needs. Opening the root with
 `Usd.Stage.LoadNone` and loading one room path loads that room's data and nothing else.
@@ -23,6 +27,7 @@ whole unknown prims (their spec subtree, as usda text, under the key `SPEC_KEY`)
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import re
 from collections.abc import Iterator, Mapping
@@ -43,7 +48,7 @@ from worlds.model import (
     Texture,
     World,
 )
-from worlds.staged import staged
+from worlds.staged import previous_path, staged
 from worlds.usd_schema import (
     ROOM_API,
     ROOM_COLUMNS,
@@ -70,6 +75,9 @@ THINGS_PATH = WORLD_PATH.AppendChild("Things")
 GEOMETRY = "Geometry"
 SPEC_KEY = "__spec__"  # extras key holding an unknown prim's spec subtree as usda text
 FORMAT_VERSION = 1
+# Both layers of one save carry the same mark (a digest of what was saved), so a root and a
+# rooms layer from different saves are told apart on loading.
+SAVE_MARK_KEY = "cuvr:save"
 
 _ARRAY_TYPES = {
     "int[]": Vt.IntArray,
@@ -104,10 +112,13 @@ def save_world(world: World, path: Path | str, geometry: bool = True) -> None:
     rooms = Sdf.Layer.CreateAnonymous(path.suffix)
     prim_names = room_prim_names(world.room_names)
     meshes = room_meshes(world) if geometry else ()
+    mark = _save_mark(world, geometry)
     with Sdf.ChangeBlock():
         _author_root(root, world, prim_names, rooms_layer_path(path).name)
         _author_rooms(rooms, world, prim_names, meshes)
         _author_extras(root, world.extras)
+        for layer in (root, rooms):
+            layer.customLayerData = {**layer.customLayerData, SAVE_MARK_KEY: mark}
     # The rooms layer is renamed into place first: the root is what makes a world of it.
     targets = (rooms_layer_path(path), path)
     with staged(*targets) as temps:
@@ -115,6 +126,16 @@ def save_world(world: World, path: Path | str, geometry: bool = True) -> None:
             _export(layer, temp, target)
     for target in targets:
         _forget_cached(target)
+
+
+def _save_mark(world: World, geometry: bool) -> str:
+    """The same for the same world saved the same way, so saving stays reproducible."""
+    digest = hashlib.blake2b(digest_size=8)
+    for array in (world.vertices, world.walls, world.rooms, world.things):
+        digest.update(array.tobytes())
+    fields = (world.room_names, world.textures, world.channels, world.links, world.sources)
+    digest.update(repr((fields, world.name, world.version, geometry)).encode())
+    return digest.hexdigest()
 
 
 def _export(layer: Sdf.Layer, temp: Path, target: Path) -> None:
@@ -315,6 +336,8 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     # Parsing the rooms layer here, not inside composition, turns a broken one into a
     # WorldError instead of a USD warning and a world without rooms.
     rooms = _open_layer(rooms_path) if load_rooms else _existing(rooms_path)
+    if load_rooms:
+        _check_one_save(root, rooms, path)
     load = Usd.Stage.LoadAll if load_rooms else Usd.Stage.LoadNone
     try:
         stage = Usd.Stage.Open(root, load)
@@ -335,6 +358,24 @@ def _check_payloads(root: Sdf.Layer, path: Path) -> None:
                 name = Path(payload.assetPath).name
                 hint = f"a renamed world still names {name} inside: put it back"
                 raise WorldError(str(path), f"its rooms are in {name}, not beside it", hint)
+
+
+def _check_one_save(root: Sdf.Layer, rooms: Sdf.Layer, path: Path) -> None:
+    """A root and a rooms layer from different saves (one cut short between its two renames,
+    or a file copied in) would compose into a world that never was: refuse it. Files from
+    before the mark, or made by hand without it, pass."""
+    marks = [layer.customLayerData.get(SAVE_MARK_KEY) for layer in (root, rooms)]
+    if None in marks or marks[0] == marks[1]:
+        return
+    rooms_path = rooms_layer_path(path)
+    kept = previous_path(rooms_path)
+    hint = (
+        f"the rooms layer saved with it is kept as {kept.name}: move it over {rooms_path.name}"
+        if kept.is_file()
+        else "restore both files from one save, or write the world again from its source"
+    )
+    problem = f"its rooms layer {rooms_path.name} is from another save of a world"
+    raise WorldError(str(path), problem, hint)
 
 
 def _existing(path: Path) -> Path:

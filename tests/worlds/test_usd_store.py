@@ -1,6 +1,8 @@
 """The USD store: lossless round trips, room payloads, the schema plugin, broken files."""
 
+import os
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -379,3 +381,49 @@ def test_textures_load_and_bad_ones_are_reported(tmp_path, caplog):
     logged = caplog.text
     assert "floor" in logged and "not a readable image" in logged
     assert "ceiling" in logged and "missing" in logged
+
+
+def test_a_save_cut_short_between_its_two_files_is_refused_and_recoverable(tmp_path, monkeypatch):
+    old = rich_world()
+    new = replace(old, version=old.version + 1, things=old.things[:-1])
+    path = tmp_path / "w.usda"
+    save_world(old, path)
+    real_replace = os.replace
+
+    def crash_after_the_rooms_layer(source, target):  # the process dies between the renames
+        if Path(target) == path:
+            raise KeyboardInterrupt
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", crash_after_the_rooms_layer)
+    with pytest.raises(KeyboardInterrupt):
+        save_world(new, path)
+    monkeypatch.undo()
+    kept = tmp_path / ".w.rooms.usda.previous"
+    with pytest.raises(WorldError, match=r"w\.rooms\.usda is from another save") as refused:
+        load_world(path)
+    assert (
+        refused.value.hint
+        == f"the rooms layer saved with it is kept as {kept.name}: move it over w.rooms.usda"
+    )
+    kept.replace(rooms_layer_path(path))
+    assert world_differences(old, load_world(path)) == []
+
+
+def test_a_whole_save_keeps_no_old_layer_and_is_reproducible(tmp_path):
+    world, path = rich_world(), tmp_path / "w.usdc"
+    save_world(world, path)
+    first = [p.read_bytes() for p in (path, rooms_layer_path(path))]
+    save_world(world, path)
+    assert [p.read_bytes() for p in (path, rooms_layer_path(path))] == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.rooms.usdc", "w.usdc"]
+
+
+def test_layers_of_two_worlds_are_refused_together(tmp_path):
+    one, other = tmp_path / "one.usda", tmp_path / "other.usda"
+    save_world(rich_world(), one)
+    save_world(lattice_world(2, 2), other)
+    rooms_layer_path(other).replace(rooms_layer_path(one))
+    with pytest.raises(WorldError, match="from another save") as refused:
+        load_world(one)
+    assert "restore both files from one save" in refused.value.hint
