@@ -66,7 +66,7 @@ def test_ray_hits_agree_with_brute_force(x, y, angle):
     # Brute force over every wall.
     ex, ey = compiled.x1 - compiled.x0, compiled.y1 - compiled.y0
     denom = dx * ey - dy * ex
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # near-parallel walls
         qx, qy = compiled.x0 - x, compiled.y0 - y
         t = (qx * ey - qy * ex) / denom
         u = (qx * dy - qy * dx) / denom
