@@ -337,7 +337,7 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     # WorldError instead of a USD warning and a world without rooms.
     rooms = _open_layer(rooms_path) if load_rooms else _existing(rooms_path)
     if load_rooms:
-        _check_one_save(root, rooms, path)
+        _check_one_save(root, rooms, path, rooms_path)
     load = Usd.Stage.LoadAll if load_rooms else Usd.Stage.LoadNone
     try:
         stage = Usd.Stage.Open(root, load)
@@ -360,14 +360,13 @@ def _check_payloads(root: Sdf.Layer, path: Path) -> None:
                 raise WorldError(str(path), f"its rooms are in {name}, not beside it", hint)
 
 
-def _check_one_save(root: Sdf.Layer, rooms: Sdf.Layer, path: Path) -> None:
+def _check_one_save(root: Sdf.Layer, rooms: Sdf.Layer, path: Path, rooms_path: Path) -> None:
     """A root and a rooms layer from different saves (one cut short between its two renames,
     or a file copied in) would compose into a world that never was: refuse it. Files from
     before the mark, or made by hand without it, pass."""
     marks = [layer.customLayerData.get(SAVE_MARK_KEY) for layer in (root, rooms)]
     if None in marks or marks[0] == marks[1]:
         return
-    rooms_path = rooms_layer_path(path)
     kept = previous_path(rooms_path)
     hint = (
         f"the rooms layer saved with it is kept as {kept.name}: move it over {rooms_path.name}"

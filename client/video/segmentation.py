@@ -128,9 +128,8 @@ PRESETS = {
     "paper": SegmenterConfig(),
     "tuned": SegmenterConfig(
         metric=ColourMetric.UV, shadow_tolerance=6.0, darkest_shadow=0.7,
-        median=MedianFilter.EXACT_16,
-        multiresolution=True, drift_rate=0.02, capture_views=30, noise_k=1.0, noise_floor=12,
-        per_pixel_noise=True, median_keep=4, median_fill=7,
+        median=MedianFilter.EXACT_16, median_keep=4, median_fill=7, multiresolution=True,
+        drift_rate=0.02, capture_views=30, noise_k=1.0, noise_floor=12, per_pixel_noise=True,
     ),
 }  # fmt: skip
 
