@@ -6,8 +6,8 @@ it replaced. Here the writer fills hidden files beside the targets (same folder,
 is atomic; same suffix, so USD, OpenCV and trimesh still pick the format from the name), and
 they are renamed over the targets only when the block ends without an exception. Files that
 name each other are renamed one after another, so until the last is in place the earlier
-ones' old versions stay beside them (`previous_path`): a crash between the renames loses
-neither version.
+ones' old versions stay beside them (`previous_path`): a failed rename puts them back, and a
+crash between the renames loses neither version.
 """
 
 from __future__ import annotations
@@ -87,17 +87,37 @@ def previous_path(target: Path) -> Path:
 
 def _replace_in_order(temps: tuple[Path, ...], targets: tuple[Path, ...]) -> None:
     """Each temp renamed over its target in order, the earlier targets' old files kept (hard
-    links, so nothing is copied) until the last rename is done. A kept file left by a crash
-    stays as it is: it is the one that belongs with the files not yet replaced then."""
+    links, so nothing is copied) until the last rename is done. A rename that fails (or an
+    interrupt between two) puts the replaced targets' old files back, so the set stays the
+    old one. Only a crash leaves kept files; one left by a crash stays as it is: it is the
+    one that belongs with the files not yet replaced then."""
     kept = [previous_path(target) for target in targets[:-1]]
+    new = [not target.exists() for target in targets[:-1]]
     for target, previous in zip(targets[:-1], kept, strict=True):
         if target.is_file() and not previous.exists():
             with contextlib.suppress(OSError):  # a file system without hard links: no copy
                 os.link(target, previous)
-    for temp, target in zip(temps, targets, strict=True):
-        os.replace(temp, target)
+    done = 0
+    try:
+        for temp, target in zip(temps, targets, strict=True):
+            os.replace(temp, target)
+            done += 1
+    except BaseException:
+        if done < len(targets):  # the set is not yet the new one: make it the old one again
+            _put_back(targets[:done], new)
+        raise
     for previous in kept:
         previous.unlink(missing_ok=True)
+
+
+def _put_back(replaced: tuple[Path, ...], new: list[bool]) -> None:
+    """Each replaced target's kept old file renamed back over it; one that was new removed."""
+    for target, was_new in zip(replaced, new, strict=False):  # `new` may name more
+        previous = previous_path(target)
+        if previous.is_file():
+            os.replace(previous, target)
+        elif was_new:
+            target.unlink(missing_ok=True)
 
 
 def name_for_content(folder: Path, stem: str, suffix: str, data: bytes) -> Path:

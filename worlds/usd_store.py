@@ -13,8 +13,9 @@ A world saved as `plaza.usda` (or `.usdc`) is two layers side by side:
   show.
 
 Both layers carry the same save mark in their layer data (`cuvr:save`), and a root and a
-rooms layer from different saves are refused together: until the root's rename follows the
-rooms layer's, the old rooms layer is kept beside them (`worlds.staged.previous_path`).
+rooms layer from different saves are refused together. A save whose root fails to go in
+place puts the old rooms layer back; for a crash between the two renames, the old rooms
+layer is kept beside them (`worlds.staged.previous_path`) and the refusal names it.
 
 Vertices are world-wide (in the always-loaded root layer) so walls keep their shared vertex
 indices; a room loaded alone still has every coordinate it needs. Opening the root with

@@ -2,6 +2,8 @@
 
 import os
 import re
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -383,22 +385,69 @@ def test_textures_load_and_bad_ones_are_reported(tmp_path, caplog):
     assert "ceiling" in logged and "missing" in logged
 
 
-def test_a_save_cut_short_between_its_two_files_is_refused_and_recoverable(tmp_path, monkeypatch):
-    old = rich_world()
-    new = replace(old, version=old.version + 1, things=old.things[:-1])
-    path = tmp_path / "w.usda"
+def _newer(world: World) -> World:
+    return replace(world, version=world.version + 1, things=world.things[:-1])
+
+
+@pytest.mark.parametrize("fault", [KeyboardInterrupt, PermissionError])
+def test_a_save_whose_last_rename_fails_leaves_the_old_world(tmp_path, monkeypatch, fault):
+    old, path = rich_world(), tmp_path / "w.usda"
     save_world(old, path)
+    before = sorted(p.name for p in tmp_path.iterdir())
     real_replace = os.replace
 
-    def crash_after_the_rooms_layer(source, target):  # the process dies between the renames
+    def fail_on_the_root(source, target):  # after the rooms layer is in place
         if Path(target) == path:
-            raise KeyboardInterrupt
+            raise fault
         real_replace(source, target)
 
-    monkeypatch.setattr(os, "replace", crash_after_the_rooms_layer)
-    with pytest.raises(KeyboardInterrupt):
-        save_world(new, path)
+    monkeypatch.setattr(os, "replace", fail_on_the_root)
+    with pytest.raises(fault):
+        save_world(_newer(old), path)
     monkeypatch.undo()
+    assert world_differences(old, load_world(path)) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_new_world_whose_last_rename_fails_leaves_no_file(tmp_path, monkeypatch):
+    path, real_replace = tmp_path / "w.usdc", os.replace
+
+    def fail_on_the_root(source, target):
+        if Path(target) == path:
+            raise OSError(28, "No space left on device")
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", fail_on_the_root)
+    with pytest.raises(OSError):
+        save_world(rich_world(), path)
+    assert list(tmp_path.iterdir()) == []
+
+
+CRASH_BETWEEN_THE_RENAMES = """
+import os, sys
+from dataclasses import replace
+from pathlib import Path
+from worlds.usd_store import load_world, save_world
+path = Path(sys.argv[1])
+world = load_world(path)
+real_replace = os.replace
+def die_before_the_root(source, target):
+    if Path(target) == path:
+        os._exit(9)  # no exception handler, no finally: as a kill or a power cut
+    real_replace(source, target)
+os.replace = die_before_the_root
+save_world(replace(world, version=world.version + 1, things=world.things[:-1]), path)
+"""
+
+
+def test_a_save_killed_between_its_two_files_is_refused_and_recoverable(tmp_path):
+    old, path = rich_world(), tmp_path / "w.usda"
+    save_world(old, path)
+    crashed = subprocess.run(
+        [sys.executable, "-c", CRASH_BETWEEN_THE_RENAMES, str(path)],
+        cwd=Path(__file__).parents[2], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert crashed.returncode == 9, crashed.stderr
     kept = tmp_path / ".w.rooms.usda.previous"
     with pytest.raises(WorldError, match=r"w\.rooms\.usda is from another save") as refused:
         load_world(path)
