@@ -81,7 +81,8 @@ def start_server(folder: Path, worlds: Path, *flags: str) -> tuple[subprocess.Po
         f'worlds_dir = "{worlds}"\nstate_path = "state-{port}.sqlite"\n'
         f'listen = "127.0.0.1:{port}"\nnetwork = "239.255.160.0/20"\n'
         f'tokens = [{{ token = "{TOKEN}", role = "editor" }}]\n'
-        "[limits]\nmax_connections = 4096\nrequests_per_second = 1e9\nrequest_burst = 1e9\n"
+        "[limits]\nmax_connections = 4096\nmax_connections_per_peer = 4096\n"
+        "requests_per_second = 1e9\nrequest_burst = 1e9\n"
     )
     log = (folder / f"server-{port}.log").open("wb")
     process = subprocess.Popen(

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import re
 import time
+from collections import Counter
 from collections.abc import Awaitable, Callable
 
 from aiohttp import web
@@ -30,6 +31,8 @@ from scene_server.telemetry import log
 SERVER_KEY = web.AppKey("server", SceneServer)
 SAP_TASK = web.AppKey("sap", asyncio.Task)
 CHUNK_ID = re.compile(r"[0-9a-f]{64}")
+DECIMAL = re.compile(r"[0-9]+")  # ASCII digits only: int() takes "٣" and " 1" too
+MAX_SEQ_DIGITS = 19
 EDITING_ROLES = ("editor", "owner")
 MAX_TRACKED_PEERS = 10_000
 PACING_PIECE = 64 * 1024  # bytes per throttled write of a paced body
@@ -100,6 +103,9 @@ async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
         if error.status >= 400:
             request.app[SERVER_KEY].metrics.reject(str(error.status))
         raise
+    except ConnectionResetError:  # the client went away mid-request: nothing of ours failed
+        log("client went away", path=request.path, peer=request.remote)
+        raise
     except Exception as error:
         # The client gets one line; the operator's log keeps the traceback to fix it by.
         log("request failed", path=request.path, error=repr(error), level=40, exc_info=True)
@@ -107,25 +113,34 @@ async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
 
 
 class _Admission:
-    """The connection limit (requests in progress, open streams included) and per-client-address
-    token buckets."""
+    """The connection limits (requests in progress, open streams included: in all, and from
+    one client address) and per-client-address token buckets."""
 
     def __init__(self, limits: Limits) -> None:
         self.limits = limits
         self.active = 0
+        self._active_from: Counter[str] = Counter()
         self._buckets: dict[str, RateBucket] = {}
         self.__middleware_version__ = 1
 
     async def __call__(self, request: web.Request, handler: Handler) -> web.StreamResponse:
+        peer = request.remote or "?"
         if self.active >= self.limits.max_connections:
             raise _problem(web.HTTPServiceUnavailable, "connection limit reached; retry later")
-        if not self._bucket(request.remote or "?").take():
+        if self._active_from[peer] >= self.limits.max_connections_per_peer:
+            raise _problem(web.HTTPTooManyRequests, "too many connections from your address; "
+                           "close some streams first")  # fmt: skip
+        if not self._bucket(peer).take():
             raise _problem(web.HTTPTooManyRequests, "rate limit exceeded; slow down")
         self.active += 1
+        self._active_from[peer] += 1
         try:
             return await handler(request)
         finally:
             self.active -= 1
+            self._active_from[peer] -= 1
+            if not self._active_from[peer]:
+                del self._active_from[peer]
 
     def _bucket(self, peer: str) -> RateBucket:
         if len(self._buckets) > MAX_TRACKED_PEERS:
@@ -245,21 +260,19 @@ async def _send_paced(
 
 async def room_description(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
-    try:
-        room = int(request.match_info["room"])
-        if not 0 <= room < len(hosted.state.world.rooms):
-            raise ValueError(room)
-    except ValueError:
-        raise _problem(web.HTTPNotFound, f"no room {request.match_info['room']!r}") from None
+    text = request.match_info["room"]
+    room = int(text) if DECIMAL.fullmatch(text) else -1
+    if not 0 <= room < len(hosted.state.world.rooms):
+        raise _problem(web.HTTPNotFound, f"no room {text!r}")
     return web.Response(body=server.room_sdp(hosted, room), content_type="application/sdp")
 
 
 async def updates_since(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
-    try:
-        since = int(request.query.get("since", "0"))
-    except ValueError:
-        raise _problem(web.HTTPBadRequest, "since must be an integer sequence number") from None
+    text = request.query.get("since", "0")
+    since = int(text) if DECIMAL.fullmatch(text) and len(text) <= MAX_SEQ_DIGITS else -1
+    if not 0 <= since < 2**63:  # the journal's sequence numbers are SQLite integers
+        raise _problem(web.HTTPBadRequest, "since must be a sequence number, 0 to 2^63 - 1")
     if hosted.state.version - since > server.config.limits.max_repair_gap:
         body = b'{"manifest":' + await _manifest(request, hosted) + b',"resync":true}'
         return web.Response(body=body, content_type="application/json")
@@ -347,7 +360,8 @@ async def stream(request: web.Request) -> web.WebSocketResponse:
     server.sockets.add(ws)
     try:
         rate, limits = server.config.throttle_bytes_per_second, server.config.limits
-        session = StreamSession(ws, hosted, server.metrics, rate, _rate_bucket(limits))
+        session = StreamSession(ws, hosted, server.metrics, rate, _rate_bucket(limits),
+                                limits.first_frame_seconds)  # fmt: skip
         await session.run()
     except ConnectionResetError:
         pass

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ipaddress
 import math
 import tomllib
+import typing
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from scene_server.allocation import (
 )
 
 ROLES = ("visitor", "editor", "owner")
+# What a setting of each type must be, in the words of the message that refuses it.
+KIND_OF = {int: "a whole number", float: "a number", bool: "true or false", str: "a string"}
 
 
 class ConfigError(Exception):
@@ -49,9 +52,20 @@ class Limits:
     max_texture_side: int = 4096
     max_texture_pixels: int = 4096 * 4096
     max_connections: int = 2048
+    max_connections_per_peer: int = 256  # one address cannot take every slot
     requests_per_second: float = 200.0
     request_burst: float = 400.0
     max_repair_gap: int = 1000  # a client further behind is sent a fresh manifest
+    first_frame_seconds: float = 10.0  # a stream's wait for its Hello or first pose
+
+    def __post_init__(self) -> None:
+        check_types(self, "[limits] ")
+        for setting in fields(self):
+            value = getattr(self, setting.name)
+            if setting.name == "max_repair_gap" and value < 0:  # 0: always a fresh manifest
+                raise ConfigError(f"[limits] max_repair_gap = {value} must be 0 or more")
+            if setting.name != "max_repair_gap" and not 0 < value < math.inf:
+                raise ConfigError(f"[limits] {setting.name} = {value!r} must be above 0")
 
 
 @dataclass(frozen=True)
@@ -76,6 +90,15 @@ class ServerConfig:
     limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
+        check_types(self, "")
+        for name, top in (("port", 65535), ("room_port", 65535), ("update_port", 65535),
+                          ("mcast_ttl", 255)):  # fmt: skip
+            if not 0 <= getattr(self, name) <= top:
+                raise ConfigError(f"{name} = {getattr(self, name)} is outside 0..{top}")
+        if self.compact_every < 1:
+            raise ConfigError(f"compact_every = {self.compact_every} must be 1 or more")
+        if not 0 < self.sap_interval < math.inf:
+            raise ConfigError(f"sap_interval = {self.sap_interval} must be above 0 seconds")
         throttle = self.throttle_bytes_per_second
         if not _non_negative(throttle):
             raise ConfigError(f"throttle {throttle!r} is not 0 (off) or a number of bytes/s")
@@ -104,6 +127,20 @@ class ServerConfig:
             if grant.token == token:
                 return grant.role_for(world_id)
         return None
+
+
+def check_types(settings: object, where: str) -> None:
+    """ConfigError naming the first of a dataclass's plain settings (whole numbers, numbers,
+    flags, strings) whose value is not of its type: TOML gives "big" or 1.5 as they are
+    written, and they would fail much later, on every request or at the bind."""
+    hints = typing.get_type_hints(type(settings))
+    for setting in fields(settings):
+        kind, value = hints[setting.name], getattr(settings, setting.name)
+        if kind not in KIND_OF:
+            continue
+        allowed = (int, float) if kind is float else kind
+        if isinstance(value, bool) != (kind is bool) or not isinstance(value, allowed):
+            raise ConfigError(f"{where}{setting.name} = {value!r} is not {KIND_OF[kind]}")
 
 
 def _non_negative(value: object) -> bool:
@@ -146,8 +183,8 @@ def config_from_mapping(values: dict, base: Path) -> ServerConfig:
             settings[name] = (base / str(settings[name])).resolve()
     if "network" in settings:
         settings["network"] = parse_network(str(settings["network"]))
-    settings["tokens"] = tuple(_grant(t) for t in settings.get("tokens", ()))
-    settings["limits"] = _limits(settings.get("limits", {}))
+    settings["tokens"] = tuple(_grant(t) for t in _tables(settings, "tokens", []))
+    settings["limits"] = _limits(_tables(settings, "limits", {}))
     try:
         return ServerConfig(**settings)
     except TypeError as error:
@@ -162,6 +199,17 @@ def parse_network(text: str) -> ipaddress.IPv4Network:
     if not network.is_multicast:
         raise ConfigError(f"multicast range {text} is not inside 224.0.0.0/4")
     return network
+
+
+def _tables(settings: dict, key: str, empty: list | dict) -> list | dict:
+    """settings[key], which must be a TOML table ({}) or array of tables ([])."""
+    value = settings.get(key, empty)
+    shape = "a list of {token, role} tables" if isinstance(empty, list) else "a [limits] table"
+    if type(value) is not type(empty) or (
+        isinstance(value, list) and not all(isinstance(t, dict) for t in value)
+    ):
+        raise ConfigError(f"{key} = {value!r} is not {shape} (see the README's example)")
+    return value
 
 
 def _grant(table: dict) -> TokenGrant:

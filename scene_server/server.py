@@ -22,7 +22,7 @@ from protocol.errors import ProtocolError
 from protocol.multicast import open_sender
 from protocol.sdp import RoomSession, room_sdp
 from scene_server.allocation import AllocationError, Allocator, QuarantineWait, check_capacity
-from scene_server.config import ServerConfig
+from scene_server.config import ConfigError, ServerConfig
 from scene_server.edits import apply_operations
 from scene_server.hosting import HostedWorld, WorldState, build_state
 from scene_server.library import load_hosted, save_snapshot, single_usdc, world_files
@@ -60,10 +60,29 @@ def reject_invalid(world: World) -> None:
         )
 
 
+def _make_state_folder(state_path: Path) -> None:
+    try:
+        state_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        in_the_way = next((p for p in state_path.parents if p.is_file()), None)
+        why = f"{in_the_way} is a file" if in_the_way else error.strerror
+        problem = f"state file {state_path}: its folder cannot be made ({why})"
+        raise ConfigError(f"{problem}; give --state a path in a folder") from None
+
+
+def _update_sender(config: ServerConfig) -> socket.socket:
+    try:
+        return open_sender(config.mcast_interface, config.mcast_ttl)
+    except OSError as error:
+        raise ConfigError(f"multicast interface {config.mcast_interface}: cannot send from it "
+                          f"({error.strerror}); give --mcast-if an address of this machine, "
+                          "e.g. 127.0.0.1") from None  # fmt: skip
+
+
 class SceneServer:
     def __init__(self, config: ServerConfig) -> None:
         self.config = config
-        config.state_path.parent.mkdir(parents=True, exist_ok=True)
+        _make_state_folder(config.state_path)
         self.store = StateStore(config.state_path)
         self.allocator = Allocator(
             config.allocation_policy, self.store.allocations(), self.store.freed()
@@ -72,7 +91,7 @@ class SceneServer:
         self.metrics = Metrics()
         self.worlds: dict[str, HostedWorld] = {}
         self.chunks: dict[str, Chunk] = {}
-        self.sender: socket.socket = open_sender(config.mcast_interface, config.mcast_ttl)
+        self.sender = _update_sender(config)
         self._downloads: dict[tuple[str, int], bytes] = {}
         self._compactions: set[asyncio.Task] = set()
         self.sockets: set[web.WebSocketResponse] = set()

@@ -10,6 +10,7 @@ scheduler for whatever chunks the edit created.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -21,11 +22,12 @@ from protocol.errors import ProtocolError
 from scene_server.hosting import HostedWorld, WorldState
 from scene_server.manifest import chunk_ref
 from scene_server.schedule import ViewPose, schedule
-from scene_server.telemetry import Metrics
+from scene_server.telemetry import Metrics, log
 
 UPDATE_QUEUE_DEPTH = 256
 POSE_STEP = 0.25
 YAW_STEPS = 64
+FAR_AWAY = 1e9  # metres: beyond any world's coordinates (worlds.validate's safe range)
 ORDERS_PER_STATE = 4096  # distinct quantised poses whose chunk order a version keeps
 RESYNC = "resync: you fell behind the world's updates; fetch the manifest again"
 
@@ -73,9 +75,13 @@ class RateBucket:
 
 def view_pose(pose: scene.PoseUpdate) -> ViewPose:
     """The scheduler's pose, quantised (POSE_STEP metres, YAW_STEPS per turn) so viewers
-    standing close together share one cached order."""
-    yaw = round(pose.yaw / (2 * math.pi) * YAW_STEPS) * 2 * math.pi / YAW_STEPS
-    x, y = (round(v / POSE_STEP) * POSE_STEP for v in (pose.x, pose.y))
+    standing close together share one cached order. Any finite pose is one: a yaw of many
+    turns is its remainder, and a position far beyond every world is held at FAR_AWAY."""
+    turns = math.remainder(pose.yaw, 2 * math.pi) / (2 * math.pi)
+    yaw = round(turns * YAW_STEPS) * 2 * math.pi / YAW_STEPS
+    x, y = (
+        round(max(-FAR_AWAY, min(v, FAR_AWAY)) / POSE_STEP) * POSE_STEP for v in (pose.x, pose.y)
+    )
     return ViewPose(x, y, math.cos(yaw), math.sin(yaw), pose.fov / 2)
 
 
@@ -108,10 +114,11 @@ def chunk_frame(state: WorldState, chunk_id: str) -> bytes:
 class StreamSession:
     def __init__(
         self, ws: web.WebSocketResponse, hosted: HostedWorld, metrics: Metrics, rate: float,
-        frames: RateBucket,
+        frames: RateBucket, first_frame_seconds: float,
     ) -> None:  # fmt: skip
         self.ws, self.hosted, self.metrics = ws, hosted, metrics
         self.throttle = Throttle(rate)
+        self.first_frame_seconds = first_frame_seconds
         self.frames = frames  # every pose makes the server reschedule: a hostile flood is cut
         self.pose: ViewPose | None = None
         self.have: set[str] = set()
@@ -126,9 +133,21 @@ class StreamSession:
         finally:
             self.hosted.listeners.discard(self.updates)
             reader.cancel()
+        if not reader.cancelled() and (error := reader.exception()) is not None:
+            log("stream failed", logging.ERROR, error, error=repr(error), world=self.hosted.id)
+            await self.ws.close(code=1011, message=b"internal error; see the server log")
 
     async def _read(self) -> None:
-        async for message in self.ws:
+        deadline: float | None = self.first_frame_seconds
+        while True:
+            try:
+                message = await self.ws.receive(timeout=deadline)
+            except TimeoutError:  # a socket that never says what it wants only holds a slot
+                await self._refuse(f"no Hello or pose within {deadline:g} s of connecting")
+                return
+            if message.type in (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED):
+                return
+            deadline = None
             if message.type != WSMsgType.TEXT:
                 await self._refuse("clients send text frames only")
                 return
@@ -140,8 +159,8 @@ class StreamSession:
             except ProtocolError as error:
                 await self._refuse(str(error))
                 return
-            if isinstance(frame, scene.Hello):
-                self.have.update(frame.have)
+            if isinstance(frame, scene.Hello):  # ids of no chunk here are no use: not kept
+                self.have.update(self.hosted.state.packed.chunks.keys() & frame.have)
             else:
                 self.pose = view_pose(frame)
             self.moved.set()

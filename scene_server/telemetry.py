@@ -5,8 +5,13 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 from collections import Counter
 from dataclasses import dataclass, field
+
+from aiohttp.http_exceptions import HttpProcessingError
+
+CLIENT_FAULT_LINES_PER_SECOND = 5
 
 
 @dataclass
@@ -60,17 +65,54 @@ class JsonLines(logging.Formatter):
         return json.dumps(entry, default=str)
 
 
+class ClientFaults(logging.Filter):
+    """aiohttp logs a request that does not parse as an error with its traceback, but it
+    is the client's fault and aiohttp has answered it 400: one warning line instead, and
+    at most CLIENT_FAULT_LINES_PER_SECOND of them, so a flood of garbage cannot flood the
+    log (the next line counts those left out)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.second, self.lines, self.left_out = 0, 0, 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        fault = record.exc_info[1] if record.exc_info else None
+        if not isinstance(fault, HttpProcessingError):
+            return True
+        second = int(time.monotonic())
+        if second != self.second:
+            self.second, self.lines = second, 0
+        self.lines += 1
+        if self.lines > CLIENT_FAULT_LINES_PER_SECOND:
+            self.left_out += 1
+            return False
+        peer = record.args[0] if isinstance(record.args, tuple) and record.args else None
+        record.fields = {"peer": peer, "reason": fault.message, "left_out": self.left_out}
+        record.levelno, record.levelname = logging.WARNING, "WARNING"
+        record.msg, record.args, record.exc_info, record.exc_text = "bad request", (), None, None
+        self.left_out = 0
+        return True
+
+
 LOG = logging.getLogger("cuvr.scene_server")
 
 
 def setup_logging(level: int = logging.INFO) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonLines())
-    LOG.handlers[:] = [handler]
-    LOG.setLevel(level)
-    LOG.propagate = False
+    """Our lines, and aiohttp's warnings and errors, as JSON lines on stderr."""
+    ours, theirs = logging.StreamHandler(sys.stderr), logging.StreamHandler(sys.stderr)
+    for handler in (ours, theirs):
+        handler.setFormatter(JsonLines())
+    theirs.addFilter(ClientFaults())
+    aiohttp_log = logging.getLogger("aiohttp")
+    for logger, handler, least in ((LOG, ours, level), (aiohttp_log, theirs, logging.WARNING)):
+        logger.handlers[:] = [handler]
+        logger.setLevel(least)
+        logger.propagate = False
 
 
-def log(event: str, level: int = logging.INFO, exc_info: bool = False, **fields: object) -> None:
-    """One structured line; `exc_info` adds the exception being handled, as its traceback."""
+def log(
+    event: str, level: int = logging.INFO, exc_info: bool | BaseException = False, **fields: object
+) -> None:
+    """One structured line; `exc_info` adds an exception (True: the one being handled), as
+    its traceback."""
     LOG.log(level, event, exc_info=exc_info, extra={"fields": fields})

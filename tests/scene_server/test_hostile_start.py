@@ -78,6 +78,11 @@ def test_nonsense_flags_and_a_binary_config_are_one_line(gallery_dir, tmp_path):
         "'garbage' is not an IPv4 address": ("--worlds", gallery_dir, *state,
                                              "--mcast-if", "garbage"),
         "binary.toml": ("--config", tmp_path / "binary.toml"),
+        # Found by review: errno lines that named no setting.
+        "multicast interface 10.9.9.9: cannot send from it": (
+            "--worlds", gallery_dir, *state, "--mcast-if", "10.9.9.9"),
+        "is a file); give --state a path in a folder": (
+            "--worlds", gallery_dir, "--state", tmp_path / "binary.toml" / "s.sqlite"),
     }  # fmt: skip
     for words, flags in cases.items():
         assert_one_line(start(*flags), words)
