@@ -105,7 +105,7 @@ async def _errors(request: web.Request, handler: Handler) -> web.StreamResponse:
         raise
     except ConnectionResetError:  # the client went away mid-request: nothing of ours failed
         log("client went away", path=request.path, peer=request.remote)
-        raise
+        raise _problem(web.HTTPBadRequest, "the request was cut short") from None
     except Exception as error:
         # The client gets one line; the operator's log keeps the traceback to fix it by.
         log("request failed", path=request.path, error=repr(error), level=40, exc_info=True)

@@ -14,7 +14,7 @@ import aiohttp
 import pytest
 
 from protocol import scene
-from tests.scene_server.conftest import Launcher, ServerProcess, free_port
+from tests.scene_server.conftest import EDITOR, Launcher, ServerProcess, free_port
 from tests.scene_server.test_server_process import _manifest, _mcast_range, _spawn_pose, run
 
 
@@ -180,3 +180,18 @@ def test_a_pose_far_beyond_the_world_is_still_a_pose(gallery_dir, server_process
 
     kinds = run(stream_from_far_away())
     assert kinds.count(scene.Chunk) > 1 and scene.Error not in kinds
+
+
+def test_a_client_gone_mid_body_is_no_server_error(gallery_dir, server_process):
+    server = server_process(gallery_dir, *_mcast_range())
+    head = (f"POST /worlds/gallery/edits HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {EDITOR}\r\n"
+            "Content-Length: 100000\r\n\r\n").encode()  # fmt: skip
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10) as connection:
+        connection.sendall(head + b"{" * 1000)
+    deadline = time.monotonic() + 10
+    while '"client went away"' not in server.log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    events = [json.loads(line) for line in server.log.read_text().splitlines()]
+    gone = [e for e in events if e["event"] == "client went away"]
+    assert [e["level"] for e in gone] == ["info"] and gone[0]["path"] == "/worlds/gallery/edits"
+    assert not any(e["level"] == "error" for e in events) and server.alive()
