@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from pxr import Sdf
 
 from protocol.edit_batch import decode_batch
 from scene_server.config import Limits
@@ -23,7 +24,15 @@ from scene_server.telemetry import log
 from worlds.chunks import ChunkError, png_size
 from worlds.errors import WorldError
 from worlds.model import World
-from worlds.usd_store import FORMATS, load_world, open_stage, read_texture, save_world
+from worlds.usd_store import (
+    FORMATS,
+    TEXTURE_PATHS,
+    WORLD_PATH,
+    load_world,
+    open_stage,
+    read_texture,
+    save_world,
+)
 from worlds.validate import require_usable
 
 ROOMS_LAYER = re.compile(r"\.rooms\.usd[ac]?$")
@@ -97,11 +106,17 @@ def save_snapshot(world: World, directory: Path, world_id: str) -> Path:
 
 
 def single_usdc(world: World) -> bytes:
-    """The world as one self-contained binary USD file (its rooms layer flattened in)."""
+    """The world as one self-contained binary USD file (its rooms layer flattened in), its
+    texture paths as the world has them: Flatten anchors asset paths to the temporary
+    folder it ran in, which would point the file at textures nowhere."""
     with tempfile.TemporaryDirectory(prefix="cuvr-download-") as folder:
         layered = Path(folder) / "world.usdc"
         save_world(world, layered)
-        flat = Path(folder) / "flat.usdc"
-        if not open_stage(layered).Flatten().Export(str(flat)):
-            raise WorldError(str(flat), "could not be exported")
-        return flat.read_bytes()
+        flat = open_stage(layered).Flatten()
+        paths = flat.GetAttributeAtPath(WORLD_PATH.AppendProperty(TEXTURE_PATHS))
+        if paths is not None:
+            paths.default = Sdf.AssetPathArray([t.path for t in world.textures])
+        exported = Path(folder) / "flat.usdc"
+        if not flat.Export(str(exported)):
+            raise WorldError(str(exported), "could not be exported")
+        return exported.read_bytes()

@@ -71,6 +71,7 @@ log = logging.getLogger(__name__)
 
 FORMATS = (".usda", ".usdc")
 WORLD_PATH = Sdf.Path("/World")
+TEXTURE_PATHS = "cuvr:textures:path"
 ROOMS_PATH = WORLD_PATH.AppendChild("Rooms")
 THINGS_PATH = WORLD_PATH.AppendChild("Things")
 GEOMETRY = "Geometry"
@@ -203,7 +204,7 @@ def _world_values(world: World) -> dict[str, object]:
         "cuvr:vertices:x": Vt.DoubleArray.FromNumpy(world.vertices["x"].copy()),
         "cuvr:vertices:y": Vt.DoubleArray.FromNumpy(world.vertices["y"].copy()),
         "cuvr:textures:name": Vt.StringArray([t.name for t in world.textures]),
-        "cuvr:textures:path": Sdf.AssetPathArray([t.path for t in world.textures]),
+        TEXTURE_PATHS: Sdf.AssetPathArray([t.path for t in world.textures]),
         "cuvr:channels:group": Vt.StringArray([c.group for c in world.channels]),
         "cuvr:channels:port": Vt.IntArray([c.port for c in world.channels]),
         "cuvr:links": Vt.StringArray(list(world.links)),
@@ -428,9 +429,7 @@ def load_world(path: Path | str) -> World:
         room_names=tuple(reader.value(p, ROOM_COLUMNS[0]) for p in room_prims),
         textures=tuple(
             Texture(name, asset.path)
-            for name, asset in reader.pairs(
-                world_prim, values, "cuvr:textures:name", "cuvr:textures:path"
-            )
+            for name, asset in reader.pairs(world_prim, values, "cuvr:textures:name", TEXTURE_PATHS)
         ),
         channels=tuple(
             Channel(group, int(port))

@@ -136,6 +136,29 @@ def test_the_usdc_download_is_the_served_world(gallery_dir, server_process, tmp_
     )  # fmt: skip
 
 
+def test_a_downloaded_world_keeps_its_texture_paths_and_uploads_again(server_process, tmp_path):
+    """Flatten anchored "./" and "../" texture paths to the temporary folder it ran in, so
+    the sample worlds' downloads pointed at /tmp/textures and their upload was refused."""
+    worlds = tmp_path / "worlds"
+    world = gallery_world("dotted")
+    dotted = tuple(dataclasses.replace(t, path=f"./textures/{t.name}.png") for t in world.textures)
+    save_world(world.with_changes(textures=dotted), worlds / "dotted.usda")
+    server = server_process(worlds, *_mcast_range(), "--token", f"{OWNER}:owner")
+
+    async def round_trip():
+        async with aiohttp.ClientSession() as session:
+            async with session.get(f"{server.url}/worlds/dotted/world.usdc") as reply:
+                body = await reply.read()
+            return body, await _put(session, server.url, "again", body)
+
+    body, (status, reply) = run(round_trip())
+    (tmp_path / "download.usdc").write_bytes(body)
+    Sdf.Layer.CreateNew(str(tmp_path / "download.rooms.usdc")).Save()
+    assert load_world(tmp_path / "download.usdc").textures == dotted
+    assert status == 201, reply
+    assert load_world(worlds / "again.usdc").textures == dotted
+
+
 def _linked_world(name: str, url: str):
     """Two rooms; the outer east wall of the second is a LINK to `url`."""
     rooms = [RoomSpec("here", [(0, 0), (4, 0), (4, 4), (0, 4)]),
