@@ -86,6 +86,7 @@ class ServerConfig:
     compact_every: int = 200  # edits between USD snapshots
     sap: bool = False
     sap_interval: float = 30.0  # seconds between announcements of every room
+    shutdown_seconds: float = 5.0  # how long SIGTERM waits for requests in flight
     tokens: tuple[TokenGrant, ...] = ()
     limits: Limits = field(default_factory=Limits)
 
@@ -97,8 +98,9 @@ class ServerConfig:
                 raise ConfigError(f"{name} = {getattr(self, name)} is outside 0..{top}")
         if self.compact_every < 1:
             raise ConfigError(f"compact_every = {self.compact_every} must be 1 or more")
-        if not 0 < self.sap_interval < math.inf:
-            raise ConfigError(f"sap_interval = {self.sap_interval} must be above 0 seconds")
+        for name in ("sap_interval", "shutdown_seconds"):
+            if not 0 < getattr(self, name) < math.inf:
+                raise ConfigError(f"{name} = {getattr(self, name)} must be above 0 seconds")
         throttle = self.throttle_bytes_per_second
         if not _non_negative(throttle):
             raise ConfigError(f"throttle {throttle!r} is not 0 (off) or a number of bytes/s")

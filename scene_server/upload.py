@@ -83,15 +83,23 @@ async def stage_in_child(data: bytes, folder: Path, name: str) -> Path:
     try:
         _, errors = await asyncio.wait_for(child.communicate(), CHILD_SECONDS)
     except TimeoutError:
-        child.kill()
-        await child.wait()
+        await _ended(child)
         raise UploadError(f"parsing it took over {CHILD_SECONDS} s") from None
+    except asyncio.CancelledError:  # the server shuts down: the child must not outlive it
+        await asyncio.shield(_ended(child))
+        raise
     if child.returncode == EXIT_REFUSED:
         lines = errors.decode(errors="replace").strip().splitlines()
         raise UploadError(lines[-1] if lines else "refused")
     if child.returncode != 0:
         raise UploadError(f"the USD parser failed on it (exit status {child.returncode})")
     return staged
+
+
+async def _ended(child: asyncio.subprocess.Process) -> None:
+    if child.returncode is None:
+        child.kill()
+    await child.wait()
 
 
 def main(argv: list[str]) -> int:

@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     app.on_startup.append(_serving)
     try:
         web.run_app(app, host=config.host, port=config.port, print=listening,
-                    handle_signals=True, shutdown_timeout=5.0)  # fmt: skip
+                    handle_signals=True, shutdown_timeout=config.shutdown_seconds)  # fmt: skip
     except OSError as error:  # the address is taken or not this machine's
         print(f"cuvr-scene-server: cannot listen on {config.host}:{config.port}: "
               f"{error.strerror} (choose another --listen)", file=sys.stderr)  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import gzip
 import ipaddress
@@ -15,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import aiohttp
 import cv2
@@ -26,9 +28,11 @@ from protocol import sap, scene
 from protocol.edit_batch import encode_batch
 from protocol.multicast import join, open_receiver
 from protocol.sdp import room_from_sdp
+from scene_server.library import single_usdc
 from tests.scene_server.conftest import closets
 from worlds.chunks import assemble_world, decode_container, decode_texture
 from worlds.compiled import compile_world
+from worlds.synthetic import lattice_world
 from worlds.usd_store import load_textures, load_world, save_world
 
 EDITOR, VISITOR = "editor-token", "visitor-token"
@@ -645,6 +649,52 @@ def test_sigterm_shuts_down_gracefully(gallery_dir, server_process):
     assert server.kill(signal.SIGTERM) == 0
     events = [json.loads(line)["event"] for line in server.log.read_text().splitlines()]
     assert events[-1] == "stopped" and "listening" in events
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):  # a process that ended while we looked
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                found.append(int(stat.parent.name))
+    return found
+
+
+def test_sigterm_during_an_upload_ends_its_parser_and_its_files(
+    gallery_dir, server_process, tmp_path, monkeypatch, free_tcp_port
+):
+    """An upload still parsing when the shutdown's wait is over is cancelled: its parser
+    child outlived the server and went on writing into a temporary folder."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    config = tmp_path / "server.toml"
+    config.write_text(f'worlds_dir = "{gallery_dir}"\nlisten = "127.0.0.1:{free_tcp_port}"\n'
+                      'state_path = "state.sqlite"\nshutdown_seconds = 0.3\n'
+                      'tokens = [{ token = "owner-token", role = "owner" }]\n')  # fmt: skip
+    start = [sys.executable, "-m", "tools.server_cli", "--config", str(config), *_mcast_range()]
+    server = server_process.command(start, free_tcp_port)
+    upload = single_usdc(lattice_world(40, 40))  # about 2 s to parse
+
+    async def upload_then_stop():
+        async with aiohttp.ClientSession() as session:
+            put = asyncio.ensure_future(session.put(
+                f"{server.url}/worlds/big", data=upload,
+                headers={"Authorization": "Bearer owner-token"}))  # fmt: skip
+            deadline = time.monotonic() + 30
+            while not (parsers := _children(server.process.pid)) and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            assert parsers, "no upload parser started"
+            server.process.send_signal(signal.SIGTERM)
+            with contextlib.suppress(aiohttp.ClientError):
+                await put
+            return parsers
+
+    parsers = run(upload_then_stop())
+    assert server.process.wait(timeout=30) == 0
+    assert [pid for pid in parsers if Path(f"/proc/{pid}").exists()] == []
+    assert list((tmp_path / "tmp").iterdir()) == []
+    assert not (gallery_dir / "big.usdc").exists()
 
 
 def _terminated_before_exec() -> None:
