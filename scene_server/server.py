@@ -36,6 +36,7 @@ from worlds.usd_store import load_world
 from worlds.validate import has_errors, validate
 
 SIGNING_KEY_SETTING = "ed25519-private-key"
+MAX_FINDINGS = 100  # in one 422 body
 
 
 class EditRejected(Exception):
@@ -47,17 +48,30 @@ class EditRejected(Exception):
 
 
 def reject_invalid(world: World) -> None:
-    """Raise EditRejected (422) with the validator's findings if `world` has errors."""
+    """Raise EditRejected (422) with the validator's findings if `world` has errors (the
+    first MAX_FINDINGS: a broken world of 240,000 walls had as many)."""
     findings = validate(world)
     if has_errors(findings):
         described = tuple(
             {"code": f.code, "severity": f.severity.name.lower(), "message": f.message,
              "walls": list(f.walls), "rooms": list(f.rooms)}
-            for f in findings
+            for f in findings[:MAX_FINDINGS]
         )  # fmt: skip
-        raise EditRejected(
-            422, "the batch would make the world invalid; nothing applied", described
+        shown = (
+            f"; the first {MAX_FINDINGS} of {len(findings)} findings"
+            if len(findings) > MAX_FINDINGS
+            else ""
         )
+        raise EditRejected(
+            422, f"the batch would make the world invalid; nothing applied{shown}", described
+        )
+
+
+def _edited(world: World, ops: tuple[scene.Op, ...], seq: int) -> World:
+    """`world` with `ops` applied as version `seq`; EditRejected (422) if that is invalid."""
+    edited = apply_operations(world, ops).with_changes(version=seq)
+    reject_invalid(edited)
+    return edited
 
 
 def _make_state_folder(state_path: Path) -> None:
@@ -168,7 +182,7 @@ class SceneServer:
                     staged = await stage_in_child(data, Path(folder), world_id)
                 except UploadError as error:
                     raise EditRejected(400, f"upload refused: {error}") from None
-                reject_invalid(await asyncio.to_thread(load_world, staged))
+                await asyncio.to_thread(lambda: reject_invalid(load_world(staged)))
                 limits = self.config.limits
                 hosted = await asyncio.to_thread(load_hosted, staged, self.store, limits)
                 # From the plan to its commit nothing awaits, so no edit takes its groups.
@@ -330,8 +344,8 @@ class SceneServer:
         async with hosted.lock:
             state = hosted.state
             seq = state.version + 1
-            world = apply_operations(state.world, ops).with_changes(version=seq)
-            reject_invalid(world)
+            # In a thread, like the state's build: on a big world they take seconds.
+            world = await asyncio.to_thread(_edited, state.world, ops, seq)
             update = scene.SceneUpdate(hosted.id, seq, seq, ops)
             try:  # the protocol's cap (fragments every receiver reassembles), not a setting
                 signed = scene.encode_update(update, self.signing_key)

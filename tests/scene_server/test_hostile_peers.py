@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import socket
 import sys
 import time
@@ -14,8 +15,17 @@ import aiohttp
 import pytest
 
 from protocol import scene
+from scene_server.server import MAX_FINDINGS
 from tests.scene_server.conftest import EDITOR, Launcher, ServerProcess, free_port
-from tests.scene_server.test_server_process import _manifest, _mcast_range, _spawn_pose, run
+from tests.scene_server.test_server_process import (
+    _manifest,
+    _mcast_range,
+    _post,
+    _spawn_pose,
+    run,
+)
+from worlds.synthetic import lattice_world
+from worlds.usd_store import save_world
 
 
 def limited_server(
@@ -195,3 +205,19 @@ def test_a_client_gone_mid_body_is_no_server_error(gallery_dir, server_process):
     gone = [e for e in events if e["event"] == "client went away"]
     assert [e["level"] for e in gone] == ["info"] and gone[0]["path"] == "/worlds/gallery/edits"
     assert not any(e["level"] == "error" for e in events) and server.alive()
+
+
+def test_a_batch_that_breaks_every_room_gets_the_first_findings(server_process, tmp_path):
+    """A 422 carried one finding per broken wall or room, however many."""
+    save_world(lattice_world(12, 12), tmp_path / "worlds" / "grid.usda")
+    server = server_process(tmp_path / "worlds", *_mcast_range())
+    upside_down = [scene.SetHeights(room, 3.0, 1.0) for room in range(144)]
+
+    async def edit():
+        async with aiohttp.ClientSession() as session:
+            return await _post(session, server.url, "grid", upside_down)
+
+    status, body = run(edit())
+    assert status == 422 and len(body["findings"]) == MAX_FINDINGS
+    total = int(re.search(r"the first \d+ of (\d+) findings", body["error"]).group(1))
+    assert total >= 144
