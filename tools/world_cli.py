@@ -17,7 +17,7 @@ from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
 from worlds.staged import check_writable_target
-from worlds.usd_store import check_format
+from worlds.usd_store import check_format, rooms_layer_path
 
 # Exit codes, shared by every subcommand.
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
@@ -48,8 +48,14 @@ def refuse_existing(path: Path, force: bool) -> None:
     have edited the old one by hand) replaced only when they say so."""
     check_format(path)
     check_writable_target(path)
-    if path.exists() and not force:
+    if force:
+        return
+    if path.exists():
         raise WorldError(str(path), "already exists", "pass --force to overwrite it")
+    rooms = rooms_layer_path(path)
+    if rooms.exists():  # another world's file, which this world's rooms layer would replace
+        raise WorldError(str(rooms), f"already exists, and {path.name}'s rooms layer would "
+                         "replace it", "choose another name, or pass --force")  # fmt: skip
 
 
 class Terminated(KeyboardInterrupt):

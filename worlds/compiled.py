@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from worlds.model import NO_INDEX, World
+from worlds.model import NO_INDEX, SIDE_TEXTURES, World
 
 MIP_DTYPE = np.dtype([("offset", "i8"), ("width", "i4"), ("height", "i4")])
 MAX_TEXTURE_SIZE = 512
@@ -108,11 +108,32 @@ class CompiledWorld:
         return self.adjacency_room[lo:hi], self.adjacency_wall[lo:hi]
 
 
+def without_dangling_references(world: World) -> World:
+    """`world` with every texture and source index that names no entry set to NO_INDEX
+    (the same world object when there is none)."""
+    tables = {"walls": world.walls, "rooms": world.rooms, "things": world.things}
+    references = [("walls", c, len(world.textures)) for c in SIDE_TEXTURES] + [
+        ("rooms", "floor_tex", len(world.textures)), ("rooms", "ceiling_tex", len(world.textures)),
+        ("walls", "source", len(world.sources)), ("things", "ref", len(world.sources)),
+    ]  # fmt: skip
+    changed: dict[str, np.ndarray] = {}
+    for table, column, count in references:
+        values = tables[table][column]
+        dangling = (values != NO_INDEX) & ((values < 0) | (values >= count))
+        if dangling.any():
+            fixed = changed.setdefault(table, tables[table].copy())
+            fixed[column][dangling] = NO_INDEX
+    return world.with_changes(**changed) if changed else world
+
+
 def compile_world(
     world: World, texture_images: Mapping[str, np.ndarray] | None = None
 ) -> CompiledWorld:
     """Compile `world`. `texture_images` maps texture names to RGB uint8 images; a texture
-    without an image gets a generated checkerboard, so a world always renders."""
+    without an image gets a generated checkerboard, so a world always renders. A texture or
+    source index past the end of its table (a damaged file: the validator warns of it) is
+    dropped, as if none were given: the kernels index without bounds checks."""
+    world = without_dangling_references(world)
     a, b = world.wall_points()
     x0, y0 = np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1])
     x1, y1 = np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1])

@@ -78,6 +78,9 @@ ROOM_DTYPE = np.dtype(
     ]
 )
 
+# One facet per pose-less participant; the builder's default is 8.
+MAX_CYLINDER_FACETS = 1024
+
 # angle is the facing yaw in radians (0 = +x, counter-clockwise). Exhibits use width/height
 # and ref (index into World.sources: an image texture name or a video source).
 # Cylinders use facets, radius and speed (radians per second).

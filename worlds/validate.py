@@ -22,7 +22,7 @@ wall-vertex-missing, wall-no-front, wall-room-missing, portal-self, wall-too-sho
 vertex-duplicate, vertex-on-wall, wall-crossing, wall-overlap, room-unclosed,
 room-too-few-walls, room-zero-area, room-inside-out, room-hole-outside, room-overlap,
 room-height, channel-missing, channel-invalid, link-without-url, link-bad-url,
-thing-outside, thing-in-wall. Warnings: vertex-unused, window-without-source,
+thing-outside, thing-in-wall, cylinder-shape. Warnings: vertex-unused, window-without-source,
 thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed.
 """
 
@@ -40,7 +40,15 @@ from numba import njit
 
 from worlds.compiled import Blockmap, build_blockmap, compile_world
 from worlds.errors import WorldError
-from worlds.model import NO_INDEX, SIDE_TEXTURES, Channel, ThingKind, WallFlag, World
+from worlds.model import (
+    MAX_CYLINDER_FACETS,
+    NO_INDEX,
+    SIDE_TEXTURES,
+    Channel,
+    ThingKind,
+    WallFlag,
+    World,
+)
 from worlds.predicates import UNCERTAIN, orient_filtered, segments_cross
 
 EPSILON = 1e-6
@@ -93,7 +101,8 @@ def has_errors(findings: Iterable[Finding]) -> bool:
 # world fails inside numpy or GEOS, so those steps refuse it up front. Other errors (a room
 # left open, a bad channel) still draw, which is what an author fixing them needs.
 UNUSABLE = frozenset({"coordinate-range", "value-not-finite", "wall-vertex-missing",
-                      "wall-no-front", "wall-room-missing", "room-height"})  # fmt: skip
+                      "wall-no-front", "wall-room-missing", "room-height",
+                      "cylinder-shape"})  # fmt: skip
 
 
 def unusable_findings(world: World) -> list[Finding]:
@@ -1062,6 +1071,24 @@ def _check_things(c: _Context) -> list[Finding]:
     return findings
 
 
+def _check_cylinders(c: _Context) -> list[Finding]:
+    """A cylinder is drawn facet by facet: 2e9 facets is a map that fills all memory."""
+    things = c.world.things
+    facets, radius = things["facets"], things["radius"]
+    misshapen = (things["kind"] == ThingKind.CYLINDER) & ~(
+        (facets >= 3) & (facets <= MAX_CYLINDER_FACETS) & (radius > 0)
+    )
+    return [
+        _error(
+            "cylinder-shape",
+            f"cylinder {t} has {facets[t]} facets and radius {radius[t]:g} (give it "
+            f"3..{MAX_CYLINDER_FACETS} facets and a positive radius)",
+            things=(int(t),),
+        )
+        for t in np.flatnonzero(misshapen)
+    ]
+
+
 def _kind_name(kind: int) -> str:
     try:
         return ThingKind(kind).name.lower()
@@ -1195,6 +1222,7 @@ _CHECKS = (
     _check_channels,
     _check_wall_media,
     _check_things,
+    _check_cylinders,
     _check_textures,
     _check_closed_portals,
 )

@@ -25,7 +25,15 @@ from worlds.chunks import (
     png_size,
 )
 from worlds.compiled import MAX_TEXTURE_SIZE, PLACEHOLDER_SIZE
-from worlds.model import NO_INDEX, ROOM_DTYPE, SIDE_TEXTURES, ThingKind, WallFlag, World
+from worlds.model import (
+    MAX_CYLINDER_FACETS,
+    NO_INDEX,
+    ROOM_DTYPE,
+    SIDE_TEXTURES,
+    ThingKind,
+    WallFlag,
+    World,
+)
 from worlds.validate import SAFE_COORDINATE
 
 # Full-size texture images a client holds for one world, placeholders included (the atlas
@@ -249,7 +257,6 @@ def _without_missing_walls(world: World, received: np.ndarray) -> World:
 
 # Rows per table a meta chunk may declare: 100k-wall worlds are the largest we design for.
 MAX_TABLE_ROWS = 1 << 20
-MAX_CYLINDER_FACETS = 1024  # one facet per pose-less participant; the builder's default is 8
 INDEX_COLUMNS = {"vertices": "vertex_index", "walls": "wall_index", "things": "thing_index"}
 TABLE_OR_ROOM = {**TABLE_DTYPES, "room": ROOM_DTYPE}
 ROW_NAMES = {"vertices": "vertex", "walls": "wall", "things": "thing", "room": "room"}

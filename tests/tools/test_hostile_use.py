@@ -409,3 +409,55 @@ def test_new_never_replaces_another_worlds_texture(tmp_path):
         wood = next(t for t in world.textures if t.name == "wood")
         assert wood.path != "textures/wood.png"
         assert cv2.imread(str(tmp_path / wood.path)) is not None  # the template's, beside it
+
+
+def _replaced(world: Path, *pairs: tuple[str, str]) -> Path:
+    for layer in (world, rooms_layer_path(world)):
+        text = layer.read_text()
+        for old, new in pairs:
+            text = text.replace(old, new)
+        layer.write_text(text)
+    return world
+
+
+def test_indices_past_their_tables_draw_as_none_instead_of_crashing(tmp_path):
+    """One past the texture list (the validator's texture-unknown warning) segfaulted the
+    renderer, whose kernels index without bounds checks."""
+    dangling = ("cuvr:floor_tex = 1", "cuvr:floor_tex = 2"), (
+        "cuvr:walls:front_middle = [0,", "cuvr:walls:front_middle = [99,"), (
+        "cuvr:walls:source = [-1,", "cuvr:walls:source = [99,")  # fmt: skip
+    none = [(old, new.replace("99", "-1").replace("= 2", "= -1")) for old, new in dangling]
+    views = {}
+    for name, pairs in (("dangling", dangling), ("none", none)):
+        world = tmp_path / name / "w.usda"
+        assert run("cuvr-world", "new", world).returncode == 0
+        _replaced(world, *pairs)
+        result = run(
+            "cuvr-world", "render", world, "--at", "4,4,45", "-o", tmp_path / f"{name}.png"
+        )
+        assert result.returncode == 0, result.stderr
+        views[name] = cv2.imread(str(tmp_path / f"{name}.png"))
+    assert (
+        "texture-unknown" in run("cuvr-world", "validate", tmp_path / "dangling" / "w.usda").stdout
+    )
+    np.testing.assert_array_equal(views["dangling"], views["none"])
+
+
+def test_a_cylinder_of_two_billion_facets_is_refused_before_it_is_drawn(tmp_path):
+    """A 3.8 KB world made `map` allocate a point per facet until the kernel killed it."""
+    world = damaged_world(tmp_path, "cuvr:things:kind = [1]", "cuvr:things:kind = [3]")
+    _replaced(world, ("cuvr:things:facets = [0]", "cuvr:things:facets = [2000000000]"),
+              ("cuvr:things:radius = [0]", "cuvr:things:radius = [1]"))  # fmt: skip
+    for command, *args in (("map", tmp_path / "m.png"),
+                           ("render", "--at", "4,4,0", "-o", tmp_path / "r.png")):  # fmt: skip
+        result = run("cuvr-world", command, world, *args)
+        assert_one_line(result, f"cuvr-world {command}: ", "cylinder 0 has 2000000000 facets")
+
+
+def test_new_refuses_to_replace_another_worlds_file_with_its_rooms_layer(tmp_path):
+    first = tmp_path / "k.rooms.usda"  # a world whose own name ends in .rooms
+    assert run("cuvr-world", "new", first, "-t", "museum").returncode == 0
+    before = first.read_bytes()
+    result = run("cuvr-world", "new", tmp_path / "k.usda")
+    assert_one_line(result, "cuvr-world new: ", "k.rooms.usda: already exists", "--force")
+    assert first.read_bytes() == before and not (tmp_path / "k.usda").exists()

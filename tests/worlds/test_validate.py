@@ -19,10 +19,19 @@ import shapely
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from worlds.builder import RoomSpec, build_world, exhibit, spawn
-from worlds.model import NO_INDEX, Channel, Texture, ThingKind, WallFlag, World, empty
+from worlds.builder import RoomSpec, build_world, cylinder, exhibit, spawn
+from worlds.model import (
+    MAX_CYLINDER_FACETS,
+    NO_INDEX,
+    Channel,
+    Texture,
+    ThingKind,
+    WallFlag,
+    World,
+    empty,
+)
 from worlds.predicates import orientation, segments_cross
-from worlds.validate import EPSILON, Finding, Severity, validate
+from worlds.validate import EPSILON, Finding, Severity, unusable_findings, validate
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLES = REPO / "worlds" / "samples"
@@ -390,6 +399,21 @@ def test_an_exhibit_plane_through_a_wall_is_stuck():
     a, b = world.wall_points()
     west = int(np.flatnonzero((a[:, 0] == 0) & (b[:, 0] == 0))[0])
     assert [(f.things, f.walls) for f in found] == [((0,), (west,))]
+
+
+@pytest.mark.parametrize(
+    ("facets", "radius", "misshapen"),
+    [(8, 1.0, False), (3, 0.5, False), (MAX_CYLINDER_FACETS, 1.0, False), (2, 1.0, True),
+     (MAX_CYLINDER_FACETS + 1, 1.0, True), (2_000_000_000, 1.0, True), (8, 0.0, True)],
+)  # fmt: skip
+def test_a_cylinder_needs_a_drawable_number_of_facets_and_a_radius(facets, radius, misshapen):
+    world = build_world([RoomSpec("hall", rectangle(0, 0, 8, 8))],
+                        [cylinder(4.0, 4.0, facets=facets, radius=radius)])  # fmt: skip
+    found = with_code(validate(world), "cylinder-shape")
+    assert [(f.things, f.severity) for f in found] == (
+        [((0,), Severity.ERROR)] if misshapen else []
+    )
+    assert bool(unusable_findings(world)) == misshapen  # drawing it is refused
 
 
 def test_bad_link_urls_missing_channels_windows_and_exhibit_media_are_found():
