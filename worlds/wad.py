@@ -91,6 +91,10 @@ FLAT_SIZE = 64
 TRANSPARENT = -1  # palette index of a texel no patch covers
 # Doom's largest real textures and patches are 1024 texels a side; past this it is corruption.
 MAX_IMAGE_SIZE = 4096
+# A texture's patches may overlap, but Freedoom's busiest paints 131,072 texels (a 1024x128
+# sky). A few full overdraws of the largest canvas is far past any real one; 32,767 patches
+# of 4096x4096 on it kept an importer busy for hours.
+MAX_PAINTED_TEXELS = 4 * MAX_IMAGE_SIZE * MAX_IMAGE_SIZE
 
 # The lumps that follow a map marker, in order; the first five are the map itself.
 MAP_LUMP_NAMES = (
@@ -335,9 +339,15 @@ class TextureLibrary:
         """The composited texture as int16 palette indices, TRANSPARENT where uncovered."""
         texture = self.textures[name]
         canvas = np.full((texture.height, texture.width), TRANSPARENT, np.int16)
+        painted = 0
         for placement in texture.placements:
             patch = self.patch_indices(int(placement["patch"]), texture.name)
-            _draw(canvas, patch, int(placement["origin_x"]), int(placement["origin_y"]))
+            painted += _draw(canvas, patch, int(placement["origin_x"]), int(placement["origin_y"]))
+            if painted > MAX_PAINTED_TEXELS:
+                raise WorldError(f"{self.wad.where} TEXTURE {name}",
+                                 f"its {len(texture.placements)} patches paint over "
+                                 f"{MAX_PAINTED_TEXELS} texels, far more than any real texture",
+                                 "the WAD is corrupt or built to stall importers")  # fmt: skip
         return canvas
 
     def patch_indices(self, number: int, texture: str) -> np.ndarray:
@@ -401,17 +411,19 @@ def _texture_defs(lump: bytes, where: str) -> list[TextureDef]:
     return defs
 
 
-def _draw(canvas: np.ndarray, patch: np.ndarray, x: int, y: int) -> None:
-    """Paint the patch's covered texels onto the canvas at (x, y), clipped to the canvas."""
+def _draw(canvas: np.ndarray, patch: np.ndarray, x: int, y: int) -> int:
+    """Paint the patch's covered texels onto the canvas at (x, y), clipped to the canvas;
+    returns the area of the clipped patch, the work it took."""
     height, width = canvas.shape
     x0, y0 = max(x, 0), max(y, 0)
     x1, y1 = min(x + patch.shape[1], width), min(y + patch.shape[0], height)
     if x0 >= x1 or y0 >= y1:
-        return
+        return 0
     source = patch[y0 - y : y1 - y, x0 - x : x1 - x]
     target = canvas[y0:y1, x0:x1]
     covered = source != TRANSPARENT
     target[covered] = source[covered]
+    return (x1 - x0) * (y1 - y0)
 
 
 def decode_picture(lump: bytes, where: str) -> np.ndarray:

@@ -27,7 +27,14 @@ from worlds.doom import (
 from worlds.errors import WorldError
 from worlds.model import NO_INDEX, ThingKind, WallFlag
 from worlds.usd_store import load_textures, load_world
-from worlds.wad import combine_wads, decode_picture, parse_wad, read_wad
+from worlds.wad import (
+    MAX_IMAGE_SIZE,
+    combine_wads,
+    decode_picture,
+    parse_wad,
+    read_wad,
+    texture_library,
+)
 
 DOOM_DIR = Path("/usr/share/games/doom")
 FREEDOOM2 = DOOM_DIR / "freedoom2.wad"
@@ -416,6 +423,34 @@ def _pwad(lumps: list[tuple[str, bytes]]) -> bytes:
         directory += struct.pack("<ii8s", offset, len(data), name.encode())
         offset += len(data)
     return struct.pack("<4sii", b"PWAD", len(lumps), 12 + len(body)) + body + directory
+
+
+def _overdrawn_texture_pwad(side: int, placements: int) -> bytes:
+    """PNAMES, TEXTURE1 and one patch: a side x side texture made of `placements` copies of
+    a side x side patch (each column one texel), as a WAD built to stall an importer is."""
+    patch = struct.pack("<HHhh", side, side, 0, 0) + struct.pack(
+        f"<{side}I", *[8 + 4 * side] * side
+    )
+    patch += bytes([0, 1, 0, 5, 0, 0xFF])  # every column: one post of one texel, then the end
+    entry = b"OVERDRAW" + struct.pack("<ihhih", 0, side, side, 0, placements)
+    entry += struct.pack("<hhhhh", 0, 0, 0, 1, 0) * placements
+    texture1 = struct.pack("<ii", 1, 8) + entry
+    pnames = struct.pack("<i", 1) + b"BIGP".ljust(8, b"\0")
+    return _pwad([("PNAMES", pnames), ("TEXTURE1", texture1), ("P_START", b""),
+                  ("BIGP", patch), ("P_END", b"")])  # fmt: skip
+
+
+@pytest.mark.parametrize(("placements", "refused"), [(4, False), (5, True), (32767, True)])
+def test_a_texture_painted_over_and_over_is_refused_before_it_stalls(tmp_path, placements, refused):
+    """32,767 patches of 4096x4096 on one texture kept import-doom busy for hours."""
+    pwad = tmp_path / "overdraw.wad"
+    pwad.write_bytes(_overdrawn_texture_pwad(MAX_IMAGE_SIZE, placements))
+    library = texture_library(combine_wads([read_wad(FREEDOOM2), read_wad(pwad)]))
+    if not refused:  # four full overdraws of the largest canvas still composite
+        assert library.wall_indices("OVERDRAW")[0, 0] == 5
+        return
+    with pytest.raises(WorldError, match=r"TEXTURE OVERDRAW: its \d+ patches paint over"):
+        library.wall_indices("OVERDRAW")
 
 
 def test_pwad_map_over_the_iwad_imports_like_the_original(raw, imported, tmp_path):
