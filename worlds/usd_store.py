@@ -97,9 +97,14 @@ def rooms_layer_path(world_path: Path | str) -> Path:
 
 
 def check_format(path: Path) -> None:
-    """A world path must name one of FORMATS."""
+    """A world path must name one of FORMATS, in a name USD can write into the root as its
+    rooms layer's asset path: USD refuses control characters there, and reads a backslash
+    as a folder separator, so a world so named could not find its own rooms."""
     if path.suffix not in FORMATS:
         raise WorldError(str(path), f"unknown world format {path.suffix!r}", "use .usda or .usdc")
+    if any(c == "\\" or not c.isprintable() for c in path.name):
+        raise WorldError(repr(str(path)), "has a backslash or a control character in its name",
+                         "name it without them")  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

@@ -461,3 +461,12 @@ def test_new_refuses_to_replace_another_worlds_file_with_its_rooms_layer(tmp_pat
     result = run("cuvr-world", "new", tmp_path / "k.usda")
     assert_one_line(result, "cuvr-world new: ", "k.rooms.usda: already exists", "--force")
     assert first.read_bytes() == before and not (tmp_path / "k.usda").exists()
+
+
+@pytest.mark.parametrize("name", ["new\nline.usda", "back\\slash.usda", "tab\there.usdc"])
+def test_a_world_name_usd_cannot_write_is_refused_up_front(tmp_path, name):
+    """A newline was a USD traceback; a backslash wrote a world that could not find its own
+    rooms layer (USD reads it as a folder separator)."""
+    result = run("cuvr-world", "new", tmp_path / name)
+    assert_one_line(result, "cuvr-world new: ", "a backslash or a control character")
+    assert list(tmp_path.iterdir()) == []
