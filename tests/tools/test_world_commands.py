@@ -122,7 +122,20 @@ def test_convert_between_text_and_binary_is_lossless(tmp_path):
     assert rooms_layer_path(tmp_path / "d.usdc").read_bytes()[:8] == b"PXR-USDC"
     assert cuvr_world("convert", tmp_path / "d.usdc", tmp_path / "d.usda").returncode == 0
     assert (tmp_path / "d.usda").read_text().startswith("#usda 1.0")
-    assert world_differences(load_world(source), load_world(tmp_path / "d.usda")) == []
+    original, converted = load_world(source), load_world(tmp_path / "d.usda")
+    assert world_differences(original.with_changes(textures=()),
+                             converted.with_changes(textures=())) == []  # fmt: skip
+    # Written into another folder, its texture paths lead from there to the same images.
+    assert [t.name for t in converted.textures] == [t.name for t in original.textures]
+    assert all(not Path(t.path).is_absolute() for t in converted.textures)
+    theirs, ours = load_textures(original, source), load_textures(converted, tmp_path / "d.usda")
+    assert theirs.keys() == ours.keys() and len(ours) == len(original.textures)
+    for name, image in theirs.items():
+        np.testing.assert_array_equal(ours[name], image, err_msg=name)
+    again = cuvr_world("convert", tmp_path / "d.usda", tmp_path / "same.usdc")
+    assert (
+        again.returncode == 0 and load_world(tmp_path / "same.usdc").textures == converted.textures
+    )
 
 
 def test_map_draws_png_and_svg(tmp_path):
