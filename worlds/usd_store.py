@@ -499,7 +499,19 @@ class _Reader:
         array = np.asarray(values) if len(values) else np.zeros(0, dtype)
         if array.dtype.kind not in _ACCEPTED_KINDS[dtype.kind]:
             raise self.fail(prim, f"{column.attribute} holds {array.dtype} values, not {dtype}")
+        self.check_fits(prim, column, array, dtype)
         return array
+
+    def check_fits(self, prim: Usd.Prim, column: Column, array: np.ndarray, dtype: np.dtype):
+        """Integers a table column cannot hold would wrap on assignment: a thing kind of -1
+        as 255, or 257 as a spawn."""
+        if dtype.kind not in "iu" or array.size == 0:
+            return
+        low, high, bounds = array.min(), array.max(), np.iinfo(dtype)
+        if low < bounds.min or high > bounds.max:
+            bad = low if low < bounds.min else high
+            raise self.fail(prim, f"{column.attribute} holds {bad}, outside {bounds.min}.."
+                            f"{bounds.max}")  # fmt: skip
 
     def table(self, prim: Usd.Prim, columns, dtype: np.dtype) -> np.ndarray:
         arrays = {
@@ -522,6 +534,8 @@ class _Reader:
             for prim, value in zip(prims, values, strict=True):
                 if not isinstance(value, int | float):
                     raise self.fail(prim, f"{column.attribute} is {value!r}, not a number")
+                if isinstance(value, int):
+                    self.check_fits(prim, column, np.array([value]), dtype[column.column])
             table[column.column] = values
         return table
 

@@ -347,6 +347,31 @@ def test_damaged_arrays_are_a_world_error(tmp_path, rooms, intact, damaged, prob
         load_world(tmp_path / "w.usda")
 
 
+@pytest.mark.parametrize(
+    ("rooms", "intact", "damaged", "problem"),
+    [
+        (False, "uniform uchar[] cuvr:things:kind = [1,", "uniform int[] cuvr:things:kind = [-1,",
+         "cuvr:things:kind holds -1, outside 0..255"),
+        (False, "uniform uchar[] cuvr:things:kind = [1,", "uniform int[] cuvr:things:kind = [257,",
+         "cuvr:things:kind holds 257, outside 0..255"),
+        (True, "uniform int cuvr:floor_tex = 3", "uniform int64 cuvr:floor_tex = 4294967296",
+         "cuvr:floor_tex holds 4294967296, outside"),
+    ],
+)  # fmt: skip
+def test_integers_a_column_cannot_hold_are_refused_not_wrapped(
+    tmp_path, rooms, intact, damaged, problem
+):
+    """An int array where a uchar one belongs loaded -1 as kind 255 (the thing vanished from
+    the counts) and 257 as a spawn."""
+    save_world(rich_world(), tmp_path / "w.usda", geometry=False)
+    layer = rooms_layer_path(tmp_path / "w.usda") if rooms else tmp_path / "w.usda"
+    text = layer.read_text()
+    assert intact in text
+    layer.write_text(text.replace(intact, damaged, 1))
+    with pytest.raises(WorldError, match=re.escape(problem)):
+        load_world(tmp_path / "w.usda")
+
+
 @settings(
     max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
