@@ -470,3 +470,16 @@ def test_a_world_name_usd_cannot_write_is_refused_up_front(tmp_path, name):
     result = run("cuvr-world", "new", tmp_path / name)
     assert_one_line(result, "cuvr-world new: ", "a backslash or a control character")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_info_json_of_a_damaged_world_is_strict_json(tmp_path):
+    """A NaN vertex made info --json print a bare NaN, which is no JSON at all."""
+    world = damaged_world(tmp_path, "cuvr:vertices:x = [0,", "cuvr:vertices:x = [nan,")
+    result = run("cuvr-world", "info", world, "--json")
+    assert result.returncode == 0, result.stderr
+
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"{constant} in the JSON")
+
+    summary = json.loads(result.stdout, parse_constant=refuse)
+    assert summary["bounding_box"][0] is None and summary["bounding_box"][1] == 0

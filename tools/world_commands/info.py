@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -124,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
 
     info = world_info(load_world(args.world), args.world)
     if args.json:
-        print(json.dumps(asdict(info), indent=1))
+        summary = asdict(info)  # JSON has no NaN: a damaged world's unknown extent is null
+        summary["bounding_box"] = [v if math.isfinite(v) else None for v in info.bounding_box]
+        print(json.dumps(summary, indent=1, allow_nan=False))
     else:
         _print_human(info)
     return EXIT_OK
