@@ -45,6 +45,9 @@ FORMATS = (".glb", ".obj", ".stl", ".3mf")
 ROOT = "World"  # the scene node over the rooms, as the USD stage's root prim
 Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
 WALL_THICKNESS = 0.1  # metres
+# Metres: from the validator's shortest wall (thinner slabs flatten in a float32 file) to
+# thicker than any building's wall (1e308 made the GLB's coordinates inf).
+WALL_THICKNESSES = (0.001, 10.0)
 TEXELS_PER_METRE = 32.0  # as client.render.renderer
 DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
 WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD = 1.2, 0.9, 2.0
@@ -148,8 +151,7 @@ def slab(triangles: np.ndarray, thickness: float) -> trimesh.Trimesh:
 def world_solids(world: World, thickness: float = WALL_THICKNESS) -> ExportResult:
     """Every solid of the export, rooms in order: each room's wall parts in the USD layer's
     order, then its floor and its ceiling slab."""
-    if not thickness > 0:
-        raise WorldError("export", f"wall thickness {thickness} is not positive", "use e.g. 0.1")
+    check_thickness(thickness)
     parts = wall_parts(world)
     solids: list[list[Solid]] = [[] for _ in world.rooms]
     skipped, openings = [], 0
@@ -175,6 +177,13 @@ def world_solids(world: World, thickness: float = WALL_THICKNESS) -> ExportResul
                 solids[room].append(Solid(room, name, texture, slab(triangles, thickness), FLAT))
     flat = tuple(solid for room in solids for solid in room)
     return ExportResult(flat, openings, tuple(skipped))
+
+
+def check_thickness(thickness: float, where: str = "wall thickness") -> None:
+    """Refuse a thickness outside WALL_THICKNESSES; `where` names it as the user gave it."""
+    low, high = WALL_THICKNESSES
+    if not low <= thickness <= high:  # nan too
+        raise WorldError(f"{where} {thickness:g}", "is out of range", f"use {low:g}..{high:g} m")
 
 
 def _opening_kind(world: World, wall: int) -> WallFlag:

@@ -233,3 +233,19 @@ def test_glb_room_surfaces_have_the_usd_layers_triangles(sample, tmp_path):
                 wall = shapely.LineString([start[w], end[w]])
             glb += int(room_facing_triangles(mesh, polygons[room], floor, ceiling, wall).sum())
         assert glb == usd + 4 * doors + 6 * windows, prim
+
+
+def test_a_wall_thickness_outside_its_bounds_is_refused(tmp_path, capsys):
+    path = tmp_path / "two.usda"
+    save_world(two_rooms(), path)
+    output = tmp_path / "two.glb"
+    refused = ("inf", "1e308", "nan", "0.0009", "10.1")
+    for thickness in refused:
+        assert main(["export", str(path), "-o", str(output), "--wall-thickness", thickness]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == len(refused) and not output.exists()
+    for line, thickness in zip(lines, refused, strict=True):
+        assert line.startswith(f"cuvr-world export: --wall-thickness {float(thickness):g}: is out")
+    for thickness in export.WALL_THICKNESSES:  # the bounds themselves make sound solids
+        for solid in export.world_solids(two_rooms(), thickness).solids:
+            assert solid.mesh.is_watertight and solid.mesh.volume > 0, (thickness, solid.name)

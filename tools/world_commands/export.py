@@ -18,19 +18,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Export every wall part as a solid of the given thickness behind its face, "
         "with door and window openings cut, plus floor and ceiling slabs; one node per room.",
     )
+    low, high = export.WALL_THICKNESSES
     parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="model file")
     parser.add_argument(
         "--wall-thickness",
         type=float,
         default=export.WALL_THICKNESS,
-        help=f"metres (default {export.WALL_THICKNESS:g})",
+        help=f"metres, {low:g}..{high:g} (default {export.WALL_THICKNESS:g})",
     )
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     export.check_format(args.output)
+    export.check_thickness(args.wall_thickness, "--wall-thickness")
     world = load_world(args.world)
     require_usable(world, str(args.world))
     result = export.world_solids(world, args.wall_thickness)
