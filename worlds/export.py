@@ -40,6 +40,7 @@ from worlds.geometry import PARTS, room_meshes, wall_parts
 from worlds.model import WallFlag, World
 from worlds.staged import staged
 from worlds.usd_store import room_prim_names
+from worlds.validate import UNUSABLE as UNDRAWABLE
 
 FORMATS = (".glb", ".obj", ".stl", ".3mf")
 ROOT = "World"  # the scene node over the rooms, as the USD stage's root prim
@@ -48,6 +49,9 @@ WALL_THICKNESS = 0.1  # metres
 # Metres: from the validator's shortest wall (thinner slabs flatten in a float32 file) to
 # thicker than any building's wall (1e308 made the GLB's coordinates inf).
 WALL_THICKNESSES = (0.001, 10.0)
+# Besides what nothing can draw, walls too short to have a direction: a wall's solid is laid
+# along its unit vector, which a zero-length wall makes 0/0.
+UNUSABLE = UNDRAWABLE | {"wall-too-short"}
 TEXELS_PER_METRE = 32.0  # as client.render.renderer
 DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
 WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD = 1.2, 0.9, 2.0

@@ -105,13 +105,14 @@ UNUSABLE = frozenset({"coordinate-range", "value-not-finite", "wall-vertex-missi
                       "cylinder-shape"})  # fmt: skip
 
 
-def unusable_findings(world: World) -> list[Finding]:
-    return [f for f in validate(world) if f.code in UNUSABLE]
+def unusable_findings(world: World, codes: frozenset[str] = UNUSABLE) -> list[Finding]:
+    return [f for f in validate(world) if f.code in codes]
 
 
-def require_usable(world: World, where: str) -> None:
-    """Raise WorldError naming the first finding in UNUSABLE, if there is one."""
-    broken = unusable_findings(world)
+def require_usable(world: World, where: str, codes: frozenset[str] = UNUSABLE) -> None:
+    """Raise WorldError naming the first finding whose code is in `codes`, if there is one;
+    a step that needs more than drawing does (see worlds.export) passes a larger set."""
+    broken = unusable_findings(world, codes)
     if broken:
         raise WorldError(where, f"is damaged: {broken[0].message}",
                          "cuvr-world validate lists every problem")  # fmt: skip

@@ -483,3 +483,11 @@ def test_info_json_of_a_damaged_world_is_strict_json(tmp_path):
 
     summary = json.loads(result.stdout, parse_constant=refuse)
     assert summary["bounding_box"][0] is None and summary["bounding_box"][1] == 0
+
+
+def test_export_refuses_a_wall_of_zero_length_in_one_line(tmp_path):
+    # Vertex 1 moved onto vertex 0: the room is a triangle, its wall 3 a point.
+    world = damaged_world(tmp_path, "cuvr:vertices:y = [0, 8,", "cuvr:vertices:y = [0, 0,")
+    result = run("cuvr-world", "export", world, "-o", tmp_path / "e.glb")
+    assert_one_line(result, "cuvr-world export: ", "w.usda: is damaged", "wall 3", "zero length")
+    assert not (tmp_path / "e.glb").exists() and leftovers(tmp_path) == []

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     export.check_format(args.output)
     export.check_thickness(args.wall_thickness, "--wall-thickness")
     world = load_world(args.world)
-    require_usable(world, str(args.world))
+    require_usable(world, str(args.world), export.UNUSABLE)
     result = export.world_solids(world, args.wall_thickness)
     scene = export.export_scene(world, load_textures(world, args.world), result)
     export.write_scene(scene, args.output)
