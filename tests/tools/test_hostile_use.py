@@ -491,3 +491,24 @@ def test_export_refuses_a_wall_of_zero_length_in_one_line(tmp_path):
     result = run("cuvr-world", "export", world, "-o", tmp_path / "e.glb")
     assert_one_line(result, "cuvr-world export: ", "w.usda: is damaged", "wall 3", "zero length")
     assert not (tmp_path / "e.glb").exists() and leftovers(tmp_path) == []
+
+
+def world_without_rooms(folder: Path) -> Path:
+    """A fresh world with its rooms (and so its walls, vertices and things) taken out."""
+    from worlds.usd_store import load_world, save_world
+
+    target = folder / "w.usda"
+    assert run("cuvr-world", "new", target).returncode == 0
+    world = load_world(target)
+    tables = {name: getattr(world, name)[:0] for name in ("vertices", "walls", "rooms", "things")}
+    save_world(world.with_changes(**tables, room_names=()), target)
+    return target
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".3mf", ".obj", ".stl"])
+def test_export_refuses_a_world_without_rooms_in_one_line(tmp_path, suffix):
+    result = run(
+        "cuvr-world", "export", world_without_rooms(tmp_path), "-o", tmp_path / f"e{suffix}"
+    )
+    assert_one_line(result, "cuvr-world export: ", "w.usda: has nothing to export", "add rooms")
+    assert not (tmp_path / f"e{suffix}").exists() and leftovers(tmp_path) == []

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from worlds import export
+from worlds.errors import WorldError
 from worlds.usd_store import load_textures, load_world
 from worlds.validate import require_usable
 
@@ -36,6 +37,9 @@ def run(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     require_usable(world, str(args.world), export.UNUSABLE)
     result = export.world_solids(world, args.wall_thickness)
+    if not result.solids:  # trimesh refuses an empty GLB or 3MF, and an empty OBJ is no use
+        raise WorldError(str(args.world), "has nothing to export (no room has walls or a floor)",
+                         "add rooms to it first")  # fmt: skip
     scene = export.export_scene(world, load_textures(world, args.world), result)
     export.write_scene(scene, args.output)
     print(
