@@ -16,7 +16,7 @@ from pathlib import Path
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
-from worlds.staged import check_writable_target
+from worlds.staged import check_new_target, check_writable_target
 from worlds.usd_store import check_format, rooms_layer_path
 
 # Exit codes, shared by every subcommand.
@@ -48,12 +48,9 @@ def refuse_existing(path: Path, force: bool) -> None:
     have edited the old one by hand) replaced only when they say so."""
     check_format(path)
     check_writable_target(path)
-    if force:
-        return
-    if path.exists():
-        raise WorldError(str(path), "already exists", "pass --force to overwrite it")
+    check_new_target(path, force)
     rooms = rooms_layer_path(path)
-    if rooms.exists():  # another world's file, which this world's rooms layer would replace
+    if rooms.exists() and not force:  # another world's, which our rooms layer would replace
         raise WorldError(str(rooms), f"already exists, and {path.name}'s rooms layer would "
                          "replace it", "choose another name, or pass --force")  # fmt: skip
 

@@ -13,9 +13,10 @@ face is the room's earcut triangulation, the same triangles the USD geometry lay
 
 Scene layout: a root node World over one node per room, named as the room's USD prim,
 holding `wall<W>_<part>`, `floor` and `ceiling` meshes; one PBR material per texture, its
-image in the GLB. Texture coordinates are box-mapped in metres at TEXELS_PER_METRE (the
-renderer's density). In GLB files the root is turned to glTF's +y up; OBJ, STL and 3MF keep
-our z up (3MF's own convention).
+image in the GLB (an OBJ's in a folder of its own beside it, see `_obj_files`). Texture
+coordinates are box-mapped in metres at TEXELS_PER_METRE (the renderer's density). In GLB
+files the root is turned to glTF's +y up; OBJ, STL and 3MF keep our z up (3MF's own
+convention).
 
 What the USD geometry layer and the export share, per room: one solid per wall quad of the
 layer (the solid's room-facing side is that quad, with an opening if cut), and the floor
@@ -26,7 +27,9 @@ layer's Floor (Ceiling) triangles.
 from __future__ import annotations
 
 import io
-from collections.abc import Mapping
+import re
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,11 +37,12 @@ import manifold3d
 import numpy as np
 import trimesh
 from PIL import Image
+from trimesh.visual.material import Material
 
 from worlds.errors import WorldError
 from worlds.geometry import PARTS, room_meshes, wall_parts
 from worlds.model import WallFlag, World
-from worlds.staged import staged
+from worlds.staged import check_new_target, staged
 from worlds.usd_store import room_prim_names
 from worlds.validate import UNUSABLE as UNDRAWABLE
 
@@ -52,6 +56,7 @@ WALL_THICKNESSES = (0.001, 10.0)
 # Besides what nothing can draw, walls too short to have a direction: a wall's solid is laid
 # along its unit vector, which a zero-length wall makes 0/0.
 UNUSABLE = UNDRAWABLE | {"wall-too-short"}
+TEXTURE_STEM_LENGTH = 64  # characters of an OBJ image's name; far below file systems' limits
 TEXELS_PER_METRE = 32.0  # as client.render.renderer
 DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
 WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD = 1.2, 0.9, 2.0
@@ -257,25 +262,92 @@ def check_format(output: Path) -> str:
     return suffix
 
 
-def write_scene(scene: trimesh.Scene, output: Path) -> None:
-    """Write `scene` in the format of `output`'s suffix; OBJ also writes its .mtl and images."""
-    suffix = check_format(output)
-    files: dict[str, bytes] = {}
-    if suffix == ".obj":
-        text, files = trimesh.exchange.obj.export_obj(
-            scene, include_texture=True, return_texture=True, mtl_name=f"{output.stem}.mtl"
-        )
-        data = text.encode()
-    elif suffix == ".stl":
-        data = trimesh.exchange.stl.export_stl(scene.to_mesh())
-    elif suffix == ".glb":
-        data = _y_up_glb(scene)
-    else:
-        data = scene.export(file_type=suffix[1:])
-    targets = (*(output.parent / name for name in files), output)
-    with staged(*targets) as partials:
-        for partial, content in zip(partials, (*files.values(), data), strict=True):
+def write_scene(scene: trimesh.Scene, output: Path, force: bool = False) -> None:
+    """Write `scene` in the format of `output`'s suffix (an OBJ with its .mtl and images, see
+    `_obj_files`); a file already there, of those, is replaced only if `force`."""
+    files = _scene_files(scene, output)
+    for path in files:
+        check_new_target(path, force)
+    with staged(*files) as partials:
+        for partial, content in zip(partials, files.values(), strict=True):
             partial.write_bytes(content)
+
+
+def _scene_files(scene: trimesh.Scene, output: Path) -> dict[Path, bytes]:
+    """The files that hold `scene` as `output`, by path, in the order they are to be put in
+    place: the model itself last, once what it refers to is there."""
+    suffix = check_format(output)
+    if suffix == ".obj":
+        return _obj_files(scene, output)
+    if suffix == ".stl":
+        return {output: trimesh.exchange.stl.export_stl(scene.to_mesh())}
+    if suffix == ".glb":
+        return {output: _y_up_glb(scene)}
+    return {output: scene.export(file_type=suffix[1:])}
+
+
+def texture_folder(output: Path) -> Path:
+    """Where an OBJ's images go: a folder of the export's own, so that they can never take
+    the place of a file beside the OBJ (a photo called wood.png, say)."""
+    return output.with_name(f"{output.stem}.textures")
+
+
+def texture_stems(names: Sequence[str]) -> list[str]:
+    """A file name stem for each name: ASCII letters, digits, '-' and '_' only (a texture's
+    name is anyone's text, and '../x' or '/x' must not choose where we write), at most
+    TEXTURE_STEM_LENGTH, numbered -2, -3 ... where two would name one file, even on a file
+    system that ignores case."""
+    stems: list[str] = []
+    taken: set[str] = set()
+    for name in names:
+        stem = re.sub(r"[^A-Za-z0-9_-]+", "_", name)[:TEXTURE_STEM_LENGTH] or "texture"
+        unique, number = stem, 1
+        while unique.lower() in taken:
+            number += 1
+            unique = f"{stem}-{number}"
+        taken.add(unique.lower())
+        stems.append(unique)
+    return stems
+
+
+def _obj_files(scene: trimesh.Scene, output: Path) -> dict[Path, bytes]:
+    """An OBJ's images (in `texture_folder`), its .mtl and the OBJ. trimesh names each image,
+    and the material in both files, after the material, whose name is the texture's; so the
+    materials carry `texture_stems` for the export (a name with a line break would otherwise
+    add lines to the OBJ too)."""
+    shared = {id(g.visual.material): g.visual.material for g in scene.geometry.values()}
+    materials = tuple(shared.values())
+    mtl_name = f"{output.stem}.mtl"
+    with _named(materials, texture_stems([material.name for material in materials])):
+        text, files = trimesh.exchange.obj.export_obj(
+            scene, include_texture=True, return_texture=True, mtl_name=mtl_name
+        )
+    mtl = files.pop(mtl_name)
+    folder = texture_folder(output)
+    return {
+        **{folder / image: data for image, data in files.items()},
+        output.with_name(mtl_name): _images_in_folder(mtl, files, folder.name),
+        output: text.encode(),
+    }
+
+
+@contextmanager
+def _named(materials: Sequence[Material], names: Sequence[str]) -> Iterator[None]:
+    """The materials under `names` for the block, under their own again after it."""
+    own = [material.name for material in materials]
+    try:
+        for material, name in zip(materials, names, strict=True):
+            material.name = name
+        yield
+    finally:
+        for material, name in zip(materials, own, strict=True):
+            material.name = name
+
+
+def _images_in_folder(mtl: bytes, images: Iterable[str], folder: str) -> bytes:
+    """The .mtl with its references to `images` (lines `map_Kd NAME`) pointing into `folder`."""
+    moved = {f"map_Kd {image}": f"map_Kd {folder}/{image}" for image in images}
+    return "\n".join(moved.get(line, line) for line in mtl.decode().split("\n")).encode()
 
 
 def _y_up_glb(scene: trimesh.Scene) -> bytes:

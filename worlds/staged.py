@@ -40,6 +40,13 @@ def check_writable_target(target: Path) -> None:
         raise WorldError(str(folder), "is not writable", "choose a folder you can write to")
 
 
+def check_new_target(target: Path, force: bool) -> None:
+    """Refuse a `target` that exists, unless `force`: someone may have edited it by hand, or
+    it may not be ours at all."""
+    if target.exists() and not force:
+        raise WorldError(str(target), "already exists", "pass --force to overwrite it")
+
+
 def check_image_target(target: Path) -> None:
     """`check_writable_target`, and the name must be one OpenCV can encode (.png, .jpg ...)."""
     if not cv2.haveImageWriter(str(target)):

@@ -6,6 +6,8 @@ harm the file that was there before.
 
 import json
 import os
+import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -15,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import trimesh
 from PIL import Image
 
 from worlds import samples
@@ -512,3 +515,35 @@ def test_export_refuses_a_world_without_rooms_in_one_line(tmp_path, suffix):
     )
     assert_one_line(result, "cuvr-world export: ", "w.usda: has nothing to export", "add rooms")
     assert not (tmp_path / f"e{suffix}").exists() and leftovers(tmp_path) == []
+
+
+def test_export_writes_obj_images_only_in_a_folder_of_its_own(tmp_path):
+    """A texture's name is anyone's text (a hand edit, a WAD's lump): it must not choose where
+    the export writes, nor replace a photo of the same name beside the OBJ."""
+    world = tmp_path / "w" / "office.usda"
+    world.parent.mkdir()
+    shutil.copytree(OFFICE.parents[1] / "textures", tmp_path / "textures")
+    shutil.copy(rooms_layer_path(OFFICE), rooms_layer_path(world))
+    hostile = f'["{tmp_path / "victim"}", "../../XX", "carpet"]'
+    world.write_text(OFFICE.read_text().replace('["plaster", "wood", "carpet"]', hostile))
+    out = world.parent / "out"
+    out.mkdir()
+    theirs = {tmp_path / "victim.png": b"precious", tmp_path / "XX.png": b"mine",
+              out / "carpet.png": b"a photo"}  # fmt: skip
+    for path, data in theirs.items():
+        path.write_bytes(data)
+    before = set(tmp_path.rglob("*"))
+    result = run("cuvr-world", "export", world, "-o", out / "o.obj")
+    assert result.returncode == 0, result.stderr
+    assert {path: path.read_bytes() for path in theirs} == theirs
+    written = {p.relative_to(tmp_path).as_posix() for p in set(tmp_path.rglob("*")) - before}
+    safe = re.compile(r"w/out/o\.textures/[A-Za-z0-9_-]+\.png")
+    images = {name for name in written if safe.fullmatch(name)}
+    assert written == {"w/out/o.obj", "w/out/o.mtl", "w/out/o.textures", *images}
+    loaded = trimesh.load(out / "o.obj", force="scene")  # through the .mtl's references
+    sizes = sorted(g.visual.material.image.size for g in loaded.geometry.values())
+    expected = []
+    for name in ("plaster", "wood", "carpet"):
+        with Image.open(tmp_path / "textures" / f"{name}.png") as image:
+            expected.append(image.size)
+    assert len(images) == 3 and sizes == sorted(expected)

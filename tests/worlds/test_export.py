@@ -249,3 +249,49 @@ def test_a_wall_thickness_outside_its_bounds_is_refused(tmp_path, capsys):
     for thickness in export.WALL_THICKNESSES:  # the bounds themselves make sound solids
         for solid in export.world_solids(two_rooms(), thickness).solids:
             assert solid.mesh.is_watertight and solid.mesh.volume > 0, (thickness, solid.name)
+
+
+def test_texture_stems_are_plain_file_names_and_distinct():
+    names = ["../../XX", "/tmp/victim", "", "Wood", "wood", "a b\nc", "x" * 300, "木", ".."]
+    assert export.texture_stems(names) == [
+        "_XX", "_tmp_victim", "texture", "Wood", "wood-2", "a_b_c", "x" * 64, "_", "_-2"
+    ]  # fmt: skip
+
+
+def textured_two_rooms(folder: Path) -> Path:
+    """`two_rooms` saved in `folder`, with an image for each of its textures."""
+    world = two_rooms()
+    for size, texture in enumerate(world.textures, start=1):
+        (folder / texture.path).parent.mkdir(parents=True, exist_ok=True)
+        Image.new("RGB", (16 * size, 16)).save(folder / texture.path)
+    save_world(world, folder / "two.usda")
+    return folder / "two.usda"
+
+
+def test_an_export_replaces_files_only_when_forced(tmp_path, capsys):
+    world = textured_two_rooms(tmp_path)
+    glb = tmp_path / "two.glb"
+    obj = tmp_path / "out" / "two.obj"
+    for output in (glb, obj):
+        assert main(["export", str(world), "-o", str(output)]) == 0
+    folder = export.texture_folder(obj)
+    assert sorted(p.name for p in folder.iterdir()) == ["ceiling.png", "floor.png", "wall.png"]
+    glb_bytes = glb.read_bytes()
+    # A touched-up image whose OBJ is gone: only the late check, of every file, sees it.
+    (folder / "wall.png").write_bytes(b"touched up")
+    for path in (obj, obj.with_suffix(".mtl"), folder / "ceiling.png", folder / "floor.png"):
+        path.unlink()
+    capsys.readouterr()
+    assert main(["export", str(world), "-o", str(glb)]) == 2
+    assert main(["export", str(world), "-o", str(obj)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and all("already exists (pass --force" in line for line in lines)
+    assert "two.glb" in lines[0] and "wall.png" in lines[1]
+    assert glb.read_bytes() == glb_bytes and (folder / "wall.png").read_bytes() == b"touched up"
+    assert sorted(p.name for p in obj.parent.iterdir()) == ["two.textures"]
+    assert main(["export", str(world), "-o", str(obj), "--force"]) == 0
+    with (
+        Image.open(folder / "wall.png") as image,
+        Image.open(tmp_path / "textures/wall.png") as source,
+    ):
+        assert image.size == source.size

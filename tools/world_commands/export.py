@@ -6,8 +6,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tools.world_cli import add_force_option
 from worlds import export
 from worlds.errors import WorldError
+from worlds.staged import check_new_target
 from worlds.usd_store import load_textures, load_world
 from worlds.validate import require_usable
 
@@ -17,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "export",
         help="export a world as solid geometry (.glb, .obj, .stl, .3mf)",
         description="Export every wall part as a solid of the given thickness behind its face, "
-        "with door and window openings cut, plus floor and ceiling slabs; one node per room.",
+        "with door and window openings cut, plus floor and ceiling slabs; one node per room. "
+        "An OBJ's images go in a folder beside it, MODEL.textures.",
     )
     low, high = export.WALL_THICKNESSES
     parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
@@ -28,12 +31,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=export.WALL_THICKNESS,
         help=f"metres, {low:g}..{high:g} (default {export.WALL_THICKNESS:g})",
     )
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     export.check_format(args.output)
     export.check_thickness(args.wall_thickness, "--wall-thickness")
+    check_new_target(args.output, args.force)  # before the work; an OBJ's other files after
     world = load_world(args.world)
     require_usable(world, str(args.world), export.UNUSABLE)
     result = export.world_solids(world, args.wall_thickness)
@@ -41,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         raise WorldError(str(args.world), "has nothing to export (no room has walls or a floor)",
                          "add rooms to it first")  # fmt: skip
     scene = export.export_scene(world, load_textures(world, args.world), result)
-    export.write_scene(scene, args.output)
+    export.write_scene(scene, args.output, args.force)
     print(
         f"{args.output}: {len(world.rooms)} rooms, {len(result.solids)} solids, "
         f"{result.openings} openings cut, {len(result.skipped)} not cut"
