@@ -23,7 +23,8 @@ vertex-duplicate, vertex-on-wall, wall-crossing, wall-overlap, room-unclosed,
 room-too-few-walls, room-zero-area, room-inside-out, room-hole-outside, room-overlap,
 room-height, channel-missing, channel-invalid, link-without-url, link-bad-url,
 thing-outside, thing-in-wall, cylinder-shape. Warnings: vertex-unused, window-without-source,
-thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed.
+thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed, and
+(from `texture_file_findings`, which needs the world's place on disk) texture-file-missing.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import functools
 import socket
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -1129,6 +1131,21 @@ def _closed_portals(sound, walls, rooms) -> np.ndarray:
 
 
 # --- textures and portals ---------------------------------------------------------------
+
+
+def texture_file_findings(world: World, world_path: Path) -> list[Finding]:
+    """A warning for each texture whose image file is not where the world says: it draws
+    as a checkerboard (a world moved away from its textures, say)."""
+    folder = world_path.parent
+    return [
+        _warning(
+            "texture-file-missing",
+            f"texture {i} {texture.name!r}: no file at {texture.path}, from the world's "
+            "folder (it draws as a checkerboard)",
+        )
+        for i, texture in enumerate(world.textures)
+        if texture.path and not (folder / texture.path).is_file()
+    ]
 
 
 def _check_textures(c: _Context) -> list[Finding]:

@@ -190,3 +190,20 @@ def test_broken_files_give_other_commands_one_line_and_exit_2(tmp_path, command)
     result = cuvr_world(command, tmp_path / "garbage.usda", output)
     _assert_one_line_exit_2(result, command, "garbage.usda")
     assert not output.exists()
+
+
+def test_validate_warns_of_texture_files_a_moved_world_left_behind(tmp_path):
+    """Copied away from its textures, a world drew checkerboards and validated clean."""
+    source = samples.path("office")
+    for layer in (source, rooms_layer_path(source)):
+        shutil.copy(layer, tmp_path / layer.name)
+    moved = cuvr_world("validate", tmp_path / source.name, "--json")
+    in_place = cuvr_world("validate", source, "--json")
+    assert moved.returncode == 0 and in_place.returncode == 0, moved.stderr
+    missing = [
+        f for f in json.loads(moved.stdout)["findings"] if f["code"] == "texture-file-missing"
+    ]
+    textures = load_world(source).textures
+    assert [f["severity"] for f in missing] == ["warning"] * len(textures)
+    assert all(t.path in f["message"] for t, f in zip(textures, missing, strict=True))
+    assert "texture-file-missing" not in in_place.stdout

@@ -13,7 +13,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from tools.world_cli import EXIT_INVALID, EXIT_OK
-from worlds.validate import Finding, Severity, has_errors, validate
+from worlds.validate import Finding, Severity, has_errors, texture_file_findings, validate
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from worlds.usd_store import load_world  # USD start-up is slow; pay it only here
 
-    findings = validate(load_world(args.world))
+    world = load_world(args.world)
+    findings = validate(world) + texture_file_findings(world, args.world)
     if args.json:
         json.dump(_as_json(args.world, findings), sys.stdout, indent=1)
         print()
