@@ -154,7 +154,10 @@ class Wad:
     def named(self, name: str) -> bytes:
         index = self.index(name)
         if index < 0:
-            raise WorldError(self.where, f"has no {name} lump", "is this a Doom IWAD or PWAD?")
+            hint = "is this a Doom IWAD?"
+            if self.kind == "PWAD":  # a PWAD takes what it lacks from its game
+                hint = "pass its game's IWAD too: --iwad freedoom2.wad, or the one it was made for"
+            raise WorldError(self.where, f"has no {name} lump", hint)
         return self.lump(index)
 
     def map_names(self) -> tuple[str, ...]:

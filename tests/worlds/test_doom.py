@@ -453,13 +453,18 @@ def test_a_texture_painted_over_and_over_is_refused_before_it_stalls(tmp_path, p
         library.wall_indices("OVERDRAW")
 
 
-def test_pwad_map_over_the_iwad_imports_like_the_original(raw, imported, tmp_path):
+def _map30_as_map01(raw: RawWad, path: Path) -> Path:
+    """A PWAD of one map, MAP30's lumps under the name MAP01, and nothing else."""
     marker = raw.find("MAP30").index
     map_lumps = [("MAP01", b"")] + [
         (lump.name, raw.bytes_of(lump)) for lump in raw.lumps[marker + 1 : marker + 11]
     ]
-    pwad = tmp_path / "map30-as-map01.wad"
-    pwad.write_bytes(_pwad(map_lumps))
+    path.write_bytes(_pwad(map_lumps))
+    return path
+
+
+def test_pwad_map_over_the_iwad_imports_like_the_original(raw, imported, tmp_path):
+    pwad = _map30_as_map01(raw, tmp_path / "map30-as-map01.wad")
     combined = combine_wads([read_wad(FREEDOOM2), read_wad(pwad)])
     doom_map = import_map(combined, "MAP01")
     original = imported("MAP30")
@@ -470,6 +475,13 @@ def test_pwad_map_over_the_iwad_imports_like_the_original(raw, imported, tmp_pat
         result = _cli(str(pwad), "MAP01", "--iwad", str(FREEDOOM2), "-o", str(out))
         assert result.returncode == 0, result.stderr
         assert f"{len(original.world.walls)} walls" in result.stdout
+
+
+def test_a_pwad_without_its_iwad_is_told_to_pass_one(raw, tmp_path):
+    pwad = _map30_as_map01(raw, tmp_path / "map-only.wad")
+    result = _cli(str(pwad), "MAP01", "-o", str(tmp_path / "w.usda"))
+    assert result.returncode == 2 and "--iwad freedoom2.wad" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "w.usda").exists()
 
 
 def test_freedoom1_episode_names_import():

@@ -85,14 +85,14 @@ def placed_camera(compiled: CompiledWorld, x: float, y: float, yaw_degrees: floa
     room = compiled.room_at(x, y)
     if room < 0:
         raise WorldError(f"({x:g}, {y:g})", "is outside every room of the world",
-                         "pick a point inside a room (cuvr-world validate lists them)")  # fmt: skip
+                         "pick a point inside a room (cuvr-world map draws them)")  # fmt: skip
     rooms = compiled.world.rooms
     headroom = float(rooms["ceiling"][room] - rooms["floor"][room])
     if not 0.0 < args.eye < headroom:
         raise WorldError(
             f"--eye {args.eye:g}",
             f"is not between floor and ceiling of room {compiled.world.room_names[room]!r}",
-            f"use 0..{headroom:g} m",
+            f"use a height above 0 and below {headroom:g} m",
         )
     camera = camera_in_room(compiled, x, y, math.radians(yaw_degrees), args.eye)
     return Camera(camera.x, camera.y, camera.z, camera.yaw, args.fov)
