@@ -245,6 +245,9 @@ def import_map(wad: Wad, map_name: str, scale: float = UNITS_PER_METRE) -> DoomM
     ceiling, solid = _sector_heights(lumps, lines, report)
     lines = _seal_solid_sectors(lines, lumps, ceiling, solid, report)
     sector_of_room, room_of_sector = _kept_sectors(lumps, lines, solid | slivers, report)
+    if len(sector_of_room) == 0:  # an empty world would import "fine" and show nothing
+        raise WorldError(where, f"has no sector with walls ({len(lumps.linedefs)} lines)",
+                         "the map is empty or damaged; pick another")  # fmt: skip
     vertex_ids, inverse = np.unique(np.concatenate([lines.v0, lines.v1]), return_inverse=True)
     vertices = np.zeros(len(vertex_ids), VERTEX_DTYPE)
     vertices["x"] = lumps.vertexes["x"][vertex_ids] / scale

@@ -453,11 +453,13 @@ def test_a_texture_painted_over_and_over_is_refused_before_it_stalls(tmp_path, p
         library.wall_indices("OVERDRAW")
 
 
-def _map30_as_map01(raw: RawWad, path: Path) -> Path:
-    """A PWAD of one map, MAP30's lumps under the name MAP01, and nothing else."""
+def _map30_as_map01(raw: RawWad, path: Path, emptied: str = "") -> Path:
+    """A PWAD of one map, MAP30's lumps under the name MAP01 (the one named `emptied` with
+    no records), and nothing else."""
     marker = raw.find("MAP30").index
     map_lumps = [("MAP01", b"")] + [
-        (lump.name, raw.bytes_of(lump)) for lump in raw.lumps[marker + 1 : marker + 11]
+        (lump.name, b"" if lump.name == emptied else raw.bytes_of(lump))
+        for lump in raw.lumps[marker + 1 : marker + 11]
     ]
     path.write_bytes(_pwad(map_lumps))
     return path
@@ -481,6 +483,13 @@ def test_a_pwad_without_its_iwad_is_told_to_pass_one(raw, tmp_path):
     pwad = _map30_as_map01(raw, tmp_path / "map-only.wad")
     result = _cli(str(pwad), "MAP01", "-o", str(tmp_path / "w.usda"))
     assert result.returncode == 2 and "--iwad freedoom2.wad" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "w.usda").exists()
+
+
+def test_a_map_without_lines_is_refused_not_imported_empty(raw, tmp_path):
+    pwad = _map30_as_map01(raw, tmp_path / "no-lines.wad", emptied="LINEDEFS")
+    result = _cli(str(pwad), "MAP01", "--iwad", str(FREEDOOM2), "-o", str(tmp_path / "w.usda"))
+    assert result.returncode == 2 and "has no sector with walls (0 lines)" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "w.usda").exists()
 
 
