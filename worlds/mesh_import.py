@@ -149,6 +149,15 @@ class Model:
 # Loading
 
 
+def _parse_failure(error: Exception) -> str:
+    """What trimesh's error means. Bytes it cannot parse as a binary format it decodes as
+    text, and text that is not UTF-8 it hands to charset_normalizer, which we do not ship:
+    "No module named 'charset_normalizer'" would read as a broken install."""
+    if isinstance(error, ModuleNotFoundError) and error.name == "charset_normalizer":
+        return "its bytes are neither a whole binary model nor UTF-8 text"
+    return str(error)
+
+
 def load_model(path: Path | str, scale: float = 1.0, up: str | None = None) -> Model:
     """Read a model file; `up` is the model's up axis ('y' for glTF by default, else 'z')."""
     path = Path(path)
@@ -162,7 +171,7 @@ def load_model(path: Path | str, scale: float = 1.0, up: str | None = None) -> M
         geometry = scene.dump(concatenate=False)
     except Exception as error:  # trimesh raises anything from its many parsers
         raise WorldError(
-            str(path), f"is not a readable model ({error})", "is it damaged?"
+            str(path), f"is not a readable model ({_parse_failure(error)})", "is it damaged?"
         ) from None
     meshes = [m for m in geometry if isinstance(m, trimesh.Trimesh) and len(m.faces)]
     if not meshes:

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from tools.world_cli import main
 from worlds import mesh_import
+from worlds.errors import WorldError
 from worlds.geometry import room_polygons
 from worlds.mesh_import import NoteKind
 from worlds.model import NO_INDEX, World
@@ -357,3 +358,18 @@ def test_lines_and_points_in_a_model_are_dropped_and_counted(tmp_path):
     skipped = {n.detail: n.count for n in result.notes if n.kind is NoteKind.NOT_TRIANGLES}
     assert skipped == {"Path3D": 1, "PointCloud": 1}
     assert len(result.world.rooms) == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "data"),
+    [("truncated.stl", bytes(80) + (1000).to_bytes(4, "little") + b"\x01" * 100),
+     ("garbage.obj", b"v 0 0 0\n\xff\xfe\x00\x01 not text")],
+)  # fmt: skip
+def test_a_model_neither_binary_nor_text_says_so(tmp_path, name, data):
+    """trimesh hands undecodable text to charset_normalizer, which we do not ship: the message
+    was "No module named 'charset_normalizer'", as if the install were broken."""
+    (tmp_path / name).write_bytes(data)
+    with pytest.raises(WorldError) as refused:
+        mesh_import.load_model(tmp_path / name)
+    assert "neither a whole binary model nor UTF-8 text" in str(refused.value)
+    assert "charset_normalizer" not in str(refused.value)
