@@ -35,6 +35,8 @@ from __future__ import annotations
 import collections
 import dataclasses
 import enum
+import itertools
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -527,6 +529,16 @@ def room_spec(name: str, polygon: shapely.Polygon, floor: float, ceiling: float)
     )
 
 
+def _check_levels(levels: Sequence[float], closed_height: float) -> None:
+    """Given storeys must be finite and each at least a storey's height above the last (three
+    equal levels imported one storey three times)."""
+    for below, level in itertools.pairwise([-math.inf, *levels]):
+        if not math.isfinite(level) or level - below < closed_height:
+            given = f"--levels {' '.join(f'{v:g}' for v in levels)}"
+            problem = f"level {level:g} is not finite or not {closed_height:g} m above the last"
+            raise WorldError(given, problem, "give finite floor heights, lowest first")
+
+
 def import_model(
     model: Model,
     name: str = "world",
@@ -536,11 +548,12 @@ def import_model(
     progress: Progress | None = None,
 ) -> MeshImport:
     """Rooms, doorways and heights of every storey of `model` as one world."""
-    if not 0 < door_height < closed_height:
+    if not 0 < door_height < closed_height < math.inf:
         raise WorldError(
             "heights", f"door height {door_height} must be above 0 and below {closed_height}"
         )
     levels = list(levels) if levels is not None else find_levels(model, closed_height)
+    _check_levels(levels, closed_height)
     cuts = [
         _StoreyCut(k, level, level + door_height, level + closed_height)
         for k, level in enumerate(levels)

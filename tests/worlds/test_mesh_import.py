@@ -373,3 +373,13 @@ def test_a_model_neither_binary_nor_text_says_so(tmp_path, name, data):
         mesh_import.load_model(tmp_path / name)
     assert "neither a whole binary model nor UTF-8 text" in str(refused.value)
     assert "charset_normalizer" not in str(refused.value)
+
+
+@pytest.mark.parametrize("levels", [[float("nan")], [float("inf")], [0.0, 0.0, 0.0], [3.0, 0.0]])
+def test_given_levels_must_be_finite_storeys_lowest_first(levels):
+    """NaN and inf were taken, and three equal levels imported one storey three times."""
+    shell = box(0, 0, 0, 4, 4, 3) - box(0.2, 0.2, 0.1, 3.8, 3.8, 2.9)
+    mesh = shell.to_mesh()
+    model = mesh_import.model_of([trimesh.Trimesh(mesh.vert_properties[:, :3], mesh.tri_verts)])
+    with pytest.raises(WorldError, match=r"--levels .* is not finite or not .* above the last"):
+        mesh_import.import_model(model, levels=levels)
