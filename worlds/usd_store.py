@@ -339,6 +339,7 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
     check_format(path)
     root = _open_layer(path)
     rooms_path = rooms_layer_path(path)
+    _check_is_world(root, path)
     _check_payloads(root, path)
     # Parsing the rooms layer here, not inside composition, turns a broken one into a
     # WorldError instead of a USD warning and a world without rooms.
@@ -352,6 +353,18 @@ def open_stage(path: Path | str, load_rooms: bool = True) -> Usd.Stage:
         raise WorldError(str(path), _usd_problem(error), "the file is damaged or not USD") from None
     del rooms  # the stage holds it now
     return stage
+
+
+def _check_is_world(root: Sdf.Layer, path: Path) -> None:
+    """A USD file that is no world's root (another tool's scene, or a world's rooms layer
+    given in its place) is named as such, not as a world missing its rooms layer."""
+    if root.GetPrimAtPath(WORLD_PATH):
+        return
+    world = path.with_name(path.stem.removesuffix(".rooms") + path.suffix)
+    if world != path and world.is_file():
+        raise WorldError(str(path), "is a world's rooms layer", f"give its world, {world.name}")
+    made = "give a world cuvr-world made: new, import-doom, import-mesh, import-plan"
+    raise WorldError(str(path), f"is not a cuvr world (it has no {WORLD_PATH} prim)", made)
 
 
 def _check_payloads(root: Sdf.Layer, path: Path) -> None:

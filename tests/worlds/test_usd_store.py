@@ -501,3 +501,14 @@ def test_layers_of_two_worlds_are_refused_together(tmp_path):
     with pytest.raises(WorldError, match="from another save") as refused:
         load_world(one)
     assert "restore both files from one save" in refused.value.hint
+
+
+def test_a_rooms_layer_or_another_tools_file_is_named_for_what_it_is(tmp_path):
+    """Both were 'NAME.rooms.usda: no such file', as if a world had lost its rooms."""
+    save_world(rich_world(), tmp_path / "w.usda")
+    with pytest.raises(WorldError, match=r"w\.rooms\.usda: is a world's rooms layer") as given:
+        load_world(rooms_layer_path(tmp_path / "w.usda"))
+    assert given.value.hint == "give its world, w.usda"
+    (tmp_path / "cube.usda").write_text('#usda 1.0\ndef Xform "Cube" {}\n')
+    with pytest.raises(WorldError, match=r"cube\.usda: is not a cuvr world"):
+        load_world(tmp_path / "cube.usda")
