@@ -95,8 +95,7 @@ def _run(args: argparse.Namespace) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
     except OSError as error:
-        where = f"{error.filename}: " if error.filename else ""
-        print(f"cuvr-world {args.command}: {where}{error.strerror or error}", file=sys.stderr)
+        print(f"cuvr-world {args.command}: {_os_problem(error, args)}", file=sys.stderr)
         return EXIT_USAGE
     except Terminated:
         print(f"cuvr-world {args.command}: terminated", file=sys.stderr)
@@ -104,6 +103,15 @@ def _run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"cuvr-world {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def _os_problem(error: OSError, args: argparse.Namespace) -> str:
+    """One line for an OSError: the file it names (or, for a full disk, which names none,
+    the command's output) and what is wrong there."""
+    where = error.filename or getattr(args, "output", None)
+    if isinstance(error, FileExistsError | NotADirectoryError):  # a file where a folder goes
+        return f"{where}: is a file, but a folder is needed there (move it away)"
+    return f"{where}: {error.strerror or error}" if where else str(error.strerror or error)
 
 
 if __name__ == "__main__":

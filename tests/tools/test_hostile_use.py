@@ -547,3 +547,28 @@ def test_export_writes_obj_images_only_in_a_folder_of_its_own(tmp_path):
         with Image.open(tmp_path / "textures" / f"{name}.png") as image:
             expected.append(image.size)
     assert len(images) == 3 and sizes == sorted(expected)
+
+
+def test_a_file_where_a_folder_goes_is_named_with_what_to_do(tmp_path):
+    (tmp_path / "textures").write_text("not a folder")  # where new copies the template's
+    result = run("cuvr-world", "new", tmp_path / "w.usda", "-t", "office")
+    assert_one_line(result, "cuvr-world new: ", "textures: is a file, but a folder is needed")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 KiB file system of this test's own (tmpfs: mounting needs root, as CI runs)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)],
+                      capture_output=True).returncode != 0:  # fmt: skip
+        pytest.skip("cannot mount a tmpfs here (not root)")
+    yield disk
+    subprocess.run(["umount", str(disk)], check=True)
+
+
+def test_a_full_disk_names_the_output(small_disk):
+    """A full disk's OSError names no file: the line said only 'No space left on device'."""
+    result = run("cuvr-world", "import-doom", FREEDOOM2, "MAP01", "-o", small_disk / "w.usda")
+    assert_one_line(result, f"cuvr-world import-doom: {small_disk}", "No space left on device")
+    assert not (small_disk / "w.usda").exists()
