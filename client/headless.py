@@ -98,7 +98,7 @@ def load_script(path: Path) -> Script:
         return parse_script(json.loads(path.read_text()))
     except OSError as error:
         raise ScriptError(f"{path}: {error.strerror} (check the --script path)") from None
-    except ValueError as error:  # JSONDecodeError and UnicodeDecodeError both are
+    except (ValueError, RecursionError) as error:  # JSONDecodeError, bad UTF-8, deep nesting
         raise ScriptError(f"{path}: is not a JSON walk script ({error})") from None
 
 

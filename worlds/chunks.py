@@ -132,7 +132,7 @@ def decode_container(
     try:
         header = json.loads(data[start : start + length])
         layout = header.pop("arrays")
-    except (ValueError, KeyError, AttributeError, TypeError) as error:
+    except (ValueError, KeyError, AttributeError, TypeError, RecursionError) as error:
         raise ChunkError(where, f"header is not valid JSON with arrays ({error})") from None
     if not isinstance(header, dict) or not isinstance(layout, list):
         raise ChunkError(where, "header is not an object with an array layout")

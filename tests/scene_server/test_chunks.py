@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from worlds.chunks import (
+    MAGIC,
     MAX_TEXTURE_SIDE,
     ChunkError,
     assemble_world,
@@ -77,6 +78,14 @@ def test_damaged_chunks_raise_chunk_error_only(gallery, data):
             assemble_world(candidate, [packed.chunks[c].data for c in packed.rooms])
         except ChunkError:
             pass
+
+
+def test_a_header_nested_past_the_parsers_depth_is_a_chunk_error():
+    """A chunk off the network may carry a 1 MiB header: 100,000 nested '[' raised
+    RecursionError, which no caller expects."""
+    header = b"[" * 100_000
+    with pytest.raises(ChunkError, match="header is not valid JSON"):
+        decode_container(MAGIC + struct.pack(">I", len(header)) + header)
 
 
 def _png_header(width: int, height: int) -> bytes:

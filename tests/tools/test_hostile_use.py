@@ -235,9 +235,10 @@ def test_client_checks_its_output_places_before_joining(tmp_path):
         assert_one_line(result, "cuvr-client: ", *words)
 
 
-def test_client_names_a_script_that_is_not_json(tmp_path):
+@pytest.mark.parametrize("content", [b"\xff\xfe not json", b"[" * 100_000])
+def test_client_names_a_script_that_is_not_json(tmp_path, content):
     script = tmp_path / "walk.json"
-    script.write_bytes(b"\xff\xfe not json")
+    script.write_bytes(content)  # bad UTF-8; nested past the parser's depth
     result = run("cuvr-client", *CLIENT, "--duration", "1", "--script", script)
     assert_one_line(result, "cuvr-client: ", "walk.json", "not a JSON walk script")
 
