@@ -20,6 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from worlds.errors import WorldError
 
@@ -52,6 +53,21 @@ def check_image_target(target: Path) -> None:
     if not cv2.haveImageWriter(str(target)):
         raise WorldError(str(target), "is not an image name OpenCV can write", "name it .png")
     check_writable_target(target)
+
+
+def encoded_image(image: np.ndarray, target: Path) -> bytes:
+    """`image` in the format `target`'s name asks for, encoded in memory: a format that cannot
+    hold it (colour as .pbm) is refused before any file is written or replaced."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # our line says it all
+    try:
+        encoded, data = cv2.imencode(target.suffix, image)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+    if not encoded:
+        raise WorldError(str(target), f"OpenCV cannot write this image as {target.suffix}",
+                         "name it .png")  # fmt: skip
+    return data.tobytes()
 
 
 @contextmanager

@@ -7,6 +7,7 @@ harm the file that was there before.
 import json
 import os
 import re
+import resource
 import shutil
 import signal
 import socket
@@ -30,9 +31,20 @@ FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
 FREEDOOM1 = FREEDOOM2.with_name("freedoom1.wad")
 
 
-def run(program: str, *args: object) -> subprocess.CompletedProcess:
+def run(program: str, *args: object, **options) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / program), *map(str, args)], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)  # fmt: skip
+                          timeout=120, cwd=ROOT, **options)  # fmt: skip
+
+
+def file_limit(size: int):
+    """A preexec_fn under which writing a file past `size` bytes fails as on a full disk (the
+    write returns EFBIG: SIGXFSZ, which would kill the process, is ignored)."""
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+
+    return limit
 
 
 def assert_one_line(result: subprocess.CompletedProcess, prefix: str, *words: str) -> None:
@@ -44,6 +56,14 @@ def assert_one_line(result: subprocess.CompletedProcess, prefix: str, *words: st
 
 def leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.rglob("*") if ".partial" in p.name)
+
+
+def drawn_plan(path: Path, width: int = 400, height: int = 300) -> Path:
+    """A plan of one room: a dark rectangle 40 pixels in from the edges of a white page."""
+    image = np.full((height, width), 255, np.uint8)
+    cv2.rectangle(image, (40, 40), (width - 40, height - 40), 0, 8)
+    cv2.imwrite(str(path), image)
+    return path
 
 
 def office_point() -> tuple[float, float]:
@@ -264,10 +284,7 @@ def test_importers_and_convert_keep_an_existing_world_unless_forced(tmp_path):
     assert run("cuvr-world", "new", target, "--name", "hand-edited").returncode == 0
     before = target.read_bytes(), rooms_layer_path(target).read_bytes()
     textures = sorted((tmp_path / "textures").iterdir())
-    plan = tmp_path / "plan.png"
-    image = np.full((300, 400), 255, np.uint8)
-    cv2.rectangle(image, (40, 40), (360, 260), 0, 8)
-    cv2.imwrite(str(plan), image)
+    plan = drawn_plan(tmp_path / "plan.png")
     for command, *args in (
         ("convert", OFFICE, target),
         ("import-doom", FREEDOOM2, "MAP01", "-o", target),
@@ -283,14 +300,48 @@ def test_importers_and_convert_keep_an_existing_world_unless_forced(tmp_path):
 
 
 def test_import_plan_checks_the_preview_name_before_saving(tmp_path):
-    plan = tmp_path / "plan.png"
-    image = np.full((300, 400), 255, np.uint8)
-    cv2.rectangle(image, (40, 40), (360, 260), 0, 8)
-    cv2.imwrite(str(plan), image)
+    plan = drawn_plan(tmp_path / "plan.png")
     result = run("cuvr-world", "import-plan", plan, "--scale", "50", "-o", tmp_path / "w.usda",
                  "--preview", tmp_path / "p.txt")  # fmt: skip
     assert_one_line(result, "cuvr-world import-plan: ", "p.txt", ".png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png"]
+
+
+def world_files(world: Path) -> tuple[bytes, bytes]:
+    return world.read_bytes(), rooms_layer_path(world).read_bytes()
+
+
+@pytest.mark.parametrize("cause", ["a format without colour", "a full disk"])
+def test_a_plan_import_whose_preview_fails_keeps_the_world_that_was_there(tmp_path, cause):
+    world = tmp_path / "keep.usda"
+    assert run("cuvr-world", "new", world, "--template", "office").returncode == 0
+    before = world_files(world)
+    plan = drawn_plan(tmp_path / "plan.png", 800, 600)
+    command = ("cuvr-world", "import-plan", plan, "--scale", "50", "-o", world, "-f")
+    if cause == "a format without colour":  # .pbm is black and white only
+        result = run(*command, "--preview", tmp_path / "pv.pbm")
+        words = ("pv.pbm", "cannot write this image as .pbm", "name it .png")
+    else:  # the new world's files are some 3 KB, its preview some 20 KB
+        result = run(*command, preexec_fn=file_limit(8000))
+        words = ("keep.preview.png", "could not be written", "nothing was replaced")
+    assert world_files(world) == before
+    assert_one_line(result, "cuvr-world import-plan: ", *words)
+    assert not {"pv.pbm", "keep.preview.png"} & {p.name for p in tmp_path.iterdir()}
+    assert leftovers(tmp_path) == []
+
+
+def test_import_plan_never_overwrites_the_plan_or_an_unforced_preview(tmp_path):
+    plan = drawn_plan(tmp_path / "plan.png")
+    drawing = plan.read_bytes()
+    itself = run("cuvr-world", "import-plan", plan, "--scale", "50", "-o", tmp_path / "w.usda",
+                 "--preview", tmp_path / "." / "plan.png", "--force")  # fmt: skip
+    assert_one_line(itself, "cuvr-world import-plan: ", "plan.png", "is the plan image itself")
+    preview = tmp_path / "w.preview.png"
+    preview.write_bytes(b"someone's own picture")
+    default = run("cuvr-world", "import-plan", plan, "--scale", "50", "-o", tmp_path / "w.usda")
+    assert_one_line(default, "cuvr-world import-plan: ", "w.preview.png", "--force")
+    assert plan.read_bytes() == drawing and preview.read_bytes() == b"someone's own picture"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png", "w.preview.png"]
 
 
 @pytest.mark.parametrize("scale", ["inf", "1e-300", "1e300"])

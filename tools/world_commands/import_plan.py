@@ -6,15 +6,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
-
 from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from tools.world_commands.import_mesh import print_notes
 from worlds import plan_import
 from worlds.errors import WorldError
-from worlds.model import NO_INDEX
-from worlds.staged import check_image_target, staged
+from worlds.model import NO_INDEX, World
+from worlds.staged import check_image_target, check_new_target, encoded_image, staged
 from worlds.usd_store import save_world
 from worlds.validate import has_errors
 
@@ -55,7 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     refuse_existing(args.output, args.force)
     preview_path = args.preview or args.output.with_suffix(".preview.png")
-    check_image_target(preview_path)
+    _check_preview(preview_path, args.plan, args.force)
     with progress_bar() as progress:
         task = progress.add_task(f"reading {args.plan.name}", total=None)
 
@@ -66,13 +64,31 @@ def run(args: argparse.Namespace) -> int:
         result = plan_import.import_plan(
             grey, args.scale, args.plan.stem, args.grid, args.ceiling, report
         )
+        preview = encoded_image(plan_import.preview(grey, result, args.scale), preview_path)
         report(f"saving {args.output.name}", 3, 3)
-        save_world(result.world, args.output)
-        with staged(preview_path) as (partial,):
-            if not cv2.imwrite(str(partial), plan_import.preview(grey, result, args.scale)):
-                raise WorldError(str(preview_path), "could not be written", "is the disk full?")
+        _save(result.world, args.output, preview, preview_path)
     _print_summary(result, args.output, preview_path, args.verbose)
     return 1 if has_errors(result.findings) else 0
+
+
+def _check_preview(preview: Path, plan: Path, force: bool) -> None:
+    """Before any work: a --preview naming the plan would overwrite the drawing itself."""
+    check_image_target(preview)
+    if preview.exists() and plan.exists() and preview.samefile(plan):
+        raise WorldError(str(preview), "is the plan image itself", "give --preview another name")
+    check_new_target(preview, force)
+
+
+def _save(world: World, output: Path, preview: bytes, preview_path: Path) -> None:
+    """The world and its preview, both or neither: the preview is written whole under a
+    temporary name first, and put in place only once the world is."""
+    with staged(preview_path) as (partial,):
+        try:
+            partial.write_bytes(preview)
+        except OSError as error:
+            raise WorldError(str(preview_path), f"could not be written: {error.strerror}",
+                             "is the disk full? nothing was replaced") from None  # fmt: skip
+        save_world(world, output)
 
 
 def _print_summary(
