@@ -25,6 +25,7 @@ Image rows run down and world y up: pixel (col, row) is (col, height - row) / px
 from __future__ import annotations
 
 import enum
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import shapely
+from PIL import Image, UnidentifiedImageError
 
 from worlds.builder import build_world
 from worlds.errors import WorldError
@@ -55,6 +57,9 @@ CEILING = 3.0  # metres
 DOOR_HEAD = 2.1  # metres: a doorway room's ceiling
 MIN_WALL_LENGTH = 0.25  # metres: shorter segments are noise
 MIN_SIDE_PX = 16
+# 8000 x 8000: importing takes ~14 bytes a pixel (about 1 GB and 10 s there), and at 50 px/m
+# that is a 160 m building; a larger image is a scan at a needless resolution, or an attack.
+MAX_PIXELS = 64_000_000
 PX_PER_M = (0.1, 100_000.0)  # a pixel of 10 m .. of 10 um: outside, a scanning mistake
 MAX_METRES = 1000.0  # no grid step or ceiling is a kilometre
 # Thinner lines are drawing marks (door swings, leaves, hatching), whatever the scale.
@@ -122,14 +127,41 @@ class PlanImport:
 
 
 def read_plan(path: Path | str) -> np.ndarray:
-    """The plan as a grey image."""
+    """The plan as a grey image, refused by its header alone if it is too large to import."""
     path = Path(path)
     if not path.is_file():
         raise WorldError(str(path), "no such file", "is the path right?")
+    _check_size(path)
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None or image.size == 0:
-        raise WorldError(str(path), "is not a readable image", "give a PNG or JPEG plan")
+        raise _unreadable(path)
     return image
+
+
+def _check_size(path: Path) -> None:
+    with warnings.catch_warnings():
+        # Pillow warns of images over its own limit (89 Mpx) and refuses twice that; ours is
+        # lower, and our refusal says what to do.
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            with Image.open(path) as image:  # reads the header, not the pixels
+                width, height = image.size
+        except Image.DecompressionBombError:
+            raise _too_large(path, f"over {2 * Image.MAX_IMAGE_PIXELS:,} pixels") from None
+        except UnidentifiedImageError:
+            raise _unreadable(path) from None
+    if width * height > MAX_PIXELS:
+        raise _too_large(path, f"{width} x {height} pixels")
+
+
+def _unreadable(path: Path) -> WorldError:
+    return WorldError(str(path), "is not a readable image", "give a PNG or JPEG plan")
+
+
+def _too_large(path: Path, size: str) -> WorldError:
+    return WorldError(str(path), f"is {size}; a plan may have {MAX_PIXELS:,} at most, since "
+                      "importing takes ~14 bytes of memory a pixel",
+                      "scale the drawing down: 50 pixels per metre is plenty")  # fmt: skip
 
 
 def wall_ink(grey: np.ndarray, notes: list[Note]) -> np.ndarray:

@@ -250,6 +250,22 @@ def test_hostile_images_are_refused_in_one_line_without_warnings(kind, tmp_path,
     assert kind in line
 
 
+@pytest.mark.parametrize(
+    ("width", "height", "said"),
+    [(9000, 8000, "is 9000 x 8000 pixels"), (16000, 16000, "is over")],  # Pillow's own limit
+)
+def test_a_plan_too_large_to_import_is_refused_by_its_header(tmp_path, capsys, width, height, said):
+    """Blank pages that compress to some 100-300 KB and would take 1.5-3.5 GB to import."""
+    path = tmp_path / "huge.png"
+    rle = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]  # the quickest to write
+    cv2.imwrite(str(path), np.full((height, width), 255, np.uint8), rle)
+    assert main(["import-plan", str(path), "--scale", "50", "-o", str(tmp_path / "w.usda")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"huge.png: {said}" in line and "64,000,000 at most" in line
+    assert "scale the drawing down" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["huge.png"]
+
+
 def test_thick_outer_walls_and_thin_partitions_keep_their_own_thickness():
     outer, inner = 0.4, 0.1
     plan = three_rooms()
