@@ -55,15 +55,23 @@ def check_image_target(target: Path) -> None:
     check_writable_target(target)
 
 
+@contextmanager
+def opencv_quiet() -> Iterator[None]:
+    """OpenCV's log silenced where the caller checks what OpenCV did and says what failed in
+    one line of its own: OpenCV's lines would come first and name our hidden temporary files."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
 def encoded_image(image: np.ndarray, target: Path) -> bytes:
     """`image` in the format `target`'s name asks for, encoded in memory: a format that cannot
     hold it (colour as .pbm) is refused before any file is written or replaced."""
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # our line says it all
-    try:
+    with opencv_quiet():
         encoded, data = cv2.imencode(target.suffix, image)
-    finally:
-        cv2.utils.logging.setLogLevel(level)
     if not encoded:
         raise WorldError(str(target), f"OpenCV cannot write this image as {target.suffix}",
                          "name it .png")  # fmt: skip

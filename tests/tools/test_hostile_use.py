@@ -121,6 +121,30 @@ def test_interrupted_flythrough_keeps_the_video_that_was_there(tmp_path):
     assert leftovers(tmp_path) == []
 
 
+def test_a_flythrough_that_cannot_be_written_whole_keeps_the_video_that_was_there(tmp_path):
+    x, y = office_point()
+    path = tmp_path / "path.json"
+    path.write_text(json.dumps({"fps": 10, "keyframes": [[x, y, 0, 0], [x, y, 360, 3]]}))
+    video = tmp_path / "walk.mp4"
+    video.write_bytes(b"the walk from yesterday")
+    command = ("flythrough", OFFICE, "--path", path, "-o", video, "--size", "320x240")
+    result = run("cuvr-world", *command, preexec_fn=file_limit(20_000))  # the video is ~80 KB
+    assert video.read_bytes() == b"the walk from yesterday"
+    assert_one_line(result, "cuvr-world flythrough: ", "walk.mp4", "could not be written whole",
+                    "0 of 31 frames", "nothing was replaced")  # fmt: skip
+    assert leftovers(tmp_path) == []
+
+
+def test_flythrough_refuses_an_output_name_that_is_no_video(tmp_path):
+    x, y = office_point()
+    path = tmp_path / "path.json"
+    path.write_text(json.dumps({"fps": 10, "keyframes": [[x, y, 0, 0], [x, y, 90, 1]]}))
+    for name in ("walk.png", "walk.gif", "walk.webm", "walk"):
+        result = run("cuvr-world", "flythrough", OFFICE, "--path", path, "-o", tmp_path / name)
+        assert_one_line(result, "cuvr-world flythrough: ", name, "not a video file name", ".mp4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["path.json"]
+
+
 @pytest.mark.parametrize(
     ("sig", "code", "said"),
     [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],

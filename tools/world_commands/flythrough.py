@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,9 +32,10 @@ from tools.world_commands.render import (
 )
 from worlds.compiled import CompiledWorld
 from worlds.errors import WorldError
-from worlds.staged import staged
+from worlds.staged import check_writable_target, opencv_quiet, staged
 
 DEFAULT_FPS = 30.0
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
 MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
 
 
@@ -88,16 +90,43 @@ def read_path(path: Path) -> FlightPath:
 
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
+    _check_video_target(args.output)
     flight = read_path(args.path)
     compiled = load_compiled(args.world)
     exhibits = world_exhibits(compiled)
     cameras = [placed_camera(compiled, x, y, yaw, args) for x, y, yaw in flight.poses()]
-    with staged(args.output) as (partial,):
+    # FFmpeg logs a broken file in lines of its own before ours; OpenCV reads this setting
+    # when it first opens a video in the process, so it is set before the writer opens.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
+    with staged(args.output) as (partial,), opencv_quiet():
         _write_video(partial, args, compiled, exhibits, cameras, flight.fps)
+        _check_frames(partial, args.output, len(cameras))
     seconds = len(cameras) / flight.fps
     print(f"{args.output}: {len(cameras)} frames, {seconds:.1f} s at {flight.fps:g} fps, "
           f"{width}x{height}")  # fmt: skip
     return EXIT_OK
+
+
+def _check_video_target(output: Path) -> None:
+    """Only containers that take MPEG-4 video: given an image name (.png), FFmpeg wrote a raw
+    stream under it, or OpenCV's fallback a numbered image a frame beside it."""
+    if output.suffix.lower() not in VIDEO_SUFFIXES:
+        raise WorldError(str(output), "is not a video file name",
+                         f"name it {', '.join(VIDEO_SUFFIXES)}")  # fmt: skip
+    check_writable_target(output)
+
+
+def _check_frames(video: Path, output: Path, expected: int) -> None:
+    """The finished file decoded and its frames counted: VideoWriter.write reports nothing,
+    so a full disk leaves a short file, or one without the index that makes it play."""
+    capture = cv2.VideoCapture(str(video), cv2.CAP_FFMPEG)
+    frames = 0
+    while capture.grab():
+        frames += 1
+    capture.release()
+    if frames != expected:
+        raise WorldError(str(output), f"could not be written whole: {frames} of {expected} "
+                         "frames read back", "is the disk full? nothing was replaced")  # fmt: skip
 
 
 def _write_video(
@@ -109,10 +138,12 @@ def _write_video(
     fps: float,
 ) -> None:
     width, height = parse_size(args.size)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+    fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+    # FFmpeg alone, the backend that reads it back: the others write other things by name.
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, fps, (width, height))
     if not writer.isOpened():
-        raise WorldError(str(args.output), "cannot be opened for video",
-                         "use an .mp4 or .avi name in a writable directory")  # fmt: skip
+        raise WorldError(str(args.output), "cannot be opened for video by OpenCV's FFmpeg",
+                         "try another name, e.g. walk.mp4")  # fmt: skip
     renderer = Renderer(width, height)
     frame = np.zeros((height, width, 3), np.uint8)
     bgr = np.zeros_like(frame)
