@@ -75,3 +75,25 @@ def test_flythrough_refuses_a_bad_path(tmp_path, keyframes, complaint):
     path.write_text(json.dumps({"keyframes": keyframes}))
     done = cuvr_world("flythrough", str(MUSEUM), "--path", str(path), "-o", str(tmp_path / "w.mp4"))
     assert done.returncode == 2 and complaint in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("text", "size", "complaint"),
+    [
+        ("[" * 100_000, "64x48", "path.json: is not a flight path"),
+        ('{"fps": 1e-300, "keyframes": [[5, 2, 90, 0], [5, 6, 90, 1]]}', "64x48",
+         "path.json: fps 1e-300 is out of range (use 1..240)"),
+        ('{"keyframes": [[5, 2, 90, 0], [5, 6, 90, 1]]}', "1x1",
+         "--size 1x1: is out of range for MPEG-4 video (use 2..8191"),
+    ],
+)  # fmt: skip
+def test_flythrough_refuses_what_it_cannot_make_a_video_of_in_one_line(
+    tmp_path, text, size, complaint
+):
+    path = tmp_path / "path.json"
+    path.write_text(text)
+    done = cuvr_world("flythrough", str(MUSEUM), "--path", str(path), "--size", size, "-o",
+                      str(tmp_path / "w.mp4"))  # fmt: skip
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and complaint in lines[0], done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["path.json"]

@@ -36,6 +36,7 @@ from worlds.staged import check_writable_target, opencv_quiet, staged
 
 DEFAULT_FPS = 30.0
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
+MAX_VIDEO_SIDE = 8191  # pixels: MPEG-4 part 2 gives width and height 13 bits
 MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
 
 
@@ -73,13 +74,14 @@ def read_path(path: Path) -> FlightPath:
         document = json.loads(path.read_text())
         fps = float(document.get("fps", DEFAULT_FPS))
         keyframes = np.array(document["keyframes"], dtype=float)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as error:
+    # RecursionError: arrays nested thousands deep, which no path is.
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
         raise WorldError(str(path), f"is not a flight path ({error})", hint) from None
     if keyframes.ndim != 2 or keyframes.shape[1] != 4 or len(keyframes) < 2:
         raise WorldError(str(path), "needs at least two [x, y, yaw, seconds] keyframes", hint)
     if not np.all(np.isfinite(keyframes)) or np.any(np.diff(keyframes[:, 3]) <= 0):
         raise WorldError(str(path), "keyframe times must be finite and increasing", hint)
-    if not 0 < fps <= 240:
+    if not 1 <= fps <= 240:
         raise WorldError(str(path), f"fps {fps:g} is out of range", "use 1..240")
     frames = (keyframes[-1, 3] - keyframes[0, 3]) * fps
     if frames > MAX_FRAMES:
@@ -90,6 +92,9 @@ def read_path(path: Path) -> FlightPath:
 
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
+    if min(width, height) < 2 or max(width, height) > MAX_VIDEO_SIDE:
+        raise WorldError(f"--size {args.size}", "is out of range for MPEG-4 video",
+                         f"use 2..{MAX_VIDEO_SIDE} pixels a side")  # fmt: skip
     _check_video_target(args.output)
     flight = read_path(args.path)
     compiled = load_compiled(args.world)
