@@ -29,6 +29,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -127,31 +128,57 @@ class PlanImport:
 
 
 def read_plan(path: Path | str) -> np.ndarray:
-    """The plan as a grey image, refused by its header alone if it is too large to import."""
+    """The plan as a grey image on white paper, refused if it is too large, damaged or no
+    image; Pillow checks it (the size from the header alone) before OpenCV decodes it."""
     path = Path(path)
+    if path.is_dir():
+        raise WorldError(str(path), "is a folder", "give the plan image inside it")
     if not path.is_file():
         raise WorldError(str(path), "no such file", "is the path right?")
-    _check_size(path)
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None or image.size == 0:
+    with path.open("rb") as file, _checked_image(file, path) as image:
+        if image.has_transparency_data:
+            return _on_white(image)
+    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if grey is None or grey.size == 0:
         raise _unreadable(path)
-    return image
+    return grey
 
 
-def _check_size(path: Path) -> None:
+def _checked_image(file: BinaryIO, path: Path) -> Image.Image:
+    """The image read whole by Pillow, so that a damaged or cut short one is refused: OpenCV
+    has libjpeg print a warning and fill the missing part grey."""
     with warnings.catch_warnings():
         # Pillow warns of images over its own limit (89 Mpx) and refuses twice that; ours is
         # lower, and our refusal says what to do.
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
-            with Image.open(path) as image:  # reads the header, not the pixels
-                width, height = image.size
+            image = Image.open(file)  # reads the header, not the pixels
         except Image.DecompressionBombError:
             raise _too_large(path, f"over {2 * Image.MAX_IMAGE_PIXELS:,} pixels") from None
         except UnidentifiedImageError:
             raise _unreadable(path) from None
+        except (OSError, SyntaxError, ValueError) as error:  # Pillow's: the file opened
+            raise _damaged(path, error) from None
+    width, height = image.size
     if width * height > MAX_PIXELS:
         raise _too_large(path, f"{width} x {height} pixels")
+    image.draft("L", (1, 1))  # a JPEG decodes at 1/8 scale, enough to find it cut short
+    try:
+        image.load()
+    except (OSError, SyntaxError, ValueError) as error:
+        raise _damaged(path, error) from None
+    return image
+
+
+def _on_white(image: Image.Image) -> np.ndarray:
+    """Transparent paper made white: OpenCV reads the colour under it, black as often as not."""
+    paper = Image.new("RGBA", image.size, "white")
+    paper.alpha_composite(image.convert("RGBA"))
+    return np.array(paper.convert("L"))
+
+
+def _damaged(path: Path, error: Exception) -> WorldError:
+    return WorldError(str(path), f"is damaged or cut short: {error}", "export the plan again")
 
 
 def _unreadable(path: Path) -> WorldError:

@@ -266,6 +266,38 @@ def test_a_plan_too_large_to_import_is_refused_by_its_header(tmp_path, capsys, w
     assert sorted(p.name for p in tmp_path.iterdir()) == ["huge.png"]
 
 
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_a_plan_cut_short_is_refused_as_damaged(tmp_path, capfd, suffix):
+    """libjpeg only warned (on the terminal, past Python) and filled the rest grey, so the
+    import went on and said no room was found."""
+    path = tmp_path / f"cut{suffix}"
+    path.write_bytes(cv2.imencode(suffix, three_rooms().image)[1].tobytes()[:3000])
+    assert main(["import-plan", str(path), "--scale", "50", "-o", str(tmp_path / "w.usda")]) == 2
+    (line,) = capfd.readouterr().err.strip().splitlines()
+    assert f"cut{suffix}: is damaged or cut short" in line and "export the plan again" in line
+
+
+def test_a_plan_on_transparent_paper_is_read_on_white(tmp_path):
+    """Black walls on transparent black, as drawing programs export them: OpenCV's grey of
+    that is all black."""
+    plan = three_rooms()
+    bgra = np.zeros((*plan.image.shape, 4), np.uint8)
+    bgra[..., 3] = 255 - plan.image  # the walls opaque, the paper clear
+    path = tmp_path / "clear.png"
+    cv2.imwrite(str(path), bgra)
+    grey = plan_import.read_plan(path)
+    assert np.array_equal(grey, plan.image)
+    result = plan_import.import_plan(grey, SCALE)
+    assert sum(n.startswith("room") for n in result.world.room_names) == 3
+
+
+def test_a_folder_given_as_the_plan_is_named_as_one(tmp_path, capsys):
+    output = str(tmp_path / "w.usda")
+    assert main(["import-plan", str(tmp_path), "--scale", "50", "-o", output]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{tmp_path}: is a folder (give the plan image inside it)" in line
+
+
 def test_thick_outer_walls_and_thin_partitions_keep_their_own_thickness():
     outer, inner = 0.4, 0.1
     plan = three_rooms()
