@@ -246,6 +246,8 @@ def test_render_refuses_nonsense_view_and_output(tmp_path):
         "--eye 1e+30": (at, "--eye", "1e30", "-o", tmp_path / "r.png"),
         "yaw nan": (f"--at={x},{y},nan", "-o", tmp_path / "r.png"),
         "r.txt": (at, "-o", tmp_path / "r.txt"),
+        # A colour view as black and white: OpenCV's raw ERROR line, naming a hidden file.
+        "r.pbm: OpenCV cannot write this image as .pbm": (at, "-o", tmp_path / "r.pbm"),
     }
     for words, args in cases.items():
         assert_one_line(run("cuvr-world", "render", OFFICE, *args), "cuvr-world render: ", words)

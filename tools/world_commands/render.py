@@ -18,7 +18,7 @@ from client.render.sprites import Sprite, exhibit_sprites
 from tools.world_cli import EXIT_OK
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.errors import WorldError
-from worlds.staged import check_image_target, staged
+from worlds.staged import check_image_target, encoded_image, staged
 from worlds.validate import require_usable
 
 
@@ -107,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
     camera = placed_camera(compiled, x, y, yaw, args)
     Renderer(width, height).render(compiled, camera, world_exhibits(compiled), out=frame,
                                    painter=args.painter)  # fmt: skip
+    image = encoded_image(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), args.output)
     with staged(args.output) as (partial,):
-        if not cv2.imwrite(str(partial), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
-            raise WorldError(str(args.output), "could not be written", "is the disk full?")
+        partial.write_bytes(image)
     print(f"{args.output}: {width}x{height} view from ({x:g}, {y:g}) facing {yaw:g} deg")
     return EXIT_OK
