@@ -23,7 +23,8 @@ vertex-duplicate, vertex-on-wall, wall-crossing, wall-overlap, room-unclosed,
 room-too-few-walls, room-zero-area, room-inside-out, room-hole-outside, room-overlap,
 room-height, channel-missing, channel-invalid, link-without-url, link-bad-url,
 thing-outside, thing-in-wall, cylinder-shape. Warnings: vertex-unused, window-without-source,
-thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed, and
+thing-without-media, texture-unknown, texture-unused, texture-missing, portal-closed,
+room-fraction, and
 (from `texture_file_findings`, which needs the world's place on disk) texture-file-missing.
 """
 
@@ -370,6 +371,26 @@ def _check_heights(c: _Context) -> list[Finding]:
             location=c.room_place(r),
         )
         for r in np.flatnonzero(bad)
+    ]
+
+
+FRACTIONS = {"light": "0 is dark, 1 full light",
+             "absorption": "0 lets all sound through a wall, 1 blocks it all"}  # fmt: skip
+
+
+def _check_fractions(c: _Context) -> list[Finding]:
+    """Light and absorption are fractions. The renderer and the mixer keep their results in
+    range whatever the value, so one outside is a slip that draws or sounds wrong, not damage."""
+    rooms = c.world.rooms
+    return [
+        _warning(
+            "room-fraction",
+            f"{_room(c.world, r)} has {column} {rooms[column][r]:g}, outside 0..1 ({meaning})",
+            rooms=(int(r),),
+            location=c.room_place(r),
+        )
+        for column, meaning in FRACTIONS.items()
+        for r in np.flatnonzero((rooms[column] < 0) | (rooms[column] > 1))
     ]
 
 
@@ -1237,6 +1258,7 @@ _CHECKS = (
     _check_vertices,
     _check_geometry,
     _check_heights,
+    _check_fractions,
     _check_channels,
     _check_wall_media,
     _check_things,

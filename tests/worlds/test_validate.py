@@ -416,6 +416,21 @@ def test_a_cylinder_needs_a_drawable_number_of_facets_and_a_radius(facets, radiu
     assert bool(unusable_findings(world)) == misshapen  # drawing it is refused
 
 
+@pytest.mark.parametrize(
+    ("column", "value", "flagged"),
+    [("light", 0.0, False), ("light", 1.0, False), ("light", 3e38, True),
+     ("absorption", -1e-3, True), ("absorption", 0.5, False), ("absorption", 1.5, True)],
+)  # fmt: skip
+def test_light_and_absorption_outside_0_to_1_are_warned_of(column, value, flagged):
+    world = square_room()
+    rooms = world.rooms.copy()
+    rooms[column][0] = value
+    found = with_code(validate(world.with_changes(rooms=rooms)), "room-fraction")
+    assert [(f.rooms, f.severity, column in f.message) for f in found] == (
+        [((0,), Severity.WARNING, True)] if flagged else []
+    )
+
+
 def test_bad_link_urls_missing_channels_windows_and_exhibit_media_are_found():
     world = square_room()
     walls = world.walls.copy()
