@@ -31,8 +31,8 @@ from scene_server.telemetry import log
 SERVER_KEY = web.AppKey("server", SceneServer)
 SAP_TASK = web.AppKey("sap", asyncio.Task)
 CHUNK_ID = re.compile(r"[0-9a-f]{64}")
-DECIMAL = re.compile(r"[0-9]+")  # ASCII digits only: int() takes "٣" and " 1" too
-MAX_SEQ_DIGITS = 19
+DECIMAL = re.compile(r"[0-9]+")
+ROOM_DIGITS, SEQ_DIGITS = 10, 19  # enough for any room index, and for 2^63 - 1
 EDITING_ROLES = ("editor", "owner")
 MAX_TRACKED_PEERS = 10_000
 PACING_PIECE = 64 * 1024  # bytes per throttled write of a paced body
@@ -261,17 +261,22 @@ async def _send_paced(
 async def room_description(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
     text = request.match_info["room"]
-    room = int(text) if DECIMAL.fullmatch(text) else -1
-    if not 0 <= room < len(hosted.state.world.rooms):
+    room = _decimal(text, ROOM_DIGITS)
+    if room is None or room >= len(hosted.state.world.rooms):
         raise _problem(web.HTTPNotFound, f"no room {text!r}")
     return web.Response(body=server.room_sdp(hosted, room), content_type="application/sdp")
 
 
+def _decimal(text: str, most_digits: int) -> int | None:
+    """`text` as a whole number if it is at most `most_digits` ASCII digits: int() also takes
+    "٣" and " 1", and refuses (ValueError) more than 4,300 digits, which a URL can hold."""
+    return int(text) if len(text) <= most_digits and DECIMAL.fullmatch(text) else None
+
+
 async def updates_since(request: web.Request) -> web.Response:
     server, hosted = request.app[SERVER_KEY], _hosted(request)
-    text = request.query.get("since", "0")
-    since = int(text) if DECIMAL.fullmatch(text) and len(text) <= MAX_SEQ_DIGITS else -1
-    if not 0 <= since < 2**63:  # the journal's sequence numbers are SQLite integers
+    since = _decimal(request.query.get("since", "0"), SEQ_DIGITS)
+    if since is None or since >= 2**63:  # the journal's sequence numbers are SQLite integers
         raise _problem(web.HTTPBadRequest, "since must be a sequence number, 0 to 2^63 - 1")
     if hosted.state.version - since > server.config.limits.max_repair_gap:
         body = b'{"manifest":' + await _manifest(request, hosted) + b',"resync":true}'

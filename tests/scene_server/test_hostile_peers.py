@@ -157,7 +157,8 @@ def test_numbers_out_of_range_in_a_path_or_query_are_4xx(gallery_dir, server_pro
         async with aiohttp.ClientSession() as session:
             for path in ("/worlds/gallery/updates?since=99999999999999999999999999999",
                          "/worlds/gallery/updates?since=-1", "/worlds/gallery/rooms/%D9%A3.sdp",
-                         "/worlds/gallery/rooms/%20%201.sdp"):  # fmt: skip
+                         "/worlds/gallery/rooms/%20%201.sdp",
+                         f"/worlds/gallery/rooms/{'1' * 5000}.sdp"):  # fmt: skip
                 async with session.get(server.url + path) as reply:
                     statuses[path] = reply.status
             async with session.get(f"{server.url}/worlds/gallery/rooms/1.sdp") as reply:
@@ -165,7 +166,7 @@ def test_numbers_out_of_range_in_a_path_or_query_are_4xx(gallery_dir, server_pro
         return statuses
 
     statuses = run(ask())
-    assert list(statuses.values()) == [400, 400, 404, 404, 200], statuses
+    assert list(statuses.values()) == [400, 400, 404, 404, 404, 200], statuses
     assert '"request failed"' not in server.log.read_text()
 
 
