@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import numpy as np
 # The repository before this folder: benchmarks/client.py must not shadow the client package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.timing import median_seconds
 from client.audio.mixer import Sources, SpatialMixer
 from client.audio.spatial import Listener
 from worlds.builder import RoomSpec, build_world
@@ -39,15 +39,6 @@ def grid_world(size: int = 30, cell: float = 4.0):
             outline = [(x + inset, y), (x + cell, y), (x + cell, y + cell), (x + inset, y + cell)]
             rooms.append(RoomSpec(f"r{i}_{j}", outline))
     return compile_world(build_world(rooms))
-
-
-def median_seconds(function, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def measure(compiled, count: int, repeats: int) -> tuple[float, float]:

@@ -16,7 +16,6 @@ every thing is equal bit for bit.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import statistics
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from types import ModuleType
 
 import numpy as np
 
+from benchmarks.revision import module_at
 from client.audio.occlusion import path_transmission, wall_transmission
 from client.render.renderer import Renderer, camera_in_room
 from worlds import compiled as new
@@ -38,23 +38,6 @@ from worlds.validate import SAFE_COORDINATE
 
 REPO = Path(__file__).resolve().parent.parent
 FREEDOOM2 = Path("/usr/share/games/doom/freedoom2.wad")
-
-
-def old_module(rev: str) -> ModuleType:
-    source = subprocess.run(
-        ["git", "show", f"{rev}:worlds/compiled.py"], cwd=REPO, check=True, capture_output=True
-    ).stdout
-    # Kept for the module's life and removed at exit: numba writes its cache beside the
-    # source when a kernel is first called, long after the import.
-    folder = tempfile.TemporaryDirectory(prefix="wall_grid_old_")
-    path = Path(folder.name) / "old_compiled.py"
-    path.write_bytes(source)
-    spec = importlib.util.spec_from_file_location("old_compiled", path)
-    module = importlib.util.module_from_spec(spec)
-    module.source_folder = folder
-    sys.modules["old_compiled"] = module  # dataclasses look their module up while defining
-    spec.loader.exec_module(module)
-    return module
 
 
 def map12() -> World:
@@ -153,7 +136,7 @@ def main() -> None:
     args = parser.parse_args()
     if not FREEDOOM2.is_file():
         sys.exit(f"wall_grid: {FREEDOOM2} is missing (Debian package freedoom)")
-    old = old_module(args.old_rev)
+    old = module_at(args.old_rev, "worlds/compiled.py")
     worlds = {"MAP12": map12(), "diagonal": diagonal_world()}
     ratios = []
     for name, world in worlds.items():

@@ -8,34 +8,24 @@ Two worlds of the same walls: `lattice_world(224, 224)` (50,176 small rooms, a p
   cannot go under) and `np.load` of the same tables from an `.npz` (raw I/O);
 - `compile_world` (wall arrays, blockmap, adjacency, room bounds, placeholder mips).
 
-    .venv/bin/python benchmarks/world_store.py [--repeats 5]
+    .venv/bin/python -m benchmarks.world_store [--repeats 5]
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from pxr import Usd
 
+from benchmarks.timing import median_seconds
 from worlds.compiled import compile_world
 from worlds.model import World
 from worlds.synthetic import lattice_world
 from worlds.usd_store import load_world, rooms_layer_path, save_world
-
-
-def median_seconds(repeats: int, run: Callable[[], object]) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def open_stage_only(path: Path) -> None:
@@ -63,10 +53,10 @@ def measure(label: str, world: World, folder: Path, repeats: int) -> dict[str, f
         "walls": len(world.walls),
         "rooms": len(world.rooms),
         "save": save_s,
-        "load": median_seconds(repeats, lambda: load_world(usdc)),
-        "stage": median_seconds(repeats, lambda: open_stage_only(usdc)),
-        "npz": median_seconds(repeats, lambda: load_tables(npz)),
-        "compile": median_seconds(repeats, lambda: compile_world(world)),
+        "load": median_seconds(lambda: load_world(usdc), repeats),
+        "stage": median_seconds(lambda: open_stage_only(usdc), repeats),
+        "npz": median_seconds(lambda: load_tables(npz), repeats),
+        "compile": median_seconds(lambda: compile_world(world), repeats),
         "megabytes": (usdc.stat().st_size + rooms_layer_path(usdc).stat().st_size) / 1e6,
     }
     assert len(load_world(usdc).walls) == len(world.walls)
