@@ -17,6 +17,7 @@ little-endian bytes. Every table row carries its global index, so assembly is a 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import struct
 import zlib
@@ -114,7 +115,7 @@ def encode_container(header: Mapping[str, object], tables: Mapping[str, np.ndarr
     head = json.dumps({**header, "arrays": layout}, sort_keys=True, separators=(",", ":"))
     head_bytes = head.encode()
     body = b"".join(
-        np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<")).tobytes() for a in tables.values()
+        np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes() for a in tables.values()
     )
     return MAGIC + struct.pack(">I", len(head_bytes)) + head_bytes + body
 
@@ -180,15 +181,22 @@ def pack_world(compiled: CompiledWorld) -> PackedWorld:
     world = compiled.world
     room_of_thing = thing_rooms(compiled)
     exhibit_mask = world.things["kind"] == ThingKind.EXHIBIT
+    count = len(world.rooms)
+    walls_of = _walls_by_room(world.walls, count)
+    everything = np.arange(len(world.things))
+    standing_in = _grouped(np.where(exhibit_mask, NO_INDEX, room_of_thing), everything, count)
+    exhibits_in = _grouped(np.where(exhibit_mask, room_of_thing, NO_INDEX), everything, count)
     chunks: list[Chunk] = []
     room_ids = []
     exhibits = []
-    for room in range(len(world.rooms)):
-        chunk = _make(ROOM, _room_bytes(world, room, room_of_thing, exhibit_mask), room=room)
+    for room in range(count):
+        data = _room_bytes(world, room, walls_of[room], standing_in[room])
+        chunk = _make(ROOM, data, room=room)
         chunks.append(chunk)
         room_ids.append(chunk.id)
-        mine = np.flatnonzero(exhibit_mask & (room_of_thing == room))
-        exhibit_chunks = [_make(EXHIBIT, _exhibit_bytes(world, i), room=room) for i in mine]
+        exhibit_chunks = [
+            _make(EXHIBIT, _exhibit_bytes(world, i), room=room) for i in exhibits_in[room]
+        ]
         chunks += exhibit_chunks
         exhibits.append(tuple(c.id for c in exhibit_chunks))
     meta = _make(WORLD, _meta_bytes(world, room_of_thing))
@@ -221,28 +229,43 @@ def thing_rooms(compiled: CompiledWorld) -> np.ndarray:
 
 def room_textures(world: World, room_of_thing: np.ndarray) -> tuple[tuple[int, ...], ...]:
     """Per room, every texture its floor, ceiling, walls (seen from it) and exhibits show."""
-    used: list[set[int]] = [set() for _ in range(len(world.rooms))]
-    for room, row in enumerate(world.rooms):
-        used[room].update((int(row["floor_tex"]), int(row["ceiling_tex"])))
-    walls = world.walls
+    rooms, walls = world.rooms, world.walls
+    every_room = np.arange(len(rooms))
+    keys = [every_room, every_room]
+    values = [rooms["floor_tex"], rooms["ceiling_tex"]]
     for side, columns in (("front", ROOM_WALL_SIDES), ("back", BACK_WALL_SIDES)):
-        rooms = walls[side]
-        for column in columns:
-            for room, texture in zip(rooms, walls[column], strict=True):
-                if room != NO_INDEX:
-                    used[room].add(int(texture))
+        keys += [walls[side]] * len(columns)
+        values += [walls[column] for column in columns]
     names = world.texture_names
     for thing in np.flatnonzero(world.things["kind"] == ThingKind.EXHIBIT):
-        ref, room = int(world.things["ref"][thing]), int(room_of_thing[thing])
-        if ref != NO_INDEX and room != NO_INDEX and world.sources[ref] in names:
-            used[room].add(names.index(world.sources[ref]))
-    return tuple(tuple(sorted(u - {NO_INDEX})) for u in used)
+        ref = int(world.things["ref"][thing])
+        if ref != NO_INDEX and world.sources[ref] in names:
+            keys.append(room_of_thing[thing : thing + 1])
+            values.append(np.array([names.index(world.sources[ref])]))
+    key, value = np.concatenate(keys), np.concatenate(values)
+    shown = value != NO_INDEX
+    return tuple(tuple(t.tolist()) for t in _grouped(key[shown], value[shown], len(rooms)))
 
 
-def _room_bytes(world: World, room: int, room_of_thing, exhibit_mask) -> bytes:
-    walls = np.flatnonzero((world.walls["front"] == room) | (world.walls["back"] == room))
+def _walls_by_room(walls: np.ndarray, count: int) -> list[np.ndarray]:
+    """Per room, the walls touching it (portals in both of their rooms), ascending."""
+    index = np.arange(len(walls))
+    return _grouped(np.concatenate([walls["front"], walls["back"]]), np.tile(index, 2), count)
+
+
+def _grouped(keys: np.ndarray, values: np.ndarray, count: int) -> list[np.ndarray]:
+    """Per key 0..count-1, the distinct values paired with it, ascending; other keys are
+    dropped. One sort of the pairs: scanning every row once per room is quadratic, and made
+    an edit of a 45,000-wall world take seconds."""
+    inside = (keys >= 0) & (keys < count)
+    pairs = np.stack([keys[inside], values[inside]], axis=1).astype(np.int64).reshape(-1, 2)
+    pairs = np.unique(pairs, axis=0)
+    bounds = np.searchsorted(pairs[:, 0], np.arange(count + 1))
+    return [pairs[start:end, 1] for start, end in itertools.pairwise(bounds)]
+
+
+def _room_bytes(world: World, room: int, walls: np.ndarray, things: np.ndarray) -> bytes:
     vertices = np.unique(np.concatenate([world.walls["v0"][walls], world.walls["v1"][walls]]))
-    things = np.flatnonzero((room_of_thing == room) & ~exhibit_mask)
     return encode_container(
         {"kind": "room", "room": room},
         {

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from worlds.builder import RoomSpec, build_world, exhibit, spawn
 from worlds.chunks import (
     MAGIC,
     MAX_TEXTURE_SIDE,
@@ -19,7 +20,7 @@ from worlds.chunks import (
     pack_world,
 )
 from worlds.compiled import compile_world
-from worlds.model import World
+from worlds.model import NO_INDEX, ThingKind, World
 
 TABLES = ("vertices", "walls", "rooms", "things")
 
@@ -101,3 +102,46 @@ def test_texture_bomb_is_refused_before_decoding():
         decode_texture(_png_header(MAX_TEXTURE_SIDE * 16, MAX_TEXTURE_SIDE * 16) + b"\0" * 64)
     with pytest.raises(ChunkError, match="not a PNG"):
         decode_texture(b"GIF89a" + b"\0" * 40)
+
+
+@st.composite
+def grid_worlds(draw) -> World:
+    """Some cells of a grid as rooms (neighbours share portals), each with its own wall
+    texture, and spawns and exhibits dropped anywhere, some of them outside every room."""
+    cells = draw(st.sets(st.tuples(st.integers(0, 4), st.integers(0, 4)), min_size=1))
+    rooms = [
+        RoomSpec(f"r{i}_{j}", [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)], wall_tex=f"w{i}{j}")
+        for i, j in sorted(cells)
+    ]
+    spot = st.tuples(st.floats(-1, 6), st.floats(-1, 6))
+    things = [spawn(x, y) for x, y in draw(st.lists(spot, max_size=6))]
+    pictures = st.sampled_from(["w00", "w11", "photo"])
+    things += [exhibit(x, y, 0.0, draw(pictures)) for x, y in draw(st.lists(spot, max_size=6))]
+    return build_world(rooms, things)
+
+
+@settings(max_examples=60, deadline=None)
+@given(grid_worlds())
+def test_each_room_chunk_holds_what_touches_or_stands_in_that_room(world):
+    compiled = compile_world(world)
+    packed = pack_world(compiled)
+    walls, things = world.walls, world.things
+    standing = [compiled.room_at(x, y) for x, y in zip(things["x"], things["y"], strict=True)]
+    names = world.texture_names
+    for room, cid in enumerate(packed.rooms):
+        _, tables = decode_container(packed.chunks[cid].data)
+        touching = [w for w in range(len(walls)) if room in (walls["front"][w], walls["back"][w])]
+        assert tables["wall_index"].tolist() == touching
+        stood = [t for t in range(len(things)) if standing[t] == room]
+        plain = [t for t in stood if things["kind"][t] != ThingKind.EXHIBIT]
+        assert tables["thing_index"].tolist() == plain
+        shown = {int(world.rooms[room][column]) for column in ("floor_tex", "ceiling_tex")}
+        for w in touching:
+            side = "front" if walls["front"][w] == room else "back"
+            shown |= {int(walls[f"{side}_{part}"][w]) for part in ("upper", "middle", "lower")}
+        for t in set(stood) - set(plain):
+            source = world.sources[things["ref"][t]]
+            shown |= {names.index(source)} if source in names else set()
+        assert packed.room_textures[room] == tuple(sorted(shown - {NO_INDEX}))
+        exhibits = [decode_container(packed.chunks[e].data)[1] for e in packed.exhibits[room]]
+        assert [int(e["thing_index"][0]) for e in exhibits] == sorted(set(stood) - set(plain))
