@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
+from numba.core import event
 
 from client.audio.mixer import Sources, SpatialMixer
 from client.audio.spatial import Listener
@@ -22,12 +24,25 @@ from protocol import cuseeme
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.synthetic import lattice_world
 
-SLOW_S = 2.0  # a warm-up longer than this was a compile, worth telling the user about
+
+@dataclass(frozen=True)
+class WarmUp:
+    seconds: float
+    compiled: int  # kernels numba compiled because its cache did not hold them
 
 
-def warm_up() -> float:
-    """Run every kernel a client uses once, on a tiny world; the seconds it took."""
+def warm_up() -> WarmUp:
+    """Run every kernel a client uses once, on a tiny world. Compiles are counted from numba's
+    own events rather than guessed from the time taken: loading a cached kernel on a busy
+    machine can take as long as a small compile."""
     start = time.perf_counter()
+    with event.install_recorder("numba:compile") as compiles:
+        _run_every_kernel()
+    compiled = sum(1 for _, happened in compiles.buffer if happened.is_start)
+    return WarmUp(time.perf_counter() - start, compiled)
+
+
+def _run_every_kernel() -> None:
     compiled = compile_world(lattice_world(2, 2))
     _render(compiled)
     mixer = SpatialMixer()
@@ -42,7 +57,6 @@ def warm_up() -> float:
     for _ in range(2):
         for payload in video.next_payloads():
             canvas.apply(payload)
-    return time.perf_counter() - start
 
 
 def _render(compiled: CompiledWorld) -> None:
@@ -59,7 +73,8 @@ def _render(compiled: CompiledWorld) -> None:
 
 def main() -> None:
     print("compiling the client's kernels (numba caches them: only the first run is slow)...")
-    print(f"kernels ready in {warm_up():.1f} s")
+    done = warm_up()
+    print(f"kernels ready in {done.seconds:.1f} s ({done.compiled} compiled, the rest cached)")
 
 
 if __name__ == "__main__":

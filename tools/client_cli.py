@@ -35,7 +35,7 @@ from client.outgoing import LocalVideo, MicVoice, WavVoice, spoken
 from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
 from client.video.segmentation import PRESETS, SegmentationError, Segmenter
-from client.warmup import SLOW_S, warm_up
+from client.warmup import warm_up
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
@@ -242,10 +242,10 @@ def _run_window(args: argparse.Namespace, session: Session) -> None:
 
 def _warm_up() -> None:
     """Kernels ready before joining, so no clock (a tour, a script) runs while they compile."""
-    seconds = warm_up()
-    if seconds > SLOW_S:
-        _warn(f"compiled the renderer and mixer in {seconds:.0f} s (a first run; later runs "
-              "load them from numba's cache)")  # fmt: skip
+    done = warm_up()
+    if done.compiled:
+        _warn(f"compiled {done.compiled} renderer and mixer kernels in {done.seconds:.0f} s "
+              "(a first run; later runs load them from numba's cache)")  # fmt: skip
 
 
 def _interrupt(signum: int, frame: object) -> None:
