@@ -108,7 +108,7 @@ def test_interrupted_flythrough_keeps_the_video_that_was_there(tmp_path):
     video = tmp_path / "walk.mp4"
     video.write_bytes(b"the walk from yesterday")
     command = [BIN / "cuvr-world", "flythrough", OFFICE, "--path", path, "-o", video,
-               "--size", "64x48"]  # fmt: skip
+               "--size", "64x48", "--force"]  # fmt: skip
     process = subprocess.Popen(list(map(str, command)), stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while not leftovers(tmp_path) and time.monotonic() < deadline and process.poll() is None:
@@ -127,7 +127,7 @@ def test_a_flythrough_that_cannot_be_written_whole_keeps_the_video_that_was_ther
     path.write_text(json.dumps({"fps": 10, "keyframes": [[x, y, 0, 0], [x, y, 360, 3]]}))
     video = tmp_path / "walk.mp4"
     video.write_bytes(b"the walk from yesterday")
-    command = ("flythrough", OFFICE, "--path", path, "-o", video, "--size", "320x240")
+    command = ("flythrough", OFFICE, "--path", path, "-o", video, "--size", "320x240", "--force")
     result = run("cuvr-world", *command, preexec_fn=file_limit(20_000))  # the video is ~80 KB
     assert video.read_bytes() == b"the walk from yesterday"
     assert_one_line(result, "cuvr-world flythrough: ", "walk.mp4", "could not be written whole",
@@ -323,6 +323,27 @@ def test_importers_and_convert_keep_an_existing_world_unless_forced(tmp_path):
     forced = run("cuvr-world", "convert", OFFICE, target, "--force")
     assert forced.returncode == 0, forced.stderr
     assert json.loads(run("cuvr-world", "info", target, "--json").stdout)["name"] == "office"
+
+
+@pytest.mark.parametrize("command", ["render", "map", "flythrough"])
+def test_views_keep_an_existing_output_unless_forced(tmp_path, command):
+    """They replaced it silently, where export and the importers ask for --force."""
+    x, y = office_point()
+    path = tmp_path / "path.json"
+    path.write_text(json.dumps({"fps": 2, "keyframes": [[x, y, 0, 0], [x, y, 90, 1]]}))
+    fresh = tmp_path / "m.png"  # drawn beside an existing map: refused before either is
+    output, args = {
+        "render": (tmp_path / "v.png", (f"--at={x},{y},0", "--size", "32x24", "-o")),
+        "map": (tmp_path / "m.svg", ("--size", "64", fresh)),
+        "flythrough": (tmp_path / "w.mp4", ("--path", path, "--size", "32x24", "-o")),
+    }[command]
+    output.write_bytes(b"someone's own")
+    refused = run("cuvr-world", command, OFFICE, *args, output)
+    assert_one_line(refused, f"cuvr-world {command}: ", output.name, "already exists", "--force")
+    assert output.read_bytes() == b"someone's own" and not fresh.exists()
+    forced = run("cuvr-world", command, OFFICE, *args, output, "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert output.read_bytes() != b"someone's own" and leftovers(tmp_path) == []
 
 
 def test_import_plan_checks_the_preview_name_before_saving(tmp_path):

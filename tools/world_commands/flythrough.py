@@ -1,4 +1,5 @@
-"""`cuvr-world flythrough WORLD --path path.json -o walk.mp4`: a walk through a world as video.
+"""`cuvr-world flythrough WORLD --path path.json -o walk.mp4 [--force]`: a walk through a world
+as video. An existing video is replaced only with --force.
 
 path.json holds keyframes, each [x, y, yaw_degrees, seconds] with increasing seconds:
 
@@ -22,7 +23,7 @@ import numpy as np
 from client.render.renderer import Camera, Renderer
 from client.render.sprites import Sprite
 from tools.progress import progress_bar
-from tools.world_cli import EXIT_OK
+from tools.world_cli import EXIT_OK, add_force_option
 from tools.world_commands.render import (
     add_view_options,
     load_compiled,
@@ -32,7 +33,7 @@ from tools.world_commands.render import (
 )
 from worlds.compiled import CompiledWorld
 from worlds.errors import WorldError
-from worlds.staged import check_writable_target, opencv_quiet, staged
+from worlds.staged import check_new_target, check_writable_target, opencv_quiet, staged
 
 DEFAULT_FPS = 30.0
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
@@ -65,6 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_view_options(parser)
     parser.add_argument("--interlace", action="store_true", help="alternate rows while moving")
     parser.add_argument("-o", "--output", type=Path, required=True, help="video file (.mp4)")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -95,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     if min(width, height) < 2 or max(width, height) > MAX_VIDEO_SIDE:
         raise WorldError(f"--size {args.size}", "is out of range for MPEG-4 video",
                          f"use 2..{MAX_VIDEO_SIDE} pixels a side")  # fmt: skip
-    _check_video_target(args.output)
+    _check_video_target(args.output, args.force)
     flight = read_path(args.path)
     compiled = load_compiled(args.world)
     exhibits = world_exhibits(compiled)
@@ -112,13 +114,14 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _check_video_target(output: Path) -> None:
+def _check_video_target(output: Path, force: bool) -> None:
     """Only containers that take MPEG-4 video: given an image name (.png), FFmpeg wrote a raw
     stream under it, or OpenCV's fallback a numbered image a frame beside it."""
     if output.suffix.lower() not in VIDEO_SUFFIXES:
         raise WorldError(str(output), "is not a video file name",
                          f"name it {', '.join(VIDEO_SUFFIXES)}")  # fmt: skip
     check_writable_target(output)
+    check_new_target(output, force)
 
 
 def _check_frames(video: Path, output: Path, expected: int) -> None:

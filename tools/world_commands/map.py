@@ -1,4 +1,6 @@
-"""`cuvr-world map WORLD OUT.png [OUT.svg ...]`: a top-down map of a world."""
+"""`cuvr-world map WORLD OUT.png [OUT.svg ...] [--force]`: a top-down map of a world. Existing
+maps are replaced only with --force; one that exists without it refuses them all, before any
+is drawn."""
 
 from __future__ import annotations
 
@@ -6,9 +8,9 @@ import argparse
 from pathlib import Path
 
 from tools.progress import progress_bar
-from tools.world_cli import EXIT_OK
+from tools.world_cli import EXIT_OK, add_force_option
 from worlds.errors import WorldError
-from worlds.staged import check_writable_target, staged
+from worlds.staged import check_new_target, check_writable_target, staged
 from worlds.validate import require_usable
 
 MAP_SUFFIXES = (".png", ".svg")
@@ -25,6 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("world", type=Path, help="world file (.usda or .usdc)")
     parser.add_argument("outputs", type=Path, nargs="+", help="map files (.png or .svg)")
     parser.add_argument("--size", type=int, default=1600, help="PNG size in pixels (longest side)")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -39,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         if output.suffix not in MAP_SUFFIXES:
             raise WorldError(str(output), "is neither .png nor .svg", "name it map.png or map.svg")
         check_writable_target(output)
+        check_new_target(output, args.force)
     with progress_bar() as progress:
         step = progress.add_task(f"reading {args.world.name}", total=1 + len(args.outputs))
         world = load_world(args.world)

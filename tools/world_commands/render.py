@@ -1,4 +1,5 @@
-"""`cuvr-world render WORLD --at X,Y,YAW [--size 640x480] -o view.png`: one view of a world.
+"""`cuvr-world render WORLD --at X,Y,YAW [--size 640x480] -o view.png [--force]`: one view of
+a world. An existing image is replaced only with --force.
 
 YAW is in degrees (0 = +x, counter-clockwise); the eye stands --eye metres above the floor of
 the room at (X, Y). Exhibits are drawn; participants are not (nobody is connected).
@@ -15,10 +16,10 @@ import numpy as np
 
 from client.render.renderer import DEFAULT_EYE_HEIGHT, Camera, Renderer, camera_in_room
 from client.render.sprites import Sprite, exhibit_sprites
-from tools.world_cli import EXIT_OK
+from tools.world_cli import EXIT_OK, add_force_option
 from worlds.compiled import CompiledWorld, compile_world
 from worlds.errors import WorldError
-from worlds.staged import check_image_target, encoded_image, staged
+from worlds.staged import check_image_target, check_new_target, encoded_image, staged
 from worlds.validate import require_usable
 
 
@@ -32,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--at", required=True, metavar="X,Y,YAW", help="position (m), yaw (deg)")
     add_view_options(parser)
     parser.add_argument("-o", "--output", type=Path, required=True, help="image file (.png)")
+    add_force_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -102,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
     x, y, yaw = parse_pose(args.at)
     check_image_target(args.output)
+    check_new_target(args.output, args.force)
     compiled = load_compiled(args.world)
     frame = np.zeros((height, width, 3), np.uint8)
     camera = placed_camera(compiled, x, y, yaw, args)
