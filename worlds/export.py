@@ -57,6 +57,7 @@ WALL_THICKNESSES = (0.001, 10.0)
 # along its unit vector, which a zero-length wall makes 0/0.
 UNUSABLE = UNDRAWABLE | {"wall-too-short"}
 TEXTURE_STEM_LENGTH = 64  # characters of an OBJ image's name; far below file systems' limits
+OBJ_IMAGE = re.compile(r"[A-Za-z0-9_-]+\.png")  # a `texture_stems` name, as trimesh writes it
 TEXELS_PER_METRE = 32.0  # as client.render.renderer
 DOOR_WIDTH, DOOR_HEIGHT = 0.9, 2.1
 WINDOW_WIDTH, WINDOW_SILL, WINDOW_HEAD = 1.2, 0.9, 2.0
@@ -264,13 +265,18 @@ def check_format(output: Path) -> str:
 
 def write_scene(scene: trimesh.Scene, output: Path, force: bool = False) -> None:
     """Write `scene` in the format of `output`'s suffix (an OBJ with its .mtl and images, see
-    `_obj_files`); a file already there, of those, is replaced only if `force`."""
+    `_obj_files`); a file already there, of those, is replaced only if `force`. The images
+    of the OBJ export replaced that this one does not write go once it is in place."""
     files = _scene_files(scene, output)
     for path in files:
         check_new_target(path, force)
+    written = {path.name.lower() for path in files}  # a file system may ignore case
+    stale = [p for p in _exported_images(output) if p.name.lower() not in written]
     with staged(*files) as partials:
         for partial, content in zip(partials, files.values(), strict=True):
             partial.write_bytes(content)
+    for path in stale:
+        path.unlink(missing_ok=True)
 
 
 def _scene_files(scene: trimesh.Scene, output: Path) -> dict[Path, bytes]:
@@ -329,6 +335,20 @@ def _obj_files(scene: trimesh.Scene, output: Path) -> dict[Path, bytes]:
         output.with_name(mtl_name): _images_in_folder(mtl, files, folder.name),
         output: text.encode(),
     }
+
+
+def _exported_images(output: Path) -> list[Path]:
+    """The images an OBJ export already at `output` wrote, as its .mtl names them: in its
+    texture folder, under a name `texture_stems` gives. Only these are the export's to remove;
+    a file someone put in the folder, or one a hand-edited .mtl points at elsewhere, is not."""
+    mtl = output.with_name(f"{output.stem}.mtl")
+    if output.suffix.lower() != ".obj" or not mtl.is_file():
+        return []
+    folder = texture_folder(output)
+    prefix = f"map_Kd {folder.name}/"
+    lines = mtl.read_text(errors="replace").splitlines()
+    names = [line.removeprefix(prefix) for line in lines if line.startswith(prefix)]
+    return [folder / name for name in names if OBJ_IMAGE.fullmatch(name)]
 
 
 @contextmanager

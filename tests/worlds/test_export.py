@@ -3,6 +3,7 @@ Khronos glTF-Validator and agreement with the USD geometry layer."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -295,3 +296,28 @@ def test_an_export_replaces_files_only_when_forced(tmp_path, capsys):
         Image.open(tmp_path / "textures/wall.png") as source,
     ):
         assert image.size == source.size
+
+
+def mtl_images(mtl: Path) -> set[str]:
+    """The image files an OBJ's .mtl names, as paths beside it."""
+    lines = mtl.read_text().splitlines()
+    return {line.removeprefix("map_Kd ") for line in lines if line.startswith("map_Kd ")}
+
+
+def test_a_forced_obj_export_leaves_only_its_own_images(tmp_path):
+    """--force left the images of the previous export that the new one does not write."""
+    world = textured_two_rooms(tmp_path)
+    obj = tmp_path / "out" / "two.obj"
+    assert main(["export", str(world), "-o", str(obj)]) == 0
+    before = mtl_images(obj.with_suffix(".mtl"))
+    folder = export.texture_folder(obj)
+    (folder / "mine.png").write_bytes(b"put here by hand")  # no export's: it stays
+    renamed = load_world(world)
+    first = renamed.textures[0]
+    textures = (dataclasses.replace(first, name="brick"), *renamed.textures[1:])
+    save_world(renamed.with_changes(textures=textures), world)
+    assert main(["export", str(world), "-o", str(obj), "--force"]) == 0
+    after = mtl_images(obj.with_suffix(".mtl"))
+    assert f"{folder.name}/{first.name}.png" in before - after  # the stale one to go
+    kept = {f"{folder.name}/{p.name}" for p in folder.iterdir()}
+    assert kept == after | {f"{folder.name}/mine.png"}
