@@ -557,8 +557,12 @@ def import_plan(
     if not PX_PER_M[0] <= px_per_m <= PX_PER_M[1]:
         raise WorldError(name, f"scale {px_per_m:g} is out of range",
                          f"give {PX_PER_M[0]:g}..{PX_PER_M[1]:g} pixels per metre")  # fmt: skip
-    if not (0 < grid < MAX_METRES and DOOR_HEAD < ceiling < MAX_METRES):
-        raise WorldError(name, "grid must be positive and the ceiling above the door head")
+    if not 0 < grid < MAX_METRES:
+        raise WorldError(f"--grid {grid:g}", "is out of range",
+                         f"give a step above 0 and below {MAX_METRES:g} m")  # fmt: skip
+    if not DOOR_HEAD < ceiling < MAX_METRES:  # every room's ceiling must clear its doorways
+        hint = f"give above {DOOR_HEAD:g} m, the doorways' height, and below {MAX_METRES:g} m"
+        raise WorldError(f"--ceiling {ceiling:g}", "is out of range", hint)
     notes: list[Note] = []
     if progress:
         progress("finding walls", 0, 3)

@@ -208,6 +208,30 @@ def test_bad_plans_exit_2_with_one_line(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
+    ("option", "value", "low"),
+    [
+        ("--ceiling", plan_import.DOOR_HEAD, plan_import.DOOR_HEAD),  # no room under a door
+        ("--ceiling", plan_import.MAX_METRES, plan_import.DOOR_HEAD),
+        ("--grid", 0.0, 0.0),
+        ("--grid", plan_import.MAX_METRES, 0.0),
+    ],
+)
+def test_a_grid_or_ceiling_out_of_range_is_refused_with_its_range(
+    tmp_path, capsys, option, value, low
+):
+    """The refusal said only 'grid must be positive and the ceiling above the door head'."""
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((200, 300), 255, np.uint8))
+    output = tmp_path / "w.usda"
+    argv = ["import-plan", str(blank), "--scale", "50", "-o", str(output), f"{option}={value:g}"]
+    assert main(argv) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{option} {value:g}: is out of range" in line, line
+    assert f"above {low:g}" in line and f"below {plan_import.MAX_METRES:g} m" in line, line
+    assert not output.exists()
+
+
+@pytest.mark.parametrize(
     ("gap", "rooms", "kind"),
     [
         (0.3, 2, plan_import.PlanNoteKind.GAP_JOINED),  # too narrow to pass: closed
