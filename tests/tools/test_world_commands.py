@@ -45,6 +45,14 @@ def test_new_world_from_each_template_stands_alone(tmp_path):
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
+@pytest.mark.parametrize("name", ["", "  \t"])
+def test_new_refuses_an_empty_name(tmp_path, name):
+    """An empty --name was taken as no --name: the world was silently named after its file."""
+    result = cuvr_world("new", tmp_path / "w.usda", "--name", name)
+    _assert_one_line_exit_2(result, "new", f"--name {name!r}")
+    assert "is empty" in result.stderr and list(tmp_path.iterdir()) == []
+
+
 def test_new_worlds_in_one_folder_share_alike_textures_and_keep_others(tmp_path):
     theirs = tmp_path / "textures" / "plaster.png"  # another world's plaster, not the sample's
     theirs.parent.mkdir()

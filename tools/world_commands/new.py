@@ -14,6 +14,7 @@ from pathlib import Path
 from tools.world_cli import EXIT_OK, add_force_option, refuse_existing
 from worlds import samples
 from worlds.builder import RoomSpec, build_world, spawn
+from worlds.errors import WorldError
 from worlds.model import Texture, World
 from worlds.staged import write_by_content
 
@@ -55,6 +56,9 @@ def template_world(template: str, name: str) -> tuple[World, Path]:
 def run(args: argparse.Namespace) -> int:
     from worlds.usd_store import save_world
 
+    if args.name is not None and not args.name.strip():
+        hint = "give the world a name, or leave --name out to name it after its file"
+        raise WorldError(f"--name {args.name!r}", "is empty", hint)
     refuse_existing(args.output, args.force)
     world, source = template_world(args.template, args.name or args.output.stem)
     textures, missing = _copy_textures(world, source, args.output.parent)
