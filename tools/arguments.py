@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from decimal import Decimal, InvalidOperation
+
+# Decimal exponents past which a number is beyond float's range whichever way it is written
+# (1.8e308 at the top, subnormals down to 5e-324): no plain spelling is worth the digits.
+FLOAT_EXPONENTS = 324
 
 
 def joined_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
@@ -20,6 +25,29 @@ def joined_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list
         else:
             joined.append(token)
     return joined
+
+
+def plain_negative_numbers(argv: list[str]) -> list[str]:
+    """`argv` with each negative number in exponent notation that stands alone, as the values
+    of an option taking several do (`--levels -1e-3 2`), written in plain decimals: the same
+    number, -0.001. argparse reads only plain ones (-5, -0.001) as numbers and takes the others
+    for unknown options, refusing the command line, so no line it took changes meaning. Run
+    after `joined_dash_values`, whose joined values keep their own spelling; what follows
+    `--` is left as it is."""
+    end = argv.index("--") if "--" in argv else len(argv)
+    return [*map(_plain_negative, argv[:end]), *argv[end:]]
+
+
+def _plain_negative(token: str) -> str:
+    if not token.startswith("-") or "e" not in token.lower():
+        return token
+    try:
+        number = Decimal(token)
+    except InvalidOperation:  # an option, or a value that is no number
+        return token
+    if not number.is_finite() or abs(number.adjusted()) > FLOAT_EXPONENTS:
+        return token
+    return format(number, "f")
 
 
 def _option_strings(parser: argparse.ArgumentParser) -> tuple[set[str], set[str]]:

@@ -13,7 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from tools.arguments import joined_dash_values
+from tools.arguments import joined_dash_values, plain_negative_numbers
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
 from worlds.staged import check_new_target, check_writable_target
@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(joined_dash_values(parser, sys.argv[1:] if argv is None else argv))
+    joined = joined_dash_values(parser, sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(plain_negative_numbers(joined))
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return _run(args)

@@ -383,3 +383,34 @@ def test_given_levels_must_be_finite_storeys_lowest_first(levels):
     model = mesh_import.model_of([trimesh.Trimesh(mesh.vert_properties[:, :3], mesh.tri_verts)])
     with pytest.raises(WorldError, match=r"--levels .* is not finite or not .* above the last"):
         mesh_import.import_model(model, levels=levels)
+
+
+def _outcome(argv: list[str], capsys) -> tuple[int, str, str]:
+    """Exit code, output and errors of a cuvr-world command (argparse's refusals included)."""
+    try:
+        code = main(argv)
+    except SystemExit as stop:
+        code = stop.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.mark.parametrize(
+    ("spelt", "plain", "code"),
+    [
+        (["--levels", "-1e-3"], ["--levels", "-0.001"], 0),
+        (["--levels", "-5E-1", "3e0"], ["--levels", "-0.5", "3"], 0),
+        (["--heights", "-1e-3", "2"], ["--heights", "-0.001", "2"], 2),  # refused by its check
+    ],
+)
+def test_negative_values_in_exponent_notation_are_read_as_numbers(
+    tmp_path, capsys, spelt, plain, code
+):
+    """argparse took `--levels -1e-3` for an unknown option and said only "expected at least
+    one argument"; written -0.001 it was a number."""
+    model = tmp_path / "house.stl"
+    building([[rect(0, 0, 4, 4)]], []).export(model)
+    argv = ["import-mesh", str(model), "-o", str(tmp_path / "h.usda"), "--force"]
+    expected = _outcome(argv + plain, capsys)
+    assert expected[0] == code, expected
+    assert _outcome(argv + spelt, capsys) == expected
