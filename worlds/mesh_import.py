@@ -48,7 +48,7 @@ import trimesh
 from worlds.builder import RoomSpec, build_world
 from worlds.errors import WorldError
 from worlds.model import World
-from worlds.validate import Finding, validate
+from worlds.validate import SAFE_COORDINATE, Finding, validate
 
 FORMATS = (".glb", ".gltf", ".obj", ".stl", ".ply")
 DOOR_HEIGHT = 1.0  # metres above a storey's floor: doorways are open here
@@ -619,4 +619,23 @@ def import_mesh(
     if progress:
         progress(f"reading {Path(path).name}", 0, 1)
     model = load_model(path, scale, up)
-    return import_model(model, Path(path).stem, door_height, closed_height, levels, progress)
+    result = import_model(model, Path(path).stem, door_height, closed_height, levels, progress)
+    _check_in_range(result.world, scale, path)
+    return result
+
+
+def _check_in_range(world: World, scale: float, path: Path | str) -> None:
+    """Refuse a world that reaches past SAFE_COORDINATE (a scale too large, or a model far
+    from its origin): the validator calls it damaged, and every command that draws refuses it.
+    The scale suggested is rounded down to two figures, since storeys are laid side by side
+    with gaps that do not scale."""
+    xy = np.concatenate([world.vertices["x"], world.vertices["y"]])
+    far = float(np.abs(xy[np.isfinite(xy)]).max(initial=0.0))  # a NaN is the validator's
+    if far <= SAFE_COORDINATE:
+        return
+    fits = scale * SAFE_COORDINATE / far
+    step = 10.0 ** (math.floor(math.log10(fits)) - 1)
+    raise WorldError(str(path), f"at --scale {scale:g} the world reaches {far:.3g} m from the "
+                     f"origin, past the {SAFE_COORDINATE:g} m that cuvr draws exactly",
+                     f"give --scale {math.floor(fits / step) * step:g} or less, or move the "
+                     "model nearer its origin")  # fmt: skip

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import pty
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ from worlds.geometry import room_polygons
 from worlds.mesh_import import NoteKind
 from worlds.model import NO_INDEX, World
 from worlds.usd_store import load_world
-from worlds.validate import has_errors
+from worlds.validate import SAFE_COORDINATE, has_errors, validate
 
 REPO = Path(__file__).parents[2]
 WALL = 0.2  # metres of wall between and around rooms
@@ -414,3 +415,18 @@ def test_negative_values_in_exponent_notation_are_read_as_numbers(
     expected = _outcome(argv + plain, capsys)
     assert expected[0] == code, expected
     assert _outcome(argv + spelt, capsys) == expected
+
+
+def test_a_scale_that_takes_the_world_out_of_range_is_refused_before_writing(tmp_path, capsys):
+    """--scale 1e6 wrote a world every other command then refused as damaged."""
+    model, output = tmp_path / "house.stl", tmp_path / "h.usda"
+    building([[rect(0, 0, 4, 4)]], []).export(model)
+    argv = ["import-mesh", str(model), "-o", str(output), "--scale"]
+    assert main([*argv, "1e6"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{SAFE_COORDINATE:g} m" in line and not output.exists(), line
+    suggested = float(re.search(r"give --scale (\S+) or less", line).group(1))
+    assert main([*argv, f"{suggested:g}"]) == 0
+    assert not [f for f in validate(load_world(output)) if f.code == "coordinate-range"]
+    # Rounded down to two figures, the suggestion is within a tenth of the largest that fits.
+    assert main([*argv, f"{suggested * 1.1:g}", "--force"]) == 2
