@@ -703,13 +703,6 @@ def texture_images(wad: Wad, doom_map: DoomMap) -> Iterator[tuple[str, np.ndarra
             yield world_name, library.flat(name)
 
 
-def written_texture(texture: Texture) -> bool:
-    """Whether `texture`'s path is one `write_texture` gives its name (textures/NAME.png, or
-    NAME-2.png ... after a clash), so an import (or `new`, which names them alike) wrote it."""
-    stem = re.escape(file_stem(texture.name))
-    return re.fullmatch(rf"textures/{stem}(-[0-9]+)?\.png", texture.path) is not None
-
-
 def write_texture(directory: Path, name: str, image: np.ndarray) -> Path:
     """`textures/NAME.png` under `directory`, or NAME-2.png (and so on) where another world's
     different NAME.png is (Freedoom's two IWADs both have a SHAWN1, not alike); an identical

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import re
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -658,36 +657,6 @@ def read_texture(path: Path) -> np.ndarray | str:
     if image is None:
         return f"{path}: not a readable image"
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
-def named_textures(path: Path) -> tuple[Texture, ...]:
-    """The textures a world's root layer names, read without its rooms: which images the
-    world uses, cheaply. A USD file that is no world's root (a rooms layer) names none."""
-    layer = _open_layer(path)  # held: a spec of a layer let go reads as empty
-    prim = layer.GetPrimAtPath(WORLD_PATH)
-    names = prim.attributes.get("cuvr:textures:name") if prim else None
-    paths = prim.attributes.get(TEXTURE_PATHS) if prim else None
-    if names is None or paths is None or names.default is None or paths.default is None:
-        return ()
-    return tuple(Texture(n, a.path) for n, a in zip(names.default, paths.default, strict=False))
-
-
-def images_named_in(folder: Path) -> set[Path] | None:
-    """The image files that the worlds in `folder` name, or None when a USD file there cannot
-    be read (damaged, or being written): then nothing says which images it uses."""
-    used: set[Path] = set()
-    for path in sorted(p for p in folder.iterdir() if p.suffix in FORMATS and p.is_file()):
-        try:
-            used |= {texture_file(path, t) for t in named_textures(path) if t.path}
-        except WorldError:
-            return None
-    return used
-
-
-def texture_file(world_path: Path, texture: Texture) -> Path:
-    """Where `texture`'s image is, as one spelling of the path (textures/../textures/a.png is
-    textures/a.png), to compare with others."""
-    return Path(os.path.normpath(world_path.absolute().parent / texture.path))
 
 
 def load_textures(world: World, world_path: Path | str) -> dict[str, np.ndarray]:

@@ -209,38 +209,6 @@ def test_doom_imports_sharing_a_folder_keep_each_others_textures(tmp_path):
     assert leftovers(tmp_path) == []
 
 
-def _texture_paths(world_file: Path) -> set[str]:
-    from worlds.usd_store import load_world
-
-    return {t.path for t in load_world(world_file).textures if t.path}
-
-
-def test_a_forced_doom_import_removes_the_images_only_the_world_it_replaced_used(tmp_path):
-    """-f left the replaced map's textures that the new map does not use. Those another world
-    beside it uses, and files no world named, stay."""
-    world, other = tmp_path / "w.usda", tmp_path / "other.usda"
-    assert run("cuvr-world", "import-doom", FREEDOOM2, "MAP01", "-o", world).returncode == 0
-    old = _texture_paths(world)
-    alone = tmp_path / "alone" / "w.usda"  # what MAP02 uses, learnt by importing it apart
-    assert run("cuvr-world", "import-doom", FREEDOOM2, "MAP02", "-o", alone).returncode == 0
-    orphans = sorted(old - _texture_paths(alone))
-    assert run("cuvr-world", "new", other).returncode == 0  # its images in the same textures/
-    _replaced(other, ("@textures/wood.png@", f"@{orphans[0]}@"))  # by hand, to share one
-    (tmp_path / "textures" / "mine.png").write_bytes(b"put here by hand")
-
-    def files() -> set[str]:
-        return {f"textures/{p.name}" for p in (tmp_path / "textures").iterdir()}
-
-    before = files()
-    forced = run("cuvr-world", "import-doom", FREEDOOM2, "MAP02", "-o", world, "-f")
-    assert forced.returncode == 0, forced.stderr
-    new = _texture_paths(world)
-    gone = old - new - _texture_paths(other)
-    assert gone and orphans[0] not in gone
-    assert files() == (before | new) - gone
-    assert {"textures/mine.png", "textures/wood.png"} <= files() and leftovers(tmp_path) == []
-
-
 @pytest.mark.parametrize("size", ["-5", "0", "100000000"])
 def test_map_refuses_nonsense_sizes(tmp_path, size):
     result = run("cuvr-world", "map", OFFICE, tmp_path / "m.png", f"--size={size}")

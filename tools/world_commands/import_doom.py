@@ -4,9 +4,6 @@ Textures are written first, each renamed into place whole, then the world. A dif
 of the same name already in textures/ (another world's) is left alone: this world's is written
 as NAME-2.png and the world points there; an identical one is shared. Interrupted, it leaves
 the textures written so far (whole, and the same a rerun writes) and no world.
-
-Over an existing world (--force), the images that world's import wrote and that no world in the
-folder names any more (the new one included) are removed once the new world is saved.
 """
 
 from __future__ import annotations
@@ -21,8 +18,7 @@ from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from worlds import doom
 from worlds.errors import WorldError
-from worlds.model import NO_INDEX, Texture, World
-from worlds.usd_store import images_named_in, named_textures, texture_file
+from worlds.model import NO_INDEX, World
 from worlds.wad import combine_wads, read_wad
 
 
@@ -54,7 +50,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     refuse_existing(args.output, args.force)
-    replaced = _textures_of(args.output)
     with progress_bar() as progress:
         step = progress.add_task(f"reading {args.wad.name}", total=None)
         wad = read_wad(args.wad)
@@ -72,7 +67,6 @@ def run(args: argparse.Namespace) -> int:
         progress.add_task(f"saving {args.output.name}", total=None)
         args.output.parent.mkdir(parents=True, exist_ok=True)
         save_world(_pointing_at(doom_map.world, written, args.output.parent), args.output)
-    _remove_unused(args.output, replaced)
     _print_summary(doom_map, args.output, args.verbose)
     return 0
 
@@ -86,30 +80,6 @@ def _pointing_at(world: World, written: dict[str, Path], folder: Path) -> World:
         for t in world.textures
     )
     return world.with_changes(textures=textures)
-
-
-def _textures_of(world_file: Path) -> tuple[Texture, ...]:
-    """The textures of the world an import is to replace: none when there is none, or when it
-    is damaged (then nothing says which images were its, and none are removed)."""
-    if not world_file.is_file():
-        return ()
-    try:
-        return named_textures(world_file)
-    except WorldError:
-        return ()
-
-
-def _remove_unused(world_file: Path, replaced: tuple[Texture, ...]) -> None:
-    """The images written for the `replaced` world (named as `doom.write_texture` names them)
-    that no world beside `world_file` names now, removed. Files it did not name, or named
-    elsewhere, stay; so do all of them when a world beside it cannot be read, since it may
-    use any. (A world in another folder pointing into this textures/ is not seen.)"""
-    written = {texture_file(world_file, t) for t in replaced if doom.written_texture(t)}
-    used = images_named_in(world_file.parent) if written else None
-    if used is None:
-        return
-    for image in written - used:
-        image.unlink(missing_ok=True)
 
 
 def _usd_saver():
