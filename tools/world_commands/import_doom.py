@@ -10,15 +10,14 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib
 from dataclasses import replace
 from pathlib import Path
 
 from tools.progress import progress_bar
 from tools.world_cli import add_force_option, refuse_existing
 from worlds import doom
-from worlds.errors import WorldError
 from worlds.model import NO_INDEX, World
+from worlds.usd_store import save_world
 from worlds.wad import combine_wads, read_wad
 
 
@@ -58,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
         progress.update(step, description=f"importing {args.map}")
         doom_map = doom.import_map(wad, args.map, args.scale)
         progress.update(step, total=1, completed=1)
-        save_world = _usd_saver()
         images = progress.add_task("textures", total=len(doom_map.world.textures))
         written = {}
         for name, image in doom.texture_images(wad, doom_map):
@@ -80,15 +78,6 @@ def _pointing_at(world: World, written: dict[str, Path], folder: Path) -> World:
         for t in world.textures
     )
     return world.with_changes(textures=textures)
-
-
-def _usd_saver():
-    try:
-        return importlib.import_module("worlds.usd_store").save_world
-    except ModuleNotFoundError as error:
-        raise WorldError(
-            "worlds.usd_store", "is not available", "this build cannot save worlds yet"
-        ) from error
 
 
 def _print_summary(doom_map: doom.DoomMap, output: Path, verbose: bool) -> None:
