@@ -22,6 +22,12 @@ NORMALISED_CHROMA_MIN_LUMA = 16.0
 # Darkest a shadow may make the background, as a luma ratio (MOG2's default shadow tau):
 # the shading-tolerant metrics' band, and the UV metric's shadow suppression's default.
 SHADOW_MIN_RATIO = 0.5
+# Shadow suppression is for frames with shadows. Where it would drop under this share of the
+# pixels above their thresholds there are none to speak of, and what it drops is figure (dark
+# clothes on a grey floor). On the segmentation benchmark's training sequences it would drop
+# 0-1.6 % of them in the shadowless synthetic ones (5th to 95th percentile of frames) and
+# 31-44 % in vtest's (benchmarks/RESULTS.md).
+SHADOW_FRAME_SHARE = 0.1
 # The codec's square size; the coarse level of multiresolution differencing works on it.
 BLOCK = 8
 # OpenCV's BGR-to-YUV in 14-bit fixed point (BT.601: Y's B, G, R weights, then U's and V's
@@ -165,10 +171,16 @@ def _is_shadow(
 
 @njit(cache=True, nogil=True, fastmath=True)
 def uv_shadowless_distance(
-    frame: np.ndarray, background: np.ndarray, tolerance: float, darkest: float
+    frame: np.ndarray,
+    background: np.ndarray,
+    tolerance: float,
+    darkest: float,
+    thresholds: np.ndarray,
 ) -> np.ndarray:
     """UV distance, but 0 where the frame is the background dimmed by a factor in
-    [darkest, 1) to within `tolerance` levels of colour distortion: a shadow.
+    [darkest, 1) to within `tolerance` levels of colour distortion: a shadow. That is only
+    in a frame with shadows, where such pixels are at least SHADOW_FRAME_SHARE of those above
+    their `thresholds` (H, W); in any other frame it is the plain UV distance.
 
     It is the kind of shadow test OpenCV's MOG2 makes (its tau is `darkest`). A figure
     darker than the background is still seen where its colour differs by more than the
@@ -178,12 +190,22 @@ def uv_shadowless_distance(
     """
     height, width = frame.shape[1:]
     count = height * width
-    f, b = frame.reshape(-1), background.reshape(-1)
+    f, b, limits = frame.reshape(-1), background.reshape(-1), thresholds.reshape(-1)
     out = np.empty(count, np.uint8)
+    lit = np.empty(count, np.uint8)
     limit, low = np.float32(tolerance), np.float32(darkest)
     for i in range(count):
-        lit = np.float32(~_is_shadow(f, b, i, count, limit, low))
-        out[i] = _saturate(_uv(f, b, i, count) * lit)
+        out[i] = _saturate(_uv(f, b, i, count))
+        lit[i] = ~_is_shadow(f, b, i, count, limit, low)
+    # Separate loops, each simple enough to vectorise.
+    above = shadowed = np.int32(0)
+    for i in range(count):
+        over = np.int32(out[i] > limits[i])
+        above += over
+        shadowed += over & np.int32(1 - lit[i])
+    if shadowed >= SHADOW_FRAME_SHARE * above:
+        for i in range(count):
+            out[i] *= lit[i]
     return out.reshape(height, width)
 
 
@@ -240,13 +262,18 @@ LUMA, UV, NORMALISED_CHROMA, SHADOW_TOLERANT = range(4)
 
 @njit(cache=True, nogil=True)
 def distance(
-    frame: np.ndarray, background: np.ndarray, metric: int, tolerance: float, darkest: float
+    frame: np.ndarray,
+    background: np.ndarray,
+    metric: int,
+    tolerance: float,
+    darkest: float,
+    thresholds: np.ndarray,
 ) -> np.ndarray:
     """The distance image of metric `metric` (one of the codes above); with UV and a
     tolerance above 0, shadows down to `darkest` suppressed (uv_shadowless_distance)."""
     if metric == UV:
         if tolerance > 0:
-            return uv_shadowless_distance(frame, background, tolerance, darkest)
+            return uv_shadowless_distance(frame, background, tolerance, darkest, thresholds)
         return uv_distance(frame, background)
     if metric == NORMALISED_CHROMA:
         return normalised_chroma_distance(frame, background)

@@ -212,7 +212,7 @@ def _segment_frame(
 ) -> np.ndarray:
     """Mask (H, W) uint8 of a checked frame (see _checked_frame), drifting the background."""
     planes = _planes(frame, metric)
-    distance = difference.distance(planes, background, metric, tolerance, darkest)
+    distance = difference.distance(planes, background, metric, tolerance, darkest, thresholds)
     if multiresolution:
         packed = difference.multiresolution_threshold_packed(distance, thresholds)
     else:
@@ -264,10 +264,10 @@ def background_model(views: Sequence[np.ndarray], metric: ColourMetric) -> Backg
     if len(stack) == 1:
         return BackgroundModel(stack[0].astype(np.float32), None)
     planes = np.median(stack, axis=0).astype(np.float32)
-    code = _METRIC_CODE[metric]
+    code, unsuppressed = _METRIC_CODE[metric], np.zeros((0, 0), np.uint8)  # no thresholds
     distances = np.stack(
         [
-            difference.distance(view, planes, code, 0.0, difference.SHADOW_MIN_RATIO)
+            difference.distance(view, planes, code, 0.0, difference.SHADOW_MIN_RATIO, unsuppressed)
             for view in stack
         ]
     )

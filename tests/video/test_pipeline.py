@@ -116,7 +116,7 @@ def staged(
         planes = difference.yuv_planes(image)
     if config.shadow_tolerance > 0:
         distance = difference.uv_shadowless_distance(
-            planes, background, config.shadow_tolerance, config.darkest_shadow
+            planes, background, config.shadow_tolerance, config.darkest_shadow, thresholds
         )
     else:
         distance = DISTANCE[config.metric](planes, background)

@@ -7,11 +7,12 @@ import math
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from client.video.capture import FrameSize, SyntheticScene
 from client.video.difference import (
+    SHADOW_FRAME_SHARE,
     SHADOW_MIN_RATIO,
     shadow_tolerant_distance,
     uv_distance,
@@ -381,7 +382,10 @@ def test_uv_shadowless_distance_is_zero_on_shadows_and_uv_elsewhere(
     shadow, margin = shadow_reference(frame, background, tolerance, darkest)
     if margin.min() < 0.05:
         return  # float32 and float64 may round a pixel on the boundary either way
-    distance = uv_shadowless_distance(frame, background.astype(np.float32), tolerance, darkest)
+    # Thresholds of 0: when the pixels (all alike) are a shadow, all that changed is shadow.
+    distance = uv_shadowless_distance(
+        frame, background.astype(np.float32), tolerance, darkest, np.zeros((1, 8), np.uint8)
+    )
     plain = uv_distance(frame, background.astype(np.float32))
     assert np.array_equal(distance, np.where(shadow, 0, plain))
 
@@ -395,9 +399,35 @@ def test_uv_shadowless_distance_ignores_a_dimmed_background(
     background = np.full((1, 8, 3), colour, np.uint8)
     frame = np.rint(background * factor).astype(np.uint8)
     distance = uv_shadowless_distance(
-        yuv(frame), yuv(background).astype(np.float32), 3.5, SHADOW_MIN_RATIO
-    )
+        yuv(frame), yuv(background).astype(np.float32), 3.5, SHADOW_MIN_RATIO,
+        np.zeros((1, 8), np.uint8),
+    )  # fmt: skip
     assert not distance.any()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 64), st.integers(0, 64), st.integers(0, 64))
+def test_shadows_are_suppressed_only_in_a_frame_with_enough_of_them(
+    shadows: int, figure: int, unchanged: int
+) -> None:
+    """Below SHADOW_FRAME_SHARE of the pixels above their threshold, the shadow-like ones
+    count as changed: in a scene without shadows they are figure (the synthetic sequences'
+    only losses to suppression)."""
+    assume(shadows + figure + unchanged > 0)
+    pavement, coat = (110, 140, 120), (90, 30, 20)
+    dimmed = tuple(np.rint(np.array(pavement) * 0.8).astype(int))
+    row = [dimmed] * shadows + [coat] * figure + [pavement] * unchanged
+    width = -len(row) % 8 + len(row)  # the kernels take whole 8-pixel words
+    row += [pavement] * (width - len(row))
+    background = yuv(np.full((1, width, 3), pavement, np.uint8)).astype(np.float32)
+    frame = yuv(np.array([row], np.uint8))
+    thresholds = np.full((1, width), 12, np.uint8)
+    distance = uv_shadowless_distance(frame, background, 6.0, 0.7, thresholds)
+    plain = uv_distance(frame, background)
+    assert (plain[0, : shadows + figure] > 12).all()  # the shadows and the coat changed
+    suppressed = shadows >= SHADOW_FRAME_SHARE * (shadows + figure)
+    in_shadow = np.arange(width) < shadows
+    assert np.array_equal(distance[0], np.where(in_shadow & suppressed, 0, plain[0]))
 
 
 def test_shadow_suppression_drops_a_cast_shadow_but_keeps_a_dark_figure() -> None:
