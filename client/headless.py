@@ -128,6 +128,7 @@ class ScriptRunner:
             self._started = None
             if self.done and self.script.loop:
                 self.index = 0
+                return  # one round a step at most: a loop of instant steps never ends a round
 
     def _perform(self, action: Action, session: Session, now: float) -> bool:
         """True when the action is complete."""

@@ -1,0 +1,48 @@
+"""The real `cuvr-client --headless` used carelessly against a loopback scene server: each
+mistake found only once the world is there (a script, an output) still ends the run on time,
+in one line and a non-zero exit, and keeps what it recorded."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.client.conftest import REPO, two_rooms
+from tests.client.test_hostile_room_geometry import _served
+from tests.client.test_texture_budget import _scene_server
+
+WORLD = "careless"
+
+
+@pytest.fixture(scope="module")
+def url() -> Iterator[str]:
+    manifest, held, _ = _served(two_rooms(WORLD, 29))
+    with _scene_server(manifest, held) as served:
+        yield served
+
+
+def client(url: str, *extra: object, timeout: float = 60) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "tools.client_cli", "--server", url, "--world", WORLD,
+               "--name", "ada", "--headless", "--no-video", "--no-audio", "--size", "64x48",
+               *map(str, extra)]  # fmt: skip
+    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+def script(folder: Path, data: object) -> Path:
+    path = folder / "walk.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_a_looping_script_of_instant_steps_ends_with_its_duration(url: str, tmp_path: Path):
+    """A loop of steps that take no time (face, say, look) ran round forever inside one step
+    of the session: --duration was never looked at again, nor the network served."""
+    walk = script(tmp_path, {"loop": True, "steps": [{"face": 90}, {"look": "nearest"}]})
+    done = client(url, "--script", walk, "--duration", "1", timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert "ada (you): west" in done.stdout
