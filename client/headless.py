@@ -73,18 +73,30 @@ def _action(index: int, raw: object) -> Action:
     try:
         if key == "goto":
             x, y = value
-            return Goto(float(x), float(y))
+            return Goto(_number(x), _number(y))
         if key == "say":
-            return Say(str(value))
+            if not isinstance(value, str):
+                raise TypeError(f"{value!r} is not a string")
+            return Say(value)
         if key == "wait":
+            if _number(value) < 0:
+                raise ValueError(f"{value!r} seconds is less than none")
             return Wait(float(value))
         if key == "face":
-            return Face(math.radians(float(value)))
+            return Face(math.radians(_number(value)))
         if key == "look" and value == "nearest":
             return LookAtNearest()
-    except (TypeError, ValueError) as error:
+    except (TypeError, ValueError, OverflowError) as error:
         raise ScriptError(f"step {index} ({key}): {error}") from None
     raise ScriptError(f"step {index}: unknown action {key!r}; use goto, say, wait, face or look")
+
+
+def _number(value: object) -> float:
+    """A finite JSON number: Python's json reads NaN and Infinity, and True is an int to it,
+    but none of them is a place or a time (a NaN goto failed only once sent as a pose)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{value!r} is not a finite number")
+    return float(value)
 
 
 def parse_script(data: object) -> Script:

@@ -289,6 +289,24 @@ def test_client_names_a_script_that_is_not_json(tmp_path, content):
     assert_one_line(result, "cuvr-client: ", "walk.json", "not a JSON walk script")
 
 
+@pytest.mark.parametrize(
+    "step, words",
+    [
+        ('{"goto": [NaN, 1]}', "nan is not a finite number"),  # failed only once sent as a pose
+        ('{"face": Infinity}', "inf is not a finite number"),
+        ('{"goto": [true, false]}', "True is not a finite number"),  # walked to (1, 0)
+        ('{"wait": 1e999}', "inf is not a finite number"),
+        ('{"wait": -5}', "less than none"),
+        ('{"say": {"a": 1}}', "is not a string"),  # said "{'a': 1}"
+    ],
+)
+def test_client_names_a_script_step_that_is_no_place_time_or_line(tmp_path, step, words):
+    script = tmp_path / "walk.json"
+    script.write_text(f'{{"steps": [{{"wait": 0}}, {step}]}}')
+    result = run("cuvr-client", *CLIENT, "--duration", "1", "--script", script)
+    assert_one_line(result, "cuvr-client: ", "walk.json", "step 1", words)
+
+
 def test_demo_refuses_a_bad_output_folder_or_duration(tmp_path):
     (tmp_path / "plain").write_text("")
     cases = {
