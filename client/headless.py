@@ -21,6 +21,7 @@ import numpy as np
 
 from client.audio.devices import WavWriter
 from client.session import Session
+from worlds.staged import encoded_image
 
 FRAME_FPS = 15.0
 ARRIVED_M = 0.3
@@ -253,7 +254,12 @@ class ContactSheet:
         while len(tiles) % 3:
             tiles.append(np.zeros_like(map_image))
         rows = [np.hstack(tiles[i : i + 3]) for i in range(0, len(tiles), 3)]
-        cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+        # Encoded here and written by us: imwrite answers a full disk with a bare False.
+        data = encoded_image(cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR), path)
+        try:
+            path.write_bytes(data)
+        except OSError as error:
+            raise OSError(f"{path}: {error.strerror}; the contact sheet is not written") from None
 
 
 def people_in_view(session: Session, depth: np.ndarray, now: float) -> int:

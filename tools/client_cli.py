@@ -39,7 +39,7 @@ from client.warmup import warm_up
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
-from worlds.staged import check_writable_target
+from worlds.staged import check_image_target, check_writable_target
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -162,6 +162,20 @@ def _is_http_url(text: str) -> bool:
     return parts.scheme in ("http", "https") and bool(parts.hostname)
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every output's place, and the sheet's name, checked before joining: not after the run."""
+    checks = (
+        (args.record, check_writable_target),
+        (args.audio_out, check_writable_target),
+        (args.events, check_writable_target),
+        (args.contact_sheet, check_image_target),
+    )
+    for output, check in checks:
+        if output is not None:
+            check(output)
+            output.parent.mkdir(parents=True, exist_ok=True)
+
+
 def _config(args: argparse.Namespace) -> SessionConfig:
     if not _is_http_url(args.server):
         raise ValueError(f"--server {args.server!r} is not a scene server URL "
@@ -176,10 +190,7 @@ def _config(args: argparse.Namespace) -> SessionConfig:
         raise ValueError("--budget must be 0 or more and --radius positive")
     if not 0 <= args.duration < math.inf:
         raise ValueError(f"--duration {args.duration:g} is not a number of seconds (0 or more)")
-    for output in (args.record, args.audio_out, args.events, args.contact_sheet):
-        if output is not None:
-            check_writable_target(output)
-            output.parent.mkdir(parents=True, exist_ok=True)
+    _check_outputs(args)
     return SessionConfig(args.server, args.world, args.name, width, height,
                          Reach(args.radius, args.radius * 4 / 3), args.budget,
                          interface=args.mcast_if, spawn=args.spawn,

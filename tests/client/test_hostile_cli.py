@@ -15,6 +15,7 @@ import pytest
 from tests.client.conftest import REPO, two_rooms
 from tests.client.test_hostile_room_geometry import _served
 from tests.client.test_texture_budget import _scene_server
+from tests.tools.test_hostile_use import file_limit
 
 WORLD = "careless"
 
@@ -26,11 +27,12 @@ def url() -> Iterator[str]:
         yield served
 
 
-def client(url: str, *extra: object, timeout: float = 60) -> subprocess.CompletedProcess:
+def client(url: str, *extra: object, timeout: float = 60, **options) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "tools.client_cli", "--server", url, "--world", WORLD,
                "--name", "ada", "--headless", "--no-video", "--no-audio", "--size", "64x48",
                *map(str, extra)]  # fmt: skip
-    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                          **options)  # fmt: skip
 
 
 def script(folder: Path, data: object) -> Path:
@@ -46,3 +48,12 @@ def test_a_looping_script_of_instant_steps_ends_with_its_duration(url: str, tmp_
     done = client(url, "--script", walk, "--duration", "1", timeout=30)
     assert done.returncode == 0, done.stderr
     assert "ada (you): west" in done.stdout
+
+
+def test_a_contact_sheet_the_disk_cannot_hold_is_named_not_lost(url: str, tmp_path: Path):
+    """OpenCV's imwrite says only False when the disk is full, and that went unread: the run
+    ended well and the sheet was not there."""
+    sheet = tmp_path / "sheet.png"
+    done = client(url, "--duration", "1", "--contact-sheet", sheet, preexec_fn=file_limit(64))
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith(f"cuvr-client: {sheet}: "), done.stderr
