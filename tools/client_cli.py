@@ -39,7 +39,7 @@ from client.warmup import warm_up
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
-from worlds.staged import check_image_target, check_writable_target
+from worlds.staged import check_image_target, check_video_target, check_writable_target
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -163,9 +163,9 @@ def _is_http_url(text: str) -> bool:
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    """Every output's place, and the sheet's name, checked before joining: not after the run."""
+    """Every output's place, and the video's and sheet's names, checked before joining."""
     checks = (
-        (args.record, check_writable_target),
+        (args.record, check_video_target),
         (args.audio_out, check_writable_target),
         (args.events, check_writable_target),
         (args.contact_sheet, check_image_target),

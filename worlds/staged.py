@@ -24,6 +24,8 @@ import numpy as np
 
 from worlds.errors import WorldError
 
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
+
 
 def check_writable_target(target: Path) -> None:
     """Refuse, before any work, a target that is a folder or whose folder cannot be made.
@@ -52,6 +54,16 @@ def check_image_target(target: Path) -> None:
     """`check_writable_target`, and the name must be one OpenCV can encode (.png, .jpg ...)."""
     if not cv2.haveImageWriter(str(target)):
         raise WorldError(str(target), "is not an image name OpenCV can write", "name it .png")
+    check_writable_target(target)
+
+
+def check_video_target(target: Path) -> None:
+    """`check_writable_target`, and only containers that take MPEG-4 video: given an image
+    name (.png), FFmpeg wrote a raw stream under it, or OpenCV's fallback a numbered image a
+    frame beside it."""
+    if target.suffix.lower() not in VIDEO_SUFFIXES:
+        raise WorldError(str(target), "is not a video file name",
+                         f"name it {', '.join(VIDEO_SUFFIXES)}")  # fmt: skip
     check_writable_target(target)
 
 

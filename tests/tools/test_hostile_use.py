@@ -277,6 +277,7 @@ def test_client_checks_its_output_places_before_joining(tmp_path):
         ("--record", tmp_path / "plain" / "v.mp4", ("plain", "not a folder")),
         ("--events", tmp_path / "events", ("events", "is a folder")),
         ("--contact-sheet", tmp_path / "sheet.txt", ("sheet.txt", "not an image name")),
+        ("--record", tmp_path / "view.png", ("view.png", "is not a video file name", ".mp4")),
     ):
         result = run("cuvr-client", *CLIENT, "--duration", "1", flag, target)
         assert_one_line(result, "cuvr-client: ", *words)

@@ -33,10 +33,9 @@ from tools.world_commands.render import (
 )
 from worlds.compiled import CompiledWorld
 from worlds.errors import WorldError
-from worlds.staged import check_new_target, check_writable_target, opencv_quiet, staged
+from worlds.staged import check_new_target, check_video_target, opencv_quiet, staged
 
 DEFAULT_FPS = 30.0
-VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
 MAX_VIDEO_SIDE = 8191  # pixels: MPEG-4 part 2 gives width and height 13 bits
 MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
 
@@ -97,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     if min(width, height) < 2 or max(width, height) > MAX_VIDEO_SIDE:
         raise WorldError(f"--size {args.size}", "is out of range for MPEG-4 video",
                          f"use 2..{MAX_VIDEO_SIDE} pixels a side")  # fmt: skip
-    _check_video_target(args.output, args.force)
+    check_video_target(args.output)
+    check_new_target(args.output, args.force)
     flight = read_path(args.path)
     compiled = load_compiled(args.world)
     exhibits = world_exhibits(compiled)
@@ -112,16 +112,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.output}: {len(cameras)} frames, {seconds:.1f} s at {flight.fps:g} fps, "
           f"{width}x{height}")  # fmt: skip
     return EXIT_OK
-
-
-def _check_video_target(output: Path, force: bool) -> None:
-    """Only containers that take MPEG-4 video: given an image name (.png), FFmpeg wrote a raw
-    stream under it, or OpenCV's fallback a numbered image a frame beside it."""
-    if output.suffix.lower() not in VIDEO_SUFFIXES:
-        raise WorldError(str(output), "is not a video file name",
-                         f"name it {', '.join(VIDEO_SUFFIXES)}")  # fmt: skip
-    check_writable_target(output)
-    check_new_target(output, force)
 
 
 def _check_frames(video: Path, output: Path, expected: int) -> None:
