@@ -39,7 +39,12 @@ from client.warmup import warm_up
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
-from worlds.staged import check_image_target, check_video_target, check_writable_target
+from worlds.staged import (
+    MAX_VIDEO_SIDE,
+    check_image_target,
+    check_video_target,
+    check_writable_target,
+)
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -186,6 +191,10 @@ def _config(args: argparse.Namespace) -> SessionConfig:
         raise ValueError(f"--size {args.size!r} is not WIDTHxHEIGHT") from None
     if not (1 <= width <= 8192 and 1 <= height <= 8192):
         raise ValueError(f"--size {args.size!r} is out of range (use 1..8192 per side)")
+    recordable = 2 <= width <= MAX_VIDEO_SIDE and 2 <= height <= MAX_VIDEO_SIDE
+    if args.record is not None and not recordable:
+        raise ValueError(f"--size {args.size!r} is out of range for MPEG-4 video "
+                         f"(use 2..{MAX_VIDEO_SIDE} per side with --record)")  # fmt: skip
     if args.budget < 0 or not 0 < args.radius < math.inf:
         raise ValueError("--budget must be 0 or more and --radius positive")
     if not 0 <= args.duration < math.inf:

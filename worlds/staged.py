@@ -25,6 +25,7 @@ import numpy as np
 from worlds.errors import WorldError
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi")
+MAX_VIDEO_SIDE = 8191  # pixels: MPEG-4 part 2 gives width and height 13 bits
 
 
 def check_writable_target(target: Path) -> None:

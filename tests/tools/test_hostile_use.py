@@ -270,6 +270,13 @@ def test_the_client_refuses_a_negative_size_however_it_is_spelt(spelling):
     assert_one_line(result, "cuvr-client: ", "--size '-5x10'", "out of range")
 
 
+@pytest.mark.parametrize("size", ["1x1", "8192x8192"])
+def test_client_refuses_a_size_mpeg4_cannot_record_before_joining(tmp_path, size):
+    """Fine to look at, but no MPEG-4 video: the line said OpenCV had no mp4v encoder."""
+    result = run("cuvr-client", *CLIENT, "--size", size, "--record", tmp_path / "v.mp4")
+    assert_one_line(result, "cuvr-client: ", f"--size {size!r}", "2..8191", "--record")
+
+
 def test_client_checks_its_output_places_before_joining(tmp_path):
     (tmp_path / "plain").write_text("")
     (tmp_path / "events").mkdir()

@@ -33,10 +33,15 @@ from tools.world_commands.render import (
 )
 from worlds.compiled import CompiledWorld
 from worlds.errors import WorldError
-from worlds.staged import check_new_target, check_video_target, opencv_quiet, staged
+from worlds.staged import (
+    MAX_VIDEO_SIDE,
+    check_new_target,
+    check_video_target,
+    opencv_quiet,
+    staged,
+)
 
 DEFAULT_FPS = 30.0
-MAX_VIDEO_SIDE = 8191  # pixels: MPEG-4 part 2 gives width and height 13 bits
 MAX_FRAMES = 1_000_000  # over nine hours at 30 fps: longer paths are mistakes
 
 
