@@ -159,12 +159,15 @@ def _warn(text: str) -> None:
 
 
 def _is_http_url(text: str) -> bool:
-    parts = urlsplit(text)
+    """http://HOST:PORT and no more: the client appends its paths (/worlds/ID) to it, so a
+    pasted manifest URL's path or a query would make every request miss."""
     try:
+        parts = urlsplit(text)  # an unclosed "[" of an IPv6 host is refused here
         parts.port  # noqa: B018 -- urlsplit checks the port's range only when asked
     except ValueError:
         return False
-    return parts.scheme in ("http", "https") and bool(parts.hostname)
+    bare = parts.path in ("", "/") and not parts.query and not parts.fragment
+    return parts.scheme in ("http", "https") and bool(parts.hostname) and bare
 
 
 def _check_outputs(args: argparse.Namespace) -> None:

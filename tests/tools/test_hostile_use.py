@@ -428,7 +428,17 @@ def test_importers_refuse_a_scale_no_drawing_has(tmp_path, scale):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("url", ["garbage", "ftp://127.0.0.1:8700", "http://127.0.0.1:99999"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "garbage",
+        "ftp://127.0.0.1:8700",
+        "http://127.0.0.1:99999",
+        "http://[::1",  # said only "Invalid IPv6 URL"
+        "http://127.0.0.1:8700/worlds/office",  # a 404 told to check --world
+        "http://127.0.0.1:8700?x=1",  # fetched http://127.0.0.1:8700?x=1/worlds/office
+    ],
+)
 def test_client_refuses_a_server_url_that_is_not_one(url):
     result = run("cuvr-client", "--server", url, *CLIENT[2:], "--duration", "1")
     assert_one_line(result, "cuvr-client: ", repr(url), "http://HOST:PORT")
