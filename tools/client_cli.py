@@ -36,6 +36,8 @@ from client.session import Session, SessionConfig
 from client.video.capture import OpenCVSource, SyntheticScene, SyntheticSource, VideoSourceError
 from client.video.segmentation import PRESETS, SegmentationError, Segmenter
 from client.warmup import warm_up
+from protocol.errors import ProtocolError
+from protocol.scene import check_world_id
 from tools.arguments import joined_dash_values
 from tools.interrupts import interrupts_unwrapped
 from worlds.errors import WorldError
@@ -188,6 +190,10 @@ def _config(args: argparse.Namespace) -> SessionConfig:
     if not _is_http_url(args.server):
         raise ValueError(f"--server {args.server!r} is not a scene server URL "
                          "(write http://HOST:PORT, e.g. http://127.0.0.1:8700)")  # fmt: skip
+    try:
+        check_world_id(args.world, "--world")  # a path (a/../b) fetched some other manifest
+    except ProtocolError as error:
+        raise ValueError(f"{error}; see {args.server.rstrip('/')}/worlds for the ids") from None
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:

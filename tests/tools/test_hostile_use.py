@@ -444,6 +444,15 @@ def test_client_refuses_a_server_url_that_is_not_one(url):
     assert_one_line(result, "cuvr-client: ", repr(url), "http://HOST:PORT")
 
 
+@pytest.mark.parametrize("world", ["", "office/../office", "of\x01fice", "Office"])
+def test_client_refuses_a_world_id_no_server_has(world):
+    """`office/../office` fetched office's manifest, then waited 15 s for a world of that name
+    and blamed the server; the others were 404s sent to the server."""
+    result = run("cuvr-client", *CLIENT[:2], "--world", world, *CLIENT[4:], "--duration", "1")
+    assert_one_line(result, "cuvr-client: --world: ", repr(world), "is not a world id",
+                    "http://127.0.0.1:9/worlds")  # fmt: skip
+
+
 def test_client_says_which_server_did_not_answer():
     with socket.socket() as probe:  # a port nobody listens on once this closes
         probe.bind(("127.0.0.1", 0))
