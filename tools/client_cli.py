@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 import time
+import unicodedata
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -49,6 +50,7 @@ from worlds.staged import (
 )
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+MAX_NAME_BYTES = 128
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -186,10 +188,27 @@ def _check_outputs(args: argparse.Namespace) -> None:
             output.parent.mkdir(parents=True, exist_ok=True)
 
 
+def _check_name(name: str) -> None:
+    """A name every participant is sent (RTCP SDES NAME, and CNAME as name@host) and shown."""
+    shown = f"--name {name!r}"
+    if not name:
+        raise ValueError("--name is empty; give the name others will see you by")
+    if any(unicodedata.category(c) == "Cc" for c in name):
+        raise ValueError(f"{shown} has a control character (a newline, an escape); remove it")
+    try:
+        size = len(name.encode())
+    except UnicodeEncodeError:  # a byte of the command line that is no UTF-8
+        raise ValueError(f"{shown} is not UTF-8 text; type it again") from None
+    # An SDES item holds 255 bytes, and the CNAME adds "@" and a host name of up to 64.
+    if size > MAX_NAME_BYTES:
+        raise ValueError(f"{shown[:40]}... is over {MAX_NAME_BYTES} bytes; shorten it")
+
+
 def _config(args: argparse.Namespace) -> SessionConfig:
     if not _is_http_url(args.server):
         raise ValueError(f"--server {args.server!r} is not a scene server URL "
                          "(write http://HOST:PORT, e.g. http://127.0.0.1:8700)")  # fmt: skip
+    _check_name(args.name)
     try:
         check_world_id(args.world, "--world")  # a path (a/../b) fetched some other manifest
     except ProtocolError as error:

@@ -453,6 +453,21 @@ def test_client_refuses_a_world_id_no_server_has(world):
                     "http://127.0.0.1:9/worlds")  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    "name, words",
+    [
+        ("", "is empty"),  # joined nameless
+        ("a\nb", "control character"),  # sent to everyone, printed as two lines
+        ("a\x1b[31m", "control character"),
+        ("x" * 200, "over 128 bytes"),  # said "rtcp.sdes.length: 203 is outside 0..255"
+        ("\udcff", "not UTF-8"),  # a byte that is no UTF-8: said "'utf-8' codec can't encode"
+    ],
+)
+def test_client_refuses_a_name_others_cannot_be_sent(name, words):
+    result = run("cuvr-client", *CLIENT[:4], "--name", name, *CLIENT[6:], "--duration", "1")
+    assert_one_line(result, "cuvr-client: --name ", words)
+
+
 def test_client_says_which_server_did_not_answer():
     with socket.socket() as probe:  # a port nobody listens on once this closes
         probe.bind(("127.0.0.1", 0))
