@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import math
 import os
 import signal
@@ -227,6 +228,11 @@ def _config(args: argparse.Namespace) -> SessionConfig:
         raise ValueError("--budget must be 0 or more and --radius positive")
     if not 0 <= args.duration < math.inf:
         raise ValueError(f"--duration {args.duration:g} is not a number of seconds (0 or more)")
+    try:
+        ipaddress.IPv4Address(args.mcast_if)
+    except ValueError:
+        raise ValueError(f"--mcast-if {args.mcast_if!r} is not an IPv4 address "
+                         "(give this machine's, e.g. 127.0.0.1)") from None  # fmt: skip
     _check_outputs(args)
     return SessionConfig(args.server, args.world, args.name, width, height,
                          Reach(args.radius, args.radius * 4 / 3), args.budget,
@@ -300,8 +306,18 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends the run as Ctrl-C does: recordings are closed
 
 
+def _session(args: argparse.Namespace) -> Session:
+    config, video, voice = _config(args), _video(args), _voice(args)
+    try:
+        return Session(config, video, voice)
+    except OSError as error:  # its one socket so far: the sender bound to --mcast-if
+        raise ValueError(f"--mcast-if {args.mcast_if!r} cannot send multicast from it "
+                         f"({error.strerror}); give an address of this machine, "
+                         "e.g. 127.0.0.1") from None  # fmt: skip
+
+
 def _run(args: argparse.Namespace) -> None:
-    session = Session(_config(args), _video(args), _voice(args))
+    session = _session(args)
     _warm_up()
     if args.headless:
         _run_headless(args, session)

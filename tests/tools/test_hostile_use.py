@@ -468,6 +468,17 @@ def test_client_refuses_a_name_others_cannot_be_sent(name, words):
     assert_one_line(result, "cuvr-client: --name ", words)
 
 
+@pytest.mark.parametrize(
+    "interface, words",
+    [("garbage", "is not an IPv4 address"), ("8.8.8.8", "cannot send multicast from it")],
+)
+def test_client_names_a_multicast_interface_it_cannot_use(interface, words):
+    """The lines were the socket module's alone: "illegal IP address string passed to
+    inet_aton" and "[Errno 99] Cannot assign requested address"."""
+    result = run("cuvr-client", *CLIENT, "--duration", "1", "--mcast-if", interface)
+    assert_one_line(result, f"cuvr-client: --mcast-if {interface!r} ", words, "127.0.0.1")
+
+
 def test_client_says_which_server_did_not_answer():
     with socket.socket() as probe:  # a port nobody listens on once this closes
         probe.bind(("127.0.0.1", 0))
