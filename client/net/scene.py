@@ -209,6 +209,9 @@ class SceneLink:
             except SceneError as error:
                 self.shared.error = str(error)
                 return
+            except ProtocolError as error:  # it answered: something serves HTTP there
+                self.shared.error = f"{error}; is that a cuvr scene server (of this version)?"
+                return
             except UNREACHABLE as error:
                 self.shared.error = f"{type(error).__name__}: {error}; is the scene server running?"
                 return
@@ -229,8 +232,10 @@ class SceneLink:
         once all its geometry is held, so a failed fetch is retried by the next refresh."""
         async with self._http.get(self._url(f"/worlds/{self.address.world}")) as reply:
             if reply.status != 200:
-                raise SceneError(f"HTTP {reply.status}: {(await reply.text())[:200]}; check the "
-                                 "world id (--world) against the server's worlds")  # fmt: skip
+                # Some other web server's error page: its first words, on one line.
+                said = " ".join((await reply.read())[:200].decode(errors="replace").split())
+                raise SceneError(f"HTTP {reply.status}: {said}; check the world id (--world) "
+                                 "against the server's worlds")  # fmt: skip
             manifest = scene.decode_manifest(await reply.read())
         held = self.shared.manifest
         if held is not None and manifest.version > held.version:

@@ -4,9 +4,13 @@ in one line and a non-zero exit, and keeps what it recorded."""
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import http.server
 import json
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -57,3 +61,34 @@ def test_a_contact_sheet_the_disk_cannot_hold_is_named_not_lost(url: str, tmp_pa
     done = client(url, "--duration", "1", "--contact-sheet", sheet, preexec_fn=file_limit(64))
     assert done.returncode == 1, done.stderr
     assert done.stderr.strip().splitlines()[-1].startswith(f"cuvr-client: {sheet}: "), done.stderr
+
+
+@contextlib.contextmanager
+def web_server(folder: Path) -> Iterator[str]:
+    """A plain HTTP file server on loopback: something answers, but no scene server."""
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+    with http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler) as httpd:
+        threading.Thread(target=httpd.serve_forever, daemon=True).start()
+        try:
+            yield f"http://127.0.0.1:{httpd.server_address[1]}"
+        finally:
+            httpd.shutdown()
+
+
+@pytest.mark.parametrize(
+    "page, words",
+    [
+        (None, "HTTP 404: <!DOCTYPE HTML> <html"),  # its error page, a line at a time
+        ("<html>\n<body>hello</body>\n</html>\n", "is that a cuvr scene server"),
+    ],
+)
+def test_a_web_server_that_is_no_scene_server_is_one_line(tmp_path: Path, page, words):
+    if page is not None:
+        (tmp_path / "worlds").mkdir()
+        (tmp_path / "worlds" / WORLD).write_text(page)
+    with web_server(tmp_path) as site:
+        done = client(site, "--duration", "1")
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, lines
+    assert lines[0].startswith(f"cuvr-client: no manifest from {site}/worlds/{WORLD}: "), lines
+    assert words in lines[0] and "is the scene server running?" not in lines[0], lines[0]
