@@ -10,11 +10,14 @@ or file video source and a WAV or espeak-ng voice.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 import cv2
 import numpy as np
@@ -198,6 +201,7 @@ class Recorder:
                                           (config.width, config.height))  # fmt: skip
             if not self._video.isOpened():
                 raise OSError(f"cannot write video {video}: OpenCV has no mp4v encoder here")
+        self._audio_path, self._events_path = audio, events
         self._audio = WavWriter(audio) if audio is not None else None
         self._events = events.open("w") if events is not None else None
         self._written = 0
@@ -208,7 +212,8 @@ class Recorder:
 
     def audio_block(self, block: np.ndarray) -> None:
         if self._audio is not None:
-            self._audio.write(block)
+            with _named(self._audio_path):
+                self._audio.write(block)
 
     def frame(self, rgb: np.ndarray) -> None:
         if self._video is not None:
@@ -217,19 +222,36 @@ class Recorder:
     def flush_events(self, session: Session) -> None:
         if self._events is None or self._written == len(session.events):
             return
-        for event in session.events[self._written :]:
-            self._events.write(json.dumps(event.to_json()) + "\n")
-        self._written = len(session.events)
-        self._events.flush()
+        with _named(self._events_path):
+            for event in session.events[self._written :]:
+                self._events.write(json.dumps(event.to_json()) + "\n")
+            self._written = len(session.events)
+            self._events.flush()
 
     def close(self, session: Session) -> None:
-        self.flush_events(session)
-        if self._video is not None:
-            self._video.release()
-        if self._audio is not None:
-            self._audio.close()
-        if self._events is not None:
-            self._events.close()
+        """Every output closed, even when another fails (a full disk): each that can be is whole."""
+        with contextlib.ExitStack() as closing:
+            if self._video is not None:
+                closing.callback(self._video.release)
+            files = ((self._audio, self._audio_path), (self._events, self._events_path))
+            for output, path in files:
+                if output is not None:
+                    closing.callback(_close_named, output, path)
+            self.flush_events(session)
+
+
+def _close_named(output: WavWriter | TextIO, path: Path) -> None:
+    with _named(path):
+        output.close()
+
+
+@contextlib.contextmanager
+def _named(path: Path | None) -> Iterator[None]:
+    """An output's OSError with the output's name: a full disk's says only what, not where."""
+    try:
+        yield
+    except OSError as error:
+        raise OSError(f"{path}: {error.strerror or error}; it is not written whole") from None
 
 
 class ContactSheet:
@@ -256,10 +278,8 @@ class ContactSheet:
         rows = [np.hstack(tiles[i : i + 3]) for i in range(0, len(tiles), 3)]
         # Encoded here and written by us: imwrite answers a full disk with a bare False.
         data = encoded_image(cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR), path)
-        try:
+        with _named(path):
             path.write_bytes(data)
-        except OSError as error:
-            raise OSError(f"{path}: {error.strerror}; the contact sheet is not written") from None
 
 
 def people_in_view(session: Session, depth: np.ndarray, now: float) -> int:

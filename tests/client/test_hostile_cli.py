@@ -92,3 +92,12 @@ def test_a_web_server_that_is_no_scene_server_is_one_line(tmp_path: Path, page, 
     assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, lines
     assert lines[0].startswith(f"cuvr-client: no manifest from {site}/worlds/{WORLD}: "), lines
     assert words in lines[0] and "is the scene server running?" not in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("flag", ["--events", "--audio-out"])
+def test_an_output_the_disk_cannot_hold_is_named(url: str, flag: str):
+    """A full disk's OSError names no file: the line said only 'No space left on device'."""
+    done = client(url, "--duration", "1", flag, "/dev/full")
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and len(lines) == 1 and "Traceback" not in done.stderr, lines
+    assert lines[0].startswith("cuvr-client: /dev/full: No space left on device"), lines[0]
