@@ -33,7 +33,7 @@ EDITOR = "client-test-editor"
 # servers (one per module and xdist worker) all host these worlds at the same groups, so two
 # tests sharing a world at once would hear each other. `linked` takes the next two blocks.
 WORLDS = ("hop", "view", "voice", "chat", "edit", "ui", "poseless", "behind", "lurker", "budget",
-          "lossy", "warmup")  # fmt: skip
+          "lossy", "warmup", "resize")  # fmt: skip
 SPARE_BLOCK = len(WORLDS) + 2  # the first block neither WORLDS nor `linked` uses
 
 

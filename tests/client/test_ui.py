@@ -43,10 +43,10 @@ REPO = Path(__file__).resolve().parents[2]
 VIEW = (480, 360)
 
 
-def _session(url: str, video: bool = True) -> Session:
+def _session(url: str, video: bool = True, world: str = "ui") -> Session:
     source = LocalVideo(SyntheticSource(SyntheticScene(seed=5, noise_sigma=2.0))) if video else None
     tone = 0.5 * np.sin(2 * np.pi * 440 * np.arange(8000) / 8000)
-    session = Session(SessionConfig(url, "ui", "bob", *VIEW), source, WavVoice(tone, gap=0.0))
+    session = Session(SessionConfig(url, world, "bob", *VIEW), source, WavVoice(tone, gap=0.0))
     session.connect(time.monotonic)
     return session
 
@@ -264,7 +264,8 @@ def test_keys_and_held_arrows_move_the_pose(server, window) -> None:
 
 
 def test_moving_interlaces_and_the_window_resizes(server, window) -> None:
-    ui = window(_session(server.url, video=False))
+    # A world of its own: a "ui" test on another worker would stand in the frame compared.
+    ui = window(_session(server.url, video=False, world="resize"))
     _frames(ui, 0.3)
     _key(pygame.KEYDOWN, pygame.K_LEFT)  # turning changes every column, every row
     ui.frame(time.monotonic())
